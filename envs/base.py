@@ -1,0 +1,245 @@
+"""The task base: one scene's simulation, and the gymnasium env around it.
+
+``Task`` subclasses say what is on the table and how an episode unfolds;
+``TaskSim`` owns one ``MjData`` and steps it; ``TaskEnv`` is the gymnasium env.
+The TorchRL env (``envs.torchrl_env``) batches several ``TaskSim`` over one model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from envs.robot import ACTION_DIM, STATE_DIM, GripperController
+from envs.scene import HIDDEN, SUBSTEPS, build_model, check_image_size
+
+HEADER = {"tool": 3, "cmd": 3, "rpy": 3, "gap": 1, "step": 1}
+
+
+class Layout:
+    """Named slices of a flat privileged vector: ``layout.get(x, "tool")``."""
+
+    def __init__(self, fields: dict[str, int]):
+        self.fields = {**HEADER, **fields}
+        self.slices: dict[str, slice] = {}
+        start = 0
+        for name, size in self.fields.items():
+            self.slices[name] = slice(start, start + size)
+            start += size
+        self.size = start
+
+    def get(self, x: Any, name: str) -> Any:
+        return x[..., self.slices[name]]
+
+
+@dataclass
+class Outcome:
+    success: bool = False
+    failed: bool = False
+    score: float = 0.0
+
+
+class Task:
+    """One task family member. Subclasses set the class attributes and hooks.
+
+    Hooks run on one scene: ``reset`` draws a layout and returns the instruction,
+    ``pre_step`` moves scripted things (cues, belts) before physics, ``evaluate``
+    scores the new state, ``privileged`` reports the task fields of the layout.
+    """
+
+    name: ClassVar[str]
+    max_steps: ClassVar[int]
+    kind: ClassVar[str]  # "memory" | "imagination" | "general"
+    chance: ClassVar[float | None] = None
+    fields: ClassVar[dict[str, int]] = {}
+    home: ClassVar[tuple[float, ...]] = (0.0, -0.2, 0.2, 0.0, 0.0, 0.0)  # x y z yaw pitch roll
+    home_gap: ClassVar[float] = 0.08
+
+    @classmethod
+    def layout(cls) -> Layout:
+        return Layout(cls.fields)
+
+    @classmethod
+    def objects_xml(cls) -> str:
+        raise NotImplementedError
+
+    def bind(self, model: mujoco.MjModel) -> None:
+        """Look up body and joint ids once."""
+
+    def reset(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> str:
+        raise NotImplementedError
+
+    def pre_step(self, model: mujoco.MjModel, data: mujoco.MjData, t: int) -> None:
+        """Scripted motion for step ``t`` (the step about to be simulated)."""
+
+    def evaluate(self, model: mujoco.MjModel, data: mujoco.MjData, t: int, tool: np.ndarray) -> Outcome:
+        raise NotImplementedError
+
+    def privileged(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        raise NotImplementedError
+
+
+def mocap_id(model: mujoco.MjModel, body: str) -> int:
+    return int(model.body_mocapid[model.body(body).id])
+
+
+def hide(data: mujoco.MjData, mocap: int) -> None:
+    data.mocap_pos[mocap] = HIDDEN
+
+
+def free_qpos(model: mujoco.MjModel, body: str) -> tuple[int, int]:
+    """qpos and qvel addresses of a body's free joint."""
+    joint = model.body(body).jntadr[0]
+    return int(model.jnt_qposadr[joint]), int(model.jnt_dofadr[joint])
+
+
+class TaskSim:
+    """One scene: a task, its ``MjData`` and the gripper controller.
+
+    ``model`` may be shared with other scenes of the same task (it is never written).
+    """
+
+    def __init__(self, task_cls: type[Task], model: mujoco.MjModel | None = None):
+        self.task_cls = task_cls
+        self.model = model if model is not None else build_model(task_cls.objects_xml())
+        self.data = mujoco.MjData(self.model)
+        self.task = task_cls()
+        self.task.bind(self.model)
+        self.controller = GripperController(self.model)
+        self.layout = task_cls.layout()
+        self.tool_site = self.model.site("tool").id
+        self.t = 0
+        self.instruction = ""
+        self.outcome = Outcome()
+
+    def reset(self, seed: int) -> None:
+        rng = np.random.default_rng(seed)
+        mujoco.mj_resetData(self.model, self.data)
+        self.controller.reset(self.data, np.array(self.task_cls.home), self.task_cls.home_gap)
+        self.instruction = self.task.reset(self.model, self.data, rng)
+        mujoco.mj_forward(self.model, self.data)
+        self.t = 0
+        self.outcome = Outcome()
+
+    def step(self, action: np.ndarray) -> tuple[float, bool, bool]:
+        """Advance one control step; returns (reward, terminated, truncated)."""
+        self.controller.apply(self.data, action)
+        self.task.pre_step(self.model, self.data, self.t)
+        mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
+        self.t += 1
+        was_success = self.outcome.success
+        self.outcome = self.task.evaluate(self.model, self.data, self.t, self.tool())
+        reward = float(self.outcome.success and not was_success)
+        terminated = self.outcome.success or self.outcome.failed
+        truncated = not terminated and self.t >= self.task_cls.max_steps
+        return reward, terminated, truncated
+
+    def tool(self) -> np.ndarray:
+        return self.data.site_xpos[self.tool_site].copy()
+
+    def state(self) -> np.ndarray:
+        return self.controller.state(self.data)
+
+    def privileged(self) -> np.ndarray:
+        s = self.state()
+        head = np.concatenate([self.tool(), self.controller.target[:3], s[3:6], s[6:7], [self.t]])
+        return np.concatenate([head, self.task.privileged(self.model, self.data)]).astype(np.float32)
+
+
+def check_action(action: Any) -> np.ndarray:
+    """A finite 7-D action in [-1, 1], or a ValueError that says what is wrong."""
+    a = np.asarray(action, dtype=np.float64)
+    if a.shape != (ACTION_DIM,):
+        raise ValueError(f"action must have shape ({ACTION_DIM},), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action has non-finite values: {a.tolist()}")
+    if np.any(np.abs(a) > 1.0 + 1e-6):
+        raise ValueError(f"action is outside the action space [-1, 1]: {a.tolist()}")
+    return a
+
+
+class TaskEnv(gym.Env):
+    """Gymnasium env of one task: ``mvla/<Task>-v0``.
+
+    Observation (a Dict): ``image`` uint8 [H, W, 3] from the front camera,
+    ``state`` float32 [7] (``[x, y, z, roll, pitch, yaw, gap]``), ``instruction`` (text),
+    ``privileged`` float32 [P] (simulator state for experts and critics; not a
+    policy input), and ``wrist_image`` when ``wrist_camera=True``. The reward is 1 on
+    the step that succeeds; ``info`` carries ``success`` and ``score``.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        task: type[Task],
+        image_size: int = 64,
+        wrist_camera: bool = False,
+        render_mode: str | None = "rgb_array",
+        model: mujoco.MjModel | None = None,
+        renderer: mujoco.Renderer | None = None,
+    ):
+        self.image_size = check_image_size(image_size)
+        self.sim = TaskSim(task, model)
+        self.wrist_camera = wrist_camera
+        self.render_mode = render_mode
+        self._renderer = renderer
+        n = self.image_size
+        spaces = {
+            "image": gym.spaces.Box(0, 255, (n, n, 3), np.uint8),
+            "state": gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
+            "instruction": gym.spaces.Text(max_length=256, charset=_CHARSET),
+            "privileged": gym.spaces.Box(-np.inf, np.inf, (self.sim.layout.size,), np.float32),
+        }
+        if wrist_camera:
+            spaces["wrist_image"] = gym.spaces.Box(0, 255, (n, n, 3), np.uint8)
+        self.observation_space = gym.spaces.Dict(spaces)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
+
+    @property
+    def renderer(self) -> mujoco.Renderer:
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.sim.model, self.image_size, self.image_size)
+        return self._renderer
+
+    def _camera(self, name: str) -> np.ndarray:
+        self.renderer.update_scene(self.sim.data, camera=name)
+        return self.renderer.render()
+
+    def _obs(self) -> dict[str, Any]:
+        obs = {
+            "image": self._camera("front"),
+            "state": self.sim.state(),
+            "instruction": self.sim.instruction,
+            "privileged": self.sim.privileged(),
+        }
+        if self.wrist_camera:
+            obs["wrist_image"] = self._camera("wrist")
+        return obs
+
+    def _info(self) -> dict[str, Any]:
+        return {"success": self.sim.outcome.success, "score": self.sim.outcome.score}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.sim.reset(int(self.np_random.integers(2**31 - 1)))
+        return self._obs(), self._info()
+
+    def step(self, action):
+        reward, terminated, truncated = self.sim.step(check_action(action))
+        return self._obs(), reward, terminated, truncated, self._info()
+
+    def render(self):
+        return self._camera("front")
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+_CHARSET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 ,.'-?!"

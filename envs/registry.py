@@ -1,0 +1,33 @@
+"""The task table: name -> Task class."""
+
+from __future__ import annotations
+
+from envs.base import Task
+from envs.tasks.buttons import PushButtonsInOrder
+from envs.tasks.intercept import InterceptFast, InterceptMedium, InterceptSlow
+from envs.tasks.pick import ConveyorPickHigh, ConveyorPickLow, ConveyorPickMid, PickPlace
+from envs.tasks.touch import RememberColor3, RememberColor5, RememberColor9, ShellGameTouch
+
+_ALL: tuple[type[Task], ...] = (
+    ShellGameTouch,
+    RememberColor3,
+    RememberColor5,
+    RememberColor9,
+    PushButtonsInOrder,
+    InterceptSlow,
+    InterceptMedium,
+    InterceptFast,
+    ConveyorPickLow,
+    ConveyorPickMid,
+    ConveyorPickHigh,
+    PickPlace,
+)
+REGISTRY: dict[str, type[Task]] = {t.name: t for t in _ALL}
+TASKS: tuple[str, ...] = tuple(REGISTRY)
+
+
+def task_class(name: str) -> type[Task]:
+    """The Task class for ``name``; a KeyError lists the known names."""
+    if name not in REGISTRY:
+        raise KeyError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}")
+    return REGISTRY[name]

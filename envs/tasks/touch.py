@@ -1,0 +1,199 @@
+"""Memory tasks where the answer is a touch: ShellGameTouch and RememberColor3/5/9.
+
+A cue is shown, then hidden (moved out of view); afterwards every frame depends only
+on the layout and the arm, never on the hidden target. Touching the wrong object ends
+the episode. Score: 100 for the right touch.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import mujoco
+import numpy as np
+
+from envs.base import Outcome, Task, hide, mocap_id
+from envs.scene import COLORS, rgba
+
+TOUCH_RADIUS = 0.035  # horizontal distance from an object's centre that counts as a touch
+TOUCH_HEIGHT = 0.03  # how far above the object's top the tool point may be
+
+
+def touched(tool: np.ndarray, centres: np.ndarray, tops: np.ndarray) -> int:
+    """Index of the object the tool point touches, or -1."""
+    dxy = np.linalg.norm(centres[:, :2] - tool[:2], axis=1)
+    hit = (dxy < TOUCH_RADIUS) & (tool[2] < tops + TOUCH_HEIGHT)
+    return int(np.argmax(hit)) if hit.any() else -1
+
+
+class ShellGameTouch(Task):
+    """A ball under one of three cups, visible for 1-5 steps, then covered."""
+
+    name = "ShellGameTouch"
+    max_steps = 90
+    kind = "memory"
+    chance = 1 / 3
+    fields: ClassVar[dict[str, int]] = {"cue_on": 1, "target": 1, "target_pos": 3, "cups": 9}
+    CUP_R, CUP_H = 0.04, 0.035  # radius, half height
+    BALL_R = 0.02
+    LIFT = 0.1
+    INSTRUCTIONS = (
+        "touch the cup that hides the ball",
+        "find the ball and touch its cup",
+        "touch the cup with the ball under it",
+        "remember where the ball is and touch that cup",
+    )
+
+    @classmethod
+    def objects_xml(cls) -> str:
+        cups = "".join(
+            f'<body name="cup{i}" mocap="true" pos="0 0 -1">'
+            f'<geom type="cylinder" size="{cls.CUP_R} {cls.CUP_H}" rgba="0.75 0.3 0.1 1"/></body>'
+            for i in range(3)
+        )
+        ball = (
+            f'<body name="ball" mocap="true" pos="0 0 -1"><geom type="sphere" size="{cls.BALL_R}" '
+            f'rgba="{rgba("blue")}" contype="0" conaffinity="0"/></body>'
+        )
+        return cups + ball
+
+    def bind(self, model: mujoco.MjModel) -> None:
+        self.cups = [mocap_id(model, f"cup{i}") for i in range(3)]
+        self.ball = mocap_id(model, "ball")
+
+    def reset(self, model, data, rng) -> str:
+        shift = rng.uniform(-0.05, 0.05)
+        y = rng.uniform(0.0, 0.1)
+        xs = shift + np.array([-0.14, 0.0, 0.14]) + rng.uniform(-0.015, 0.015, 3)
+        self.centres = np.stack([xs, np.full(3, y), np.full(3, self.CUP_H)], axis=1)
+        self.target = int(rng.integers(3))
+        self.cue_len = int(rng.integers(1, 6))
+        self.covered = False
+        for i, c in enumerate(self.cups):
+            data.mocap_pos[c] = self.centres[i] + [0, 0, self.LIFT]
+        data.mocap_pos[self.ball] = [xs[self.target], y, self.BALL_R]
+        return str(rng.choice(self.INSTRUCTIONS))
+
+    def pre_step(self, model, data, t) -> None:
+        if t == self.cue_len - 1:
+            for i, c in enumerate(self.cups):
+                data.mocap_pos[c] = self.centres[i]
+            hide(data, self.ball)
+            self.covered = True
+
+    def evaluate(self, model, data, t, tool) -> Outcome:
+        if not self.covered:
+            return Outcome()
+        hit = touched(tool, self.centres, self.centres[:, 2] + self.CUP_H)
+        if hit < 0:
+            return Outcome()
+        ok = hit == self.target
+        return Outcome(success=ok, failed=not ok, score=100.0 * ok)
+
+    def privileged(self, model, data) -> np.ndarray:
+        top = self.centres.copy()
+        top[:, 2] += self.CUP_H
+        return np.concatenate(
+            [[float(not self.covered)], [self.target], top[self.target], top.ravel()]
+        )
+
+
+class RememberColor(Task):
+    """A cube of the target colour, an empty delay, then N coloured cubes: touch the match."""
+
+    kind = "memory"
+    max_steps = 60
+    n_choices: ClassVar[int]
+    HALF = 0.022
+    PALETTE = tuple(COLORS)  # 9 colours
+    INSTRUCTIONS = (
+        "touch the cube with the colour you were shown",
+        "remember the colour and touch the matching cube",
+        "touch the cube that has the same colour as the first one",
+        "find the cube of the shown colour and touch it",
+    )
+
+    @classmethod
+    def objects_xml(cls) -> str:
+        return "".join(
+            f'<body name="cube_{c}" mocap="true" pos="0 0 -1">'
+            f'<geom type="box" size="{cls.HALF} {cls.HALF} {cls.HALF}" rgba="{rgba(c)}"/></body>'
+            for c in cls.PALETTE
+        )
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        cls.fields = {"phase": 1, "target": 1, "target_pos": 3, "slots": 3 * cls.n_choices}
+
+    def bind(self, model) -> None:
+        self.cubes = [mocap_id(model, f"cube_{c}") for c in self.PALETTE]
+
+    def _slots(self, rng) -> np.ndarray:
+        n = self.n_choices
+        if n <= 3:
+            xy = np.stack([np.array([-0.14, 0.0, 0.14]), np.zeros(3)], 1)
+        elif n <= 5:
+            xy = np.array([[-0.14, 0.12], [0.0, 0.12], [0.14, 0.12], [-0.07, -0.02], [0.07, -0.02]])
+        else:
+            g = np.array([-0.11, 0.0, 0.11])
+            xy = np.stack(np.meshgrid(g, g + 0.05), -1).reshape(-1, 2)
+        xy = xy + rng.uniform(-0.04, 0.04, 2) + rng.uniform(-0.01, 0.01, xy.shape)
+        return np.concatenate([xy, np.full((len(xy), 1), self.HALF)], 1)
+
+    def reset(self, model, data, rng) -> str:
+        n = self.n_choices
+        self.slots = self._slots(rng)
+        self.colors = rng.permutation(len(self.PALETTE))[:n]  # palette index per slot
+        self.target = int(rng.integers(n))  # slot index holding the target colour
+        self.cue_len = int(rng.integers(2, 6))
+        self.delay = int(rng.integers(3, 6))
+        self.phase = 0
+        for c in self.cubes:
+            hide(data, c)
+        cue = self.cubes[self.colors[self.target]]
+        data.mocap_pos[cue] = [rng.uniform(-0.05, 0.05), rng.uniform(0.0, 0.08), self.HALF]
+        return str(rng.choice(self.INSTRUCTIONS))
+
+    def pre_step(self, model, data, t) -> None:
+        if t == self.cue_len - 1:
+            hide(data, self.cubes[self.colors[self.target]])
+            self.phase = 1
+        elif t == self.cue_len + self.delay - 1:
+            for slot, color in enumerate(self.colors):
+                data.mocap_pos[self.cubes[color]] = self.slots[slot]
+            self.phase = 2
+
+    def evaluate(self, model, data, t, tool) -> Outcome:
+        if self.phase < 2:
+            return Outcome()
+        hit = touched(tool, self.slots, self.slots[:, 2] + self.HALF)
+        if hit < 0:
+            return Outcome()
+        ok = hit == self.target
+        return Outcome(success=ok, failed=not ok, score=100.0 * ok)
+
+    def privileged(self, model, data) -> np.ndarray:
+        top = self.slots.copy()
+        top[:, 2] += self.HALF
+        shown = self.phase == 2
+        target_pos = top[self.target] if shown else np.zeros(3)
+        slots = top.ravel() if shown else np.zeros(top.size)
+        return np.concatenate([[self.phase], [self.target], target_pos, slots])
+
+
+class RememberColor3(RememberColor):
+    name = "RememberColor3"
+    n_choices = 3
+    chance = 1 / 3
+
+
+class RememberColor5(RememberColor):
+    name = "RememberColor5"
+    n_choices = 5
+    chance = 1 / 5
+
+
+class RememberColor9(RememberColor):
+    name = "RememberColor9"
+    n_choices = 9
+    chance = 1 / 9
