@@ -170,6 +170,10 @@ class TaskEnv(gym.Env):
     ``privileged`` float32 [P] (simulator state for experts and critics; not a
     policy input), and ``wrist_image`` when ``wrist_camera=True``. The reward is 1 on
     the step that succeeds; ``info`` carries ``success`` and ``score``.
+
+    ``instruction_format="bytes"`` gives the instruction as UTF-8 bytes zero-padded in
+    a uint8 [256] Box (stable-baselines3 accepts only array observations);
+    ``decode_instruction`` turns it back into text.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -182,7 +186,11 @@ class TaskEnv(gym.Env):
         render_mode: str | None = "rgb_array",
         model: mujoco.MjModel | None = None,
         renderer: mujoco.Renderer | None = None,
+        instruction_format: str = "text",
     ):
+        if instruction_format not in ("text", "bytes"):
+            raise ValueError(f"instruction_format must be 'text' or 'bytes', got {instruction_format!r}")
+        self.instruction_format = instruction_format
         self.image_size = check_image_size(image_size)
         self.sim = TaskSim(task, model)
         self.wrist_camera = wrist_camera
@@ -191,9 +199,13 @@ class TaskEnv(gym.Env):
         n = self.image_size
         spaces = {
             "image": gym.spaces.Box(0, 255, (n, n, 3), np.uint8),
-            "state": gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
-            "instruction": gym.spaces.Text(max_length=256, charset=_CHARSET),
-            "privileged": gym.spaces.Box(-np.inf, np.inf, (self.sim.layout.size,), np.float32),
+            "state": gym.spaces.Box(-STATE_BOUND, STATE_BOUND, (STATE_DIM,), np.float32),
+            "instruction": (
+                gym.spaces.Text(max_length=MAX_INSTRUCTION, charset=_CHARSET)
+                if instruction_format == "text"
+                else gym.spaces.Box(0, 255, (MAX_INSTRUCTION,), np.uint8)
+            ),
+            "privileged": gym.spaces.Box(-PRIV_BOUND, PRIV_BOUND, (self.sim.layout.size,), np.float32),
         }
         if wrist_camera:
             spaces["wrist_image"] = gym.spaces.Box(0, 255, (n, n, 3), np.uint8)
@@ -214,7 +226,11 @@ class TaskEnv(gym.Env):
         obs = {
             "image": self._camera("front"),
             "state": self.sim.state(),
-            "instruction": self.sim.instruction,
+            "instruction": (
+                self.sim.instruction
+                if self.instruction_format == "text"
+                else encode_instruction(self.sim.instruction)
+            ),
             "privileged": self.sim.privileged(),
         }
         if self.wrist_camera:
@@ -242,4 +258,20 @@ class TaskEnv(gym.Env):
             self._renderer = None
 
 
-_CHARSET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 ,.'-?!"
+_CHARSET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 ,.'-?!:"
+MAX_INSTRUCTION = 256
+STATE_BOUND = np.float32(np.pi)  # positions are within +-0.45 m, angles within +-pi
+PRIV_BOUND = np.float32(1e4)  # positions, velocities and the step index
+
+
+def encode_instruction(text: str) -> np.ndarray:
+    raw = text.encode("utf-8")
+    if len(raw) > MAX_INSTRUCTION:
+        raise ValueError(f"instruction longer than {MAX_INSTRUCTION} bytes: {text!r}")
+    out = np.zeros(MAX_INSTRUCTION, np.uint8)
+    out[: len(raw)] = np.frombuffer(raw, np.uint8)
+    return out
+
+
+def decode_instruction(data: np.ndarray) -> str:
+    return bytes(np.asarray(data, np.uint8)).rstrip(b"\0").decode("utf-8")
