@@ -82,6 +82,11 @@ class Task:
     def privileged(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         raise NotImplementedError
 
+    def set_hidden(self, model: mujoco.MjModel, data: mujoco.MjData, value) -> None:
+        """Change what the task hides (the ball's cup, the cue colour, the order, the
+        ball's velocity) and nothing else: counterfactual episodes for tests and analysis."""
+        raise NotImplementedError(f"{self.name} hides nothing")
+
 
 def mocap_id(model: mujoco.MjModel, body: str) -> int:
     return int(model.body_mocapid[model.body(body).id])
@@ -126,14 +131,19 @@ class TaskSim:
         self.outcome = Outcome()
 
     def step(self, action: np.ndarray) -> tuple[float, bool, bool]:
-        """Advance one control step; returns (reward, terminated, truncated)."""
+        """Advance one control step; returns (reward, terminated, truncated).
+
+        Once an episode has ended (success or failure) its outcome is final: stepping
+        on moves the physics but scores nothing more.
+        """
         self.controller.apply(self.data, action)
         self.task.pre_step(self.model, self.data, self.t)
         mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
         self.t += 1
-        was_success = self.outcome.success
-        self.outcome = self.task.evaluate(self.model, self.data, self.t, self.tool())
-        reward = float(self.outcome.success and not was_success)
+        ended = self.outcome.success or self.outcome.failed
+        if not ended:
+            self.outcome = self.task.evaluate(self.model, self.data, self.t, self.tool())
+        reward = float(self.outcome.success and not ended)
         terminated = self.outcome.success or self.outcome.failed
         truncated = not terminated and self.t >= self.task_cls.max_steps
         return reward, terminated, truncated

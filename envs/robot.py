@@ -85,9 +85,7 @@ class GripperController:
         m = self.model
         self.qpos_adr = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
         self.qvel_adr = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
-        self.finger_adr = np.array(
-            [m.jnt_qposadr[m.joint(j).id] for j in ("finger_l", "finger_r")]
-        )
+        self.finger_adr = np.array([m.jnt_qposadr[m.joint(j).id] for j in ("finger_l", "finger_r")])
         self.target = np.zeros(6)
 
     def reset(self, data: mujoco.MjData, pose: np.ndarray, opening: float) -> None:

@@ -78,7 +78,7 @@ def scene_xml(objects_xml: str) -> str:
 """
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _compiled(xml: str) -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(xml)
 

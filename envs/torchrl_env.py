@@ -129,8 +129,8 @@ class MvlaEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
         actions = tensordict.get("action").reshape(len(self.sims), ACTION_DIM).cpu().numpy()
-        results = [sim.step(check_action(a)) for sim, a in zip(self.sims, actions)]
-        reward, terminated, truncated = (np.array(col) for col in zip(*results))
+        results = [sim.step(check_action(a)) for sim, a in zip(self.sims, actions, strict=True)]
+        reward, terminated, truncated = (np.array(col) for col in zip(*results, strict=True))
         out = self._observation()
         out["reward"] = torch.from_numpy(reward.astype(np.float32)).unsqueeze(-1)
         out["terminated"] = torch.from_numpy(terminated).unsqueeze(-1)

@@ -13,7 +13,9 @@ from omegaconf import DictConfig, OmegaConf
 
 from mvla_rl.data import DemoConfig, DemoDataset, collect_demos
 
-OmegaConf.register_new_resolver("join", lambda xs: "+".join(xs) if not isinstance(xs, str) else xs, replace=True)
+OmegaConf.register_new_resolver(
+    "join", lambda xs: "+".join(xs) if not isinstance(xs, str) else xs, replace=True
+)
 
 
 @hydra.main(config_path="configs", config_name="collect_demos", version_base="1.3")

@@ -1,6 +1,6 @@
 """Render one expert episode of a task to mp4 / GIF (and optionally a PNG strip).
 
-    python recipes/render_episode.py task=PickPlace seed=3 out=videos/pick.gif strip=docs/pick.png
+python recipes/render_episode.py task=PickPlace seed=3 out=videos/pick.gif strip=docs/pick.png
 """
 
 from __future__ import annotations
@@ -18,7 +18,9 @@ def expert_frames(task: str, seed: int, image_size: int) -> tuple[torch.Tensor, 
     """Frames [T + 1, H, W, 3] of the expert's episode with layout seed ``seed``."""
     env = envs.make(task, image_size=image_size)
     start = env.reset(TensorDict({envs.SEED_KEY: torch.tensor(seed)}, []))
-    traj = env.rollout(envs.task_class(task).max_steps, envs.make_expert(task), auto_reset=False, tensordict=start)
+    traj = env.rollout(
+        envs.task_class(task).max_steps, envs.make_expert(task), auto_reset=False, tensordict=start
+    )
     images = torch.cat([traj["observation", "image"][:1], traj["next", "observation", "image"]])
     env.close()
     return images.permute(0, 2, 3, 1).numpy(), bool(traj["next", "success"].any())

@@ -73,6 +73,10 @@ class PushButtonsInOrder(Task):
         names = [self.COLORS[i] for i in self.order]
         return str(rng.choice(self.TEMPLATES)).format(*names)
 
+    def set_hidden(self, model, data, value) -> None:
+        """Change the order to press the buttons in (a permutation of 0, 1, 2)."""
+        self.order = np.asarray(value, dtype=int)
+
     def evaluate(self, model, data, t, tool) -> Outcome:
         home = np.array(self.home[:3])
         if np.linalg.norm(tool - home) < HOME_RADIUS:
@@ -93,6 +97,4 @@ class PushButtonsInOrder(Task):
     def privileged(self, model, data) -> np.ndarray:
         nxt = self.centres[self.order[min(self.progress, 2)]]
         first = self.centres[self.order[0]]
-        return np.concatenate(
-            [[self.progress, float(self.homed)], nxt, first, np.array(self.home[:3])]
-        )
+        return np.concatenate([[self.progress, float(self.homed)], nxt, first, np.array(self.home[:3])])

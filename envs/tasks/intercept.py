@@ -61,6 +61,11 @@ class Intercept(Task):
         data.qvel[self.vadr : self.vadr + 6] = [v[0], v[1], 0, -v[1] / BALL_R, v[0] / BALL_R, 0]
         return str(rng.choice(self.INSTRUCTIONS))
 
+    def set_hidden(self, model, data, value) -> None:
+        """Give the ball the planar velocity ``value`` (m/s), rolling without slip."""
+        vx, vy = value
+        data.qvel[self.vadr : self.vadr + 6] = [vx, vy, 0, -vy / BALL_R, vx / BALL_R, 0]
+
     def evaluate(self, model, data, t, tool) -> Outcome:
         x, y = data.qpos[self.qadr : self.qadr + 2]
         vy = data.qvel[self.vadr + 1]

@@ -61,7 +61,9 @@ class PickPlace(Task):
 
     def reset(self, model, data, rng) -> str:
         while True:
-            xy = np.stack([rng.uniform(-0.2, 0.2, self.SHOWN + 1), rng.uniform(-0.1, 0.18, self.SHOWN + 1)], 1)
+            xy = np.stack(
+                [rng.uniform(-0.2, 0.2, self.SHOWN + 1), rng.uniform(-0.1, 0.18, self.SHOWN + 1)], 1
+            )
             d = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(len(xy))
             if d.min() > 0.1:
                 break
@@ -169,8 +171,16 @@ class ConveyorPick(Task):
         gaps = self.gap() + rng.uniform(-0.03, 0.03, self.N)
         gaps[0] = 0.0
         xs = x0 - np.cumsum(gaps)
-        for (qa, _), x in zip(self.adr, xs):
-            data.qpos[qa : qa + 7] = [x, self.BELT_Y + rng.uniform(-0.01, 0.01), self.BELT_TOP + HALF, 1, 0, 0, 0]
+        for (qa, _), x in zip(self.adr, xs, strict=True):
+            data.qpos[qa : qa + 7] = [
+                x,
+                self.BELT_Y + rng.uniform(-0.01, 0.01),
+                self.BELT_TOP + HALF,
+                1,
+                0,
+                0,
+                0,
+            ]
         self.box_pos = np.array([rng.uniform(-0.15, 0.15), -0.15 + rng.uniform(-0.03, 0.03), 0.0])
         data.mocap_pos[self.box] = self.box_pos
         self.grasped = np.zeros(self.N, bool)
@@ -187,7 +197,7 @@ class ConveyorPick(Task):
 
     def evaluate(self, model, data, t, tool) -> Outcome:
         gap = data.qpos[self.fingers].sum()
-        for i, (qa, va) in enumerate(self.adr):
+        for i, (qa, _) in enumerate(self.adr):
             pos = data.qpos[qa : qa + 3]
             if pos[2] > self.BELT_TOP + HALF + LIFTED and gap < HELD_GAP:
                 self.grasped[i] = True
@@ -203,7 +213,13 @@ class ConveyorPick(Task):
         qa, va = self.adr[i]
         place = self.box_pos + [0, 0, 0.05]
         return np.concatenate(
-            [data.qpos[qa : qa + 3], data.qvel[va : va + 3], place, [float(self.placed[i])], [self.belt_speed]]
+            [
+                data.qpos[qa : qa + 3],
+                data.qvel[va : va + 3],
+                place,
+                [float(self.placed[i])],
+                [self.belt_speed],
+            ]
         )
 
 

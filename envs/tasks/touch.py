@@ -74,6 +74,16 @@ class ShellGameTouch(Task):
         data.mocap_pos[self.ball] = [xs[self.target], y, self.BALL_R]
         return str(rng.choice(self.INSTRUCTIONS))
 
+    def set_hidden(self, model, data, value: int) -> None:
+        """Put the ball under cup ``value`` (before the cue ends)."""
+        self.target = int(value)
+        if not self.covered:
+            data.mocap_pos[self.ball] = [
+                self.centres[self.target, 0],
+                self.centres[self.target, 1],
+                self.BALL_R,
+            ]
+
     def pre_step(self, model, data, t) -> None:
         if t == self.cue_len - 1:
             for i, c in enumerate(self.cups):
@@ -93,9 +103,7 @@ class ShellGameTouch(Task):
     def privileged(self, model, data) -> np.ndarray:
         top = self.centres.copy()
         top[:, 2] += self.CUP_H
-        return np.concatenate(
-            [[float(not self.covered)], [self.target], top[self.target], top.ravel()]
-        )
+        return np.concatenate([[float(not self.covered)], [self.target], top[self.target], top.ravel()])
 
 
 class RememberColor(Task):
@@ -153,6 +161,14 @@ class RememberColor(Task):
         cue = self.cubes[self.colors[self.target]]
         data.mocap_pos[cue] = [rng.uniform(-0.05, 0.05), rng.uniform(0.0, 0.08), self.HALF]
         return str(rng.choice(self.INSTRUCTIONS))
+
+    def set_hidden(self, model, data, value: int) -> None:
+        """Make slot ``value``'s colour the cued one (before the cue ends)."""
+        old = self.cubes[self.colors[self.target]]
+        self.target = int(value)
+        if self.phase == 0:
+            data.mocap_pos[self.cubes[self.colors[self.target]]] = data.mocap_pos[old].copy()
+            hide(data, old)
 
     def pre_step(self, model, data, t) -> None:
         if t == self.cue_len - 1:
