@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("LP_NUM_THREADS", "0")  # Mesa: rasterise in the calling thread
 
 import functools  # noqa: E402
 

@@ -15,7 +15,7 @@ import mujoco
 import numpy as np
 
 from envs.robot import ACTION_DIM, STATE_DIM, GripperController
-from envs.scene import HIDDEN, SUBSTEPS, build_model, check_image_size
+from envs.scene import HIDDEN, SUBSTEPS, build_model, check_image_size, make_renderer
 
 HEADER = {"tool": 3, "cmd": 3, "rpy": 3, "gap": 1, "step": 1}
 
@@ -154,17 +154,22 @@ class TaskSim:
     def state(self) -> np.ndarray:
         return self.controller.state(self.data)
 
-    def privileged(self) -> np.ndarray:
+    def observe(self) -> tuple[np.ndarray, np.ndarray]:
+        """(proprioception [7], privileged [P]) of the current state."""
         s = self.state()
-        head = np.concatenate([self.tool(), self.controller.target[:3], s[3:6], s[6:7], [self.t]])
-        return np.concatenate([head, self.task.privileged(self.model, self.data)]).astype(np.float32)
+        head = np.concatenate([self.tool(), self.controller.target[:3], s[3:], [self.t]])
+        return s, np.concatenate([head, self.task.privileged(self.model, self.data)]).astype(np.float32)
+
+    def privileged(self) -> np.ndarray:
+        return self.observe()[1]
 
 
-def check_action(action: Any) -> np.ndarray:
-    """A finite 7-D action in [-1, 1], or a ValueError that says what is wrong."""
+def check_action(action: Any, batch_shape: tuple[int, ...] = ()) -> np.ndarray:
+    """Finite 7-D action(s) in [-1, 1] of shape ``[*batch_shape, 7]``, or a ValueError
+    that says what is wrong."""
     a = np.asarray(action, dtype=np.float64)
-    if a.shape != (ACTION_DIM,):
-        raise ValueError(f"action must have shape ({ACTION_DIM},), got {a.shape}")
+    if a.shape != (*batch_shape, ACTION_DIM):
+        raise ValueError(f"action must have shape {(*batch_shape, ACTION_DIM)}, got {a.shape}")
     if not np.all(np.isfinite(a)):
         raise ValueError(f"action has non-finite values: {a.tolist()}")
     if np.any(np.abs(a) > 1.0 + 1e-6):
@@ -225,7 +230,7 @@ class TaskEnv(gym.Env):
     @property
     def renderer(self) -> mujoco.Renderer:
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.sim.model, self.image_size, self.image_size)
+            self._renderer = make_renderer(self.sim.model, self.image_size)
         return self._renderer
 
     def _camera(self, name: str) -> np.ndarray:
@@ -233,15 +238,16 @@ class TaskEnv(gym.Env):
         return self.renderer.render()
 
     def _obs(self) -> dict[str, Any]:
+        state, privileged = self.sim.observe()
         obs = {
             "image": self._camera("front"),
-            "state": self.sim.state(),
+            "state": state,
             "instruction": (
                 self.sim.instruction
                 if self.instruction_format == "text"
                 else encode_instruction(self.sim.instruction)
             ),
-            "privileged": self.sim.privileged(),
+            "privileged": privileged,
         }
         if self.wrist_camera:
             obs["wrist_image"] = self._camera("wrist")

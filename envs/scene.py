@@ -1,5 +1,10 @@
 """MJCF for the shared tabletop: table, light, cameras, the gripper, a task's objects.
 
+Rendering is tuned for software OpenGL (Mesa llvmpipe through EGL): no shadow map, no
+multisampling, no textures and coarse tessellation make a 64x64 frame cost ~0.2 ms
+(~0.8 ms with MuJoCo's defaults); ``LP_NUM_THREADS=0`` (set by ``envs``) rasterises
+in the calling thread, which is faster for frames this small and for one env per core.
+
 Every per-episode change lives in ``MjData`` (joint positions and mocap poses), never
 in the model, so one compiled model (and one renderer) can serve many scenes.
 """
@@ -7,6 +12,7 @@ in the model, so one compiled model (and one renderer) can serve many scenes.
 from __future__ import annotations
 
 import functools
+import os
 
 import mujoco
 import numpy as np
@@ -57,18 +63,13 @@ def scene_xml(objects_xml: str) -> str:
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{TIMESTEP}" integrator="implicitfast" cone="elliptic" impratio="10"/>
   <visual>
-    <quality shadowsize="0" offsamples="0"/>
+    <quality shadowsize="0" offsamples="0" numslices="12" numstacks="6" numquads="1"/>
     <global offwidth="{MAX_IMAGE_SIZE}" offheight="{MAX_IMAGE_SIZE}"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
   </visual>
-  <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1="0.62 0.5 0.38" rgb2="0.58 0.47 0.36"
-             width="64" height="64"/>
-    <material name="table" texture="grid" texrepeat="15 15"/>
-  </asset>
   <worldbody>
     <light directional="true" pos="0 0 2" dir="0 0 -1" castshadow="false" diffuse="0.5 0.5 0.5"/>
-    <geom name="table" type="plane" size="1.5 1.5 0.05" material="table" friction="1 0.005 0.0001"/>
+    <geom name="table" type="plane" size="1.5 1.5 0.05" rgba="0.6 0.49 0.37 1" friction="1 0.005 0.0001"/>
     <camera name="front" pos="{cam}" xyaxes="{axes}" fovy="50"/>
     {GRIPPER_XML}
     {objects_xml}
@@ -97,3 +98,16 @@ def check_image_size(image_size: int) -> int:
             f"from {MIN_IMAGE_SIZE} to {MAX_IMAGE_SIZE} pixels"
         )
     return int(image_size)
+
+
+def make_renderer(model: mujoco.MjModel, image_size: int) -> mujoco.Renderer:
+    """An offscreen renderer, or an error that says how to get headless rendering."""
+    try:
+        return mujoco.Renderer(model, image_size, image_size)
+    except mujoco.FatalError as e:
+        raise RuntimeError(
+            "MuJoCo cannot render offscreen: it was imported with the "
+            f"MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} backend before `envs` could choose EGL "
+            "(`import torchrl.envs` imports mujoco). Set MUJOCO_GL=egl in the environment, or "
+            "import `envs` (or `mvla_rl`) before torchrl.envs."
+        ) from e

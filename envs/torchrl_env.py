@@ -13,7 +13,6 @@ layout exactly; otherwise seeds are drawn from the env's generator (``set_seed``
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
@@ -23,7 +22,7 @@ from torchrl.envs import EnvBase
 from envs.base import TaskSim, check_action
 from envs.registry import task_class
 from envs.robot import ACTION_DIM, STATE_DIM
-from envs.scene import build_model, check_image_size
+from envs.scene import build_model, check_image_size, make_renderer
 
 SEED_KEY = "episode_seed"
 
@@ -50,10 +49,21 @@ class MvlaEnv(EnvBase):
         super().__init__(batch_size=batch, device=device)
         model = build_model(self.task_cls.objects_xml())
         self.sims = [TaskSim(self.task_cls, model) for _ in range(num_scenes or 1)]
-        self.renderer = mujoco.Renderer(model, self.image_size, self.image_size)
+        self.renderer = make_renderer(model, self.image_size)
         self.wrist_camera = wrist_camera
         self.rng = np.random.default_rng(seed)
         self._make_specs()
+        self._instructions = None
+        n, size, p = len(self.sims), self.image_size, self.task_cls.layout().size
+        self._latest = {
+            "image": np.zeros((n, size, size, 3), np.uint8),
+            "state": np.zeros((n, STATE_DIM), np.float32),
+            "privileged": np.zeros((n, p), np.float32),
+            "success": np.zeros((n, 1), bool),
+            "score": np.zeros((n, 1), np.float32),
+        }
+        if wrist_camera:
+            self._latest["wrist_image"] = np.zeros((n, size, size, 3), np.uint8)
 
     def _make_specs(self) -> None:
         b, n = self.batch_size, self.image_size
@@ -78,34 +88,39 @@ class MvlaEnv(EnvBase):
         self.renderer.update_scene(sim.data, camera=camera)
         return self.renderer.render()
 
-    def _images(self, camera: str) -> torch.Tensor:
-        frames = np.stack([self._render(sim, camera) for sim in self.sims])
-        return torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous()
+    def _refresh(self, indices: np.ndarray) -> None:
+        """Observe the scenes ``indices`` into the per-scene latest observation (render only those)."""
+        latest = self._latest
+        for i in indices:
+            sim = self.sims[i]
+            latest["state"][i], latest["privileged"][i] = sim.observe()
+            latest["image"][i] = self._render(sim, "front")
+            if self.wrist_camera:
+                latest["wrist_image"][i] = self._render(sim, "wrist")
+            latest["success"][i] = sim.outcome.success
+            latest["score"][i] = sim.outcome.score
 
-    def _observation(self) -> dict:
-        obs = {
-            "image": self._images("front"),
-            "state": torch.from_numpy(np.stack([s.state() for s in self.sims])),
-        }
+    def _pack(self, extra: dict[str, np.ndarray]) -> TensorDict:
+        """The output TensorDict of every scene (from the latest observations), squeezed if unbatched."""
+        c = {k: torch.from_numpy(v.copy()) for k, v in self._latest.items()}
+        obs = {"image": c["image"].permute(0, 3, 1, 2), "state": c["state"]}
         if self.wrist_camera:
-            obs["wrist_image"] = self._images("wrist")
+            obs["wrist_image"] = c["wrist_image"].permute(0, 3, 1, 2)
         out = {
             "observation": obs,
-            "privileged": torch.from_numpy(np.stack([s.privileged() for s in self.sims])),
-            "success": torch.tensor([[s.outcome.success] for s in self.sims]),
-            "score": torch.tensor([[s.outcome.score] for s in self.sims], dtype=torch.float32),
+            "privileged": c["privileged"],
+            "success": c["success"],
+            "score": c["score"],
         }
-        return out
-
-    def _pack(self, out: dict) -> TensorDict:
-        """Build the output TensorDict from [n_scenes, ...] tensors, squeezing if unbatched."""
-        instructions = [s.instruction for s in self.sims]
+        out.update({k: torch.from_numpy(v).unsqueeze(-1) for k, v in extra.items()})
         td = TensorDict(out, batch_size=[len(self.sims)], device=self.device)
         if not self.batch_size:
             td = td[0]
-            td.set("language_instruction", NonTensorData(instructions[0]))
-        else:
-            td.set("language_instruction", NonTensorStack.from_list(instructions))
+        if self._instructions is None:  # instructions change only on reset
+            texts = [s.instruction for s in self.sims]
+            batched = bool(self.batch_size)
+            self._instructions = NonTensorStack.from_list(texts) if batched else NonTensorData(texts[0])
+        td.set("language_instruction", self._instructions)
         return td
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDict:
@@ -119,24 +134,31 @@ class MvlaEnv(EnvBase):
             seeds = tensordict.get(SEED_KEY, None)
             if seeds is not None:
                 seeds = seeds.reshape(n).cpu().numpy()
-        for i in np.flatnonzero(mask):
+        indices = np.flatnonzero(mask)
+        self._instructions = None
+        for i in indices:
             seed = int(seeds[i]) if seeds is not None else int(self.rng.integers(2**31 - 1))
             self.sims[i].reset(seed)
-        out = self._observation()
-        flag = torch.zeros(n, 1, dtype=torch.bool)
-        out.update(done=flag, terminated=flag.clone(), truncated=flag.clone())
-        return self._pack(out)
+        # scenes that were not reset keep their cached observation: TorchRL only reads
+        # the entries of the scenes it asked to reset
+        self._refresh(indices)
+        flag = np.zeros(n, bool)
+        return self._pack({"done": flag, "terminated": flag, "truncated": flag})
 
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
-        actions = tensordict.get("action").reshape(len(self.sims), ACTION_DIM).cpu().numpy()
-        results = [sim.step(check_action(a)) for sim, a in zip(self.sims, actions, strict=True)]
+        actions = check_action(tensordict.get("action").cpu().numpy(), tuple(self.batch_size))
+        actions = actions.reshape(len(self.sims), ACTION_DIM)
+        results = [sim.step(a) for sim, a in zip(self.sims, actions, strict=True)]
         reward, terminated, truncated = (np.array(col) for col in zip(*results, strict=True))
-        out = self._observation()
-        out["reward"] = torch.from_numpy(reward.astype(np.float32)).unsqueeze(-1)
-        out["terminated"] = torch.from_numpy(terminated).unsqueeze(-1)
-        out["truncated"] = torch.from_numpy(truncated).unsqueeze(-1)
-        out["done"] = out["terminated"] | out["truncated"]
-        return self._pack(out)
+        self._refresh(np.arange(len(self.sims)))
+        return self._pack(
+            {
+                "reward": reward.astype(np.float32),
+                "terminated": terminated,
+                "truncated": truncated,
+                "done": terminated | truncated,
+            }
+        )
 
     def _set_seed(self, seed: int | None) -> None:
         self.rng = np.random.default_rng(seed)

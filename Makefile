@@ -1,0 +1,44 @@
+# Set-up, demo and tests on a fresh machine. `make demo` and `make test` are the two
+# commands README gives; both set up .venv first.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+# A CPU build on CPU machines; on a GPU machine: make setup TORCH_SPEC="torch==2.13.0 --index-url ..."
+TORCH_SPEC ?= torch==2.13.0
+export MUJOCO_GL ?= egl
+
+.PHONY: setup demo test lint strips bench clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q $(TORCH_SPEC)
+	$(BIN)/pip install -q -e ".[dev]"
+	$(BIN)/python -m envs.check_gl
+	touch $@
+
+# The main job on the embedded default: expert demonstrations of a memory task and an
+# imagination task, collected with 2 workers into a TorchRL dataset, and a video.
+demo: setup
+	$(BIN)/python recipes/collect_demos.py tasks=[ShellGameTouch,InterceptMedium] episodes=10 out_dir=data/demo
+	$(BIN)/python recipes/render_episode.py task=ShellGameTouch seed=1 out=videos/demo_ShellGameTouch.mp4
+
+test: setup
+	$(BIN)/python -m pytest
+
+lint: setup
+	$(BIN)/ruff check . && $(BIN)/ruff format --check .
+
+# README's frame strips, one per task
+strips: setup
+	for t in $$($(BIN)/python -c "import envs; print(' '.join(envs.TASKS))"); do \
+	  $(BIN)/python recipes/render_episode.py task=$$t seed=1 image_size=96 out=videos/$$t.gif strip=docs/strips/$$t.png strip_frames=6 || exit 1; \
+	done
+
+bench: setup
+	$(BIN)/python recipes/bench_experts.py
+	$(BIN)/python recipes/bench_env_speed.py
+
+clean:
+	rm -rf $(VENV) data videos outputs

@@ -1,0 +1,113 @@
+"""How fast the task suite steps with pixels, beside the bare MuJoCo loop.
+
+    python recipes/bench_env_speed.py
+
+For each task: (1) the bare loop, ``mj_step`` + render of the same scene driven by
+the same random actions, with no task logic (the limit on this machine); (2) the TorchRL env
+with one scene; (3) one process stepping ``batch`` scenes; (4) ``ParallelEnv`` with
+``workers`` processes of ``batch`` scenes each. Measurements alternate and the best
+of ``repeats`` is kept. Then demo-collection frames per second. Prints a table and
+writes JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig
+
+import envs
+from envs.scene import SUBSTEPS, build_model
+from mvla_rl.data import DemoConfig, collect_demos
+
+
+def bare_loop(task: str, image_size: int, steps: int) -> float:
+    """mj_step + render of the task's scene, driven through the same controller by
+    random actions, with no task logic, observation building or TorchRL."""
+    import mujoco  # after `envs`, which selects headless rendering (MUJOCO_GL=egl)
+
+    from envs.robot import GripperController
+
+    model = build_model(envs.task_class(task).objects_xml())
+    data = mujoco.MjData(model)
+    controller = GripperController(model)
+    controller.reset(data, np.array(envs.task_class(task).home), 0.08)
+    renderer = mujoco.Renderer(model, image_size, image_size)
+    actions = np.random.default_rng(0).uniform(-1, 1, (steps, 7))
+    start = time.perf_counter()
+    for t in range(steps):
+        controller.apply(data, actions[t])
+        mujoco.mj_step(model, data, nstep=SUBSTEPS)
+        renderer.update_scene(data, camera="front")
+        renderer.render()
+    elapsed = time.perf_counter() - start
+    renderer.close()
+    return steps / elapsed
+
+
+def torchrl_rate(env, steps: int, scenes: int) -> float:
+    env.set_seed(0)
+    env.rollout(5, break_when_any_done=False)  # warm up (worker start, first render)
+    start = time.perf_counter()
+    env.rollout(steps, break_when_any_done=False)
+    return steps * scenes / (time.perf_counter() - start)
+
+
+def collection_rate(task: str, episodes: int, workers: int, image_size: int) -> float:
+    out = Path(tempfile.mkdtemp())
+    try:
+        start = time.perf_counter()
+        cfg = DemoConfig(
+            tasks=[task], episodes=episodes, workers=workers, image_size=image_size, out_dir=str(out)
+        )
+        collect_demos(cfg, progress=False)
+        frames = json.loads((out / "card.json").read_text())["frames"]
+        return frames / (time.perf_counter() - start)
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+
+
+@hydra.main(config_path="configs", config_name="bench_env_speed", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    torch.set_num_threads(1)
+    results = {"image_size": cfg.image_size, "batch": cfg.batch, "workers": cfg.workers, "tasks": {}}
+    for task in cfg.tasks:
+        single = envs.make(task, image_size=cfg.image_size)
+        batched = envs.make(task, num_envs=cfg.batch, num_workers=0, image_size=cfg.image_size)
+        parallel = envs.make(
+            task, num_envs=cfg.batch * cfg.workers, num_workers=cfg.workers, image_size=cfg.image_size
+        )
+        best = {"bare": 0.0, "single": 0.0, "batched": 0.0, "parallel": 0.0}
+        for _ in range(cfg.repeats):
+            best["bare"] = max(best["bare"], bare_loop(task, cfg.image_size, cfg.steps))
+            best["single"] = max(best["single"], torchrl_rate(single, cfg.steps, 1))
+            best["batched"] = max(best["batched"], torchrl_rate(batched, cfg.steps // cfg.batch, cfg.batch))
+            n = cfg.batch * cfg.workers
+            best["parallel"] = max(best["parallel"], torchrl_rate(parallel, cfg.steps // cfg.batch, n))
+        parallel.close()
+        best["batched_vs_bare"] = best["batched"] / best["bare"]
+        best["single_vs_bare"] = best["single"] / best["bare"]
+        best["parallel_per_core"] = best["parallel"] / cfg.workers
+        best["collect_fps"] = collection_rate(task, cfg.collect_episodes, cfg.workers, cfg.image_size)
+        results["tasks"][task] = best
+        print(
+            f"{task:18s} bare {best['bare']:7.0f} | torchrl: 1 env {best['single']:6.0f} "
+            f"({best['single_vs_bare']:.0%}), {cfg.batch} in 1 proc {best['batched']:6.0f} "
+            f"({best['batched_vs_bare']:.0%}), ParallelEnv {cfg.workers}x{cfg.batch} {best['parallel']:6.0f} "
+            f"({best['parallel_per_core']:.0f}/core) | collect {best['collect_fps']:5.0f} frames/s  [steps/s]"
+        )
+    out = Path(cfg.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=1))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
