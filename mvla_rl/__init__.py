@@ -6,4 +6,8 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "0")  # Mesa: rasterise in the calling thread
 
+from mvla_rl.config import PolicyConfig  # noqa: E402
+from mvla_rl.policy import MemoryVLAPolicy  # noqa: E402
+
 __version__ = "0.1.0"
+__all__ = ["MemoryVLAPolicy", "PolicyConfig"]

@@ -1,0 +1,96 @@
+"""Diffusion training and DDIM sampling of action chunks, with classifier-free guidance.
+
+The model (``DiT``) and the samplers (diffusers' ``DDPMScheduler`` for training noise,
+``DDIMScheduler`` for inference) are separate objects, as in diffusers.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from diffusers import DDIMScheduler, DDPMScheduler
+from torch import Tensor, nn
+
+from mvla_rl.action.dit import DiT
+from mvla_rl.config import ActionConfig
+
+
+class DiffusionActionExpert(nn.Module):
+    """Epsilon-prediction diffusion over normalised chunks [B, T, A] in [-1, 1]."""
+
+    def __init__(self, cfg: ActionConfig, cognitive_width: int, perceptual_width: int):
+        super().__init__()
+        self.cfg = cfg
+        self.model = DiT(
+            cfg.action_dim, cfg.chunk, cfg.width, cfg.depth, cfg.heads, cognitive_width, perceptual_width
+        )
+        self.null_cognitive = nn.Parameter(torch.randn(cognitive_width) * 0.02)  # CFG's unconditional token
+        schedule = {
+            "num_train_timesteps": cfg.train_steps,
+            "beta_schedule": "squaredcos_cap_v2",
+            "prediction_type": "epsilon",
+            "clip_sample": False,
+        }
+        self.train_scheduler = DDPMScheduler(**schedule)
+        self.sampler = DDIMScheduler(**schedule)
+
+    def loss(
+        self, perceptual: Tensor, cognitive: Tensor, actions: Tensor, pad: Tensor | None = None
+    ) -> Tensor:
+        """Masked MSE on the noise; each sample repeated ``repeat`` times with fresh noise
+        and timesteps; the cognitive token is dropped to the null token w.p. ``cfg_dropout``."""
+        r = self.cfg.repeat
+        p, c, a = (
+            perceptual.repeat_interleave(r, 0),
+            cognitive.repeat_interleave(r, 0),
+            actions.repeat_interleave(r, 0),
+        )
+        drop = torch.rand(c.shape[0], 1, device=c.device) < self.cfg.cfg_dropout
+        c = torch.where(drop, self.null_cognitive.expand_as(c), c)
+        noise = torch.randn_like(a)
+        tau = torch.randint(0, self.cfg.train_steps, (a.shape[0],), device=a.device)
+        eps = self.model(self.train_scheduler.add_noise(a, noise, tau), tau, c, p)
+        err = F.mse_loss(eps, noise, reduction="none").mean(-1)
+        if pad is None:
+            return err.mean()
+        keep = (~pad.repeat_interleave(r, 0)).float()
+        return (err * keep).sum() / keep.sum().clamp(min=1.0)
+
+    def predict_noise(
+        self, noisy: Tensor, tau: Tensor, perceptual: Tensor, cognitive: Tensor, scale: float
+    ) -> Tensor:
+        """Guided noise: ``u + scale (c - u)`` in one doubled batch; no doubling at scale <= 1."""
+        if scale <= 1.0:
+            return self.model(noisy, tau, cognitive, perceptual)
+        null = self.null_cognitive.expand_as(cognitive)
+        eps = self.model(
+            torch.cat([noisy, noisy]),
+            torch.cat([tau, tau]),
+            torch.cat([cognitive, null]),
+            torch.cat([perceptual, perceptual]),
+        )
+        cond, uncond = eps.chunk(2)
+        return uncond + scale * (cond - uncond)
+
+    @torch.no_grad()
+    def sample(
+        self,
+        perceptual: Tensor,
+        cognitive: Tensor,
+        generator: torch.Generator | None = None,
+        scale: float | None = None,
+        steps: int | None = None,
+    ) -> Tensor:
+        """DDIM (eta 0) from Gaussian noise -> chunk [B, T, A] in normalised units."""
+        scale = self.cfg.cfg_scale if scale is None else scale
+        b = perceptual.shape[0]
+        x = torch.randn(
+            (b, self.cfg.chunk, self.cfg.action_dim), generator=generator, device=perceptual.device
+        )
+        sampler = DDIMScheduler.from_config(self.sampler.config)
+        sampler.set_timesteps(steps or self.cfg.inference_steps, device=perceptual.device)
+        for tau in sampler.timesteps:
+            t = torch.full((b,), int(tau), device=perceptual.device, dtype=torch.long)
+            eps = self.predict_noise(x, t, perceptual, cognitive, scale)
+            x = sampler.step(eps, tau, x, eta=0.0).prev_sample
+        return x.clamp(-1.0, 1.0)

@@ -1,0 +1,74 @@
+"""The DiT denoiser (paper Sec. III-E): noisy action chunk -> predicted noise.
+
+Tokens: [condition; actions], condition = timestep embedding + Linear(cognitive token),
+actions = Linear(7 -> width) + learnable positions. Each block: pre-LN self-attention
+over all tokens (cognition attention), pre-LN cross-attention from the action tokens
+to the perceptual tokens (perception attention), pre-LN MLP. Final LN + Linear -> 7,
+zero-initialised. Only the *output* projection of perception attention starts at zero
+(the reference also zeroes its input projections, so that branch never learns).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from mvla_rl.memory.retrieval import sinusoidal
+
+
+class DiTBlock(nn.Module):
+    def __init__(self, width: int, heads: int, perceptual_width: int):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(width)
+        self.cognition_attn = nn.MultiheadAttention(width, heads, batch_first=True)
+        self.norm2 = nn.LayerNorm(width)
+        self.perception_attn = nn.MultiheadAttention(
+            width, heads, kdim=perceptual_width, vdim=perceptual_width, batch_first=True
+        )
+        nn.init.zeros_(self.perception_attn.out_proj.weight)
+        nn.init.zeros_(self.perception_attn.out_proj.bias)
+        self.norm3 = nn.LayerNorm(width)
+        self.mlp = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width))
+
+    def forward(self, x: Tensor, perceptual: Tensor) -> Tensor:
+        h = self.norm1(x)
+        x = x + self.cognition_attn(h, h, h, need_weights=False)[0]
+        cond, actions = x[:, :1], x[:, 1:]
+        actions = (
+            actions + self.perception_attn(self.norm2(actions), perceptual, perceptual, need_weights=False)[0]
+        )
+        x = torch.cat([cond, actions], 1)
+        return x + self.mlp(self.norm3(x))
+
+
+class DiT(nn.Module):
+    """``forward(noisy [B, T, A], tau [B], cognitive [B, d_c], perceptual [B, N, d_p]) -> eps [B, T, A]``."""
+
+    def __init__(
+        self,
+        action_dim: int,
+        chunk: int,
+        width: int,
+        depth: int,
+        heads: int,
+        cognitive_width: int,
+        perceptual_width: int,
+    ):
+        super().__init__()
+        self.width = width
+        self.action_in = nn.Linear(action_dim, width)
+        self.pos = nn.Parameter(torch.randn(1, chunk + 1, width) * 0.02)
+        self.time = nn.Sequential(nn.Linear(width, width), nn.SiLU(), nn.Linear(width, width))
+        self.cond_in = nn.Linear(cognitive_width, width)
+        self.blocks = nn.ModuleList(DiTBlock(width, heads, perceptual_width) for _ in range(depth))
+        self.norm = nn.LayerNorm(width)
+        self.out = nn.Linear(width, action_dim)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, noisy: Tensor, tau: Tensor, cognitive: Tensor, perceptual: Tensor) -> Tensor:
+        cond = self.time(sinusoidal(tau, self.width)) + self.cond_in(cognitive)
+        x = torch.cat([cond[:, None], self.action_in(noisy)], 1) + self.pos[:, : noisy.shape[1] + 1]
+        for block in self.blocks:
+            x = block(x, perceptual)
+        return self.out(self.norm(x[:, 1:]))

@@ -1,0 +1,79 @@
+"""From action chunks to one action per step, with the history as TorchRL recurrent state.
+
+``ensemble`` (CogACT's adaptive action ensemble): keep the last K chunks; for the
+current step take each chunk's entry for this step, weight by exp(alpha * cos(pred_i,
+newest)), normalise, average; the gripper is binarised. ``open_loop``: run the first k
+actions of a chunk, then ask for a new one. State lives under ``"execution"``: read at
+the root, written to ``("next", "execution")``, cleared on ``is_init``.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor
+from torchrl.data import Composite, Unbounded
+
+from mvla_rl.config import ExecutionConfig
+
+
+class ChunkExecutor:
+    def __init__(self, cfg: ExecutionConfig, chunk: int, action_dim: int):
+        if cfg.mode not in ("ensemble", "open_loop"):
+            raise ValueError(f"unknown execution mode {cfg.mode!r}: use 'ensemble' or 'open_loop'")
+        if cfg.mode == "open_loop" and not 1 <= cfg.open_loop_steps <= chunk:
+            raise ValueError(f"open_loop_steps must be in 1..{chunk}, got {cfg.open_loop_steps}")
+        self.cfg, self.chunk, self.action_dim = cfg, chunk, action_dim
+
+    def primer(self) -> Composite:
+        a, t = self.action_dim, self.chunk
+        if self.cfg.mode == "ensemble":
+            k = self.cfg.ensemble_chunks
+            spec = {
+                "chunks": Unbounded((k, t, a)),
+                "age": Unbounded((k,), dtype=torch.int64),
+                "valid": Unbounded((k,), dtype=torch.bool),
+            }
+        else:
+            spec = {
+                "queue": Unbounded((self.cfg.open_loop_steps, a)),
+                "left": Unbounded((1,), dtype=torch.int64),
+            }
+        return Composite(execution=Composite(spec))
+
+    @property
+    def state_keys(self) -> list[tuple[str, str]]:
+        return [("execution", k) for k in self.primer()["execution"].keys()]
+
+    def empty(self, batch: tuple[int, ...]) -> TensorDict:
+        return self.primer().zero().expand(*batch).clone()
+
+    def needs_chunk(self, state: TensorDictBase, is_init: Tensor) -> Tensor:
+        """[B] bool: which environments need a new chunk this step."""
+        if self.cfg.mode == "ensemble":
+            return torch.ones(state.batch_size, dtype=torch.bool)
+        return (state["left"].squeeze(-1) <= 0) | is_init
+
+    def step(
+        self, state: TensorDictBase, chunk: Tensor, is_init: Tensor, need: Tensor
+    ) -> tuple[Tensor, TensorDict]:
+        """Flat batch: state [B], chunk [B, T, A] (unnormalised), is_init/need [B] -> action [B, A]."""
+        if self.cfg.mode == "open_loop":
+            k = self.cfg.open_loop_steps
+            queue = torch.where(need[:, None, None], chunk[:, :k], state["queue"])
+            left = torch.where(need[:, None], torch.full_like(state["left"], k), state["left"])
+            action = queue[torch.arange(queue.shape[0]), (k - left).squeeze(-1)]
+            return action, TensorDict({"queue": queue, "left": left - 1}, batch_size=state.batch_size)
+        keep = ~is_init[:, None]
+        chunks = torch.cat([chunk[:, None], state["chunks"][:, :-1]], 1)
+        age = torch.cat([torch.zeros_like(state["age"][:, :1]), state["age"][:, :-1] + 1], 1)
+        valid = torch.cat([torch.ones_like(keep), state["valid"][:, :-1] & keep], 1) & (age < self.chunk)
+        idx = age.clamp(max=self.chunk - 1)[..., None, None].expand(-1, -1, 1, self.action_dim)
+        preds = torch.gather(chunks, 2, idx).squeeze(2)  # [B, K, A]: each chunk's entry for now
+        weights = torch.exp(self.cfg.ensemble_alpha * F.cosine_similarity(preds, preds[:, :1], dim=-1))
+        weights = weights * valid
+        action = (weights[..., None] * preds).sum(1) / weights.sum(1, keepdim=True)
+        if self.cfg.binarize_gripper:
+            action[:, -1] = torch.where(action[:, -1] > 0, 1.0, -1.0)
+        return action, TensorDict({"chunks": chunks, "age": age, "valid": valid}, batch_size=state.batch_size)

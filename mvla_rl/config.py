@@ -1,0 +1,137 @@
+"""Policy configuration: nested dataclasses with the paper's switches, and presets.
+
+Defaults are small models that train from scratch on 2 CPU cores; the reference sizes
+of the paper (DINOv2 + SigLIP, a 7B LM, a 24-layer DiT) are reached through the HF
+backbone paths and larger widths.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+
+@dataclass
+class VisionConfig:
+    """Two parallel ViTs (DINOv2-style and SigLIP-style) whose patch tokens are
+    concatenated along channels. ``*_path``: a local HF checkpoint instead."""
+
+    image_size: int = 64
+    patch_size: int = 8
+    dino_width: int = 64
+    siglip_width: int = 64
+    depth: int = 2
+    heads: int = 4
+    cameras: tuple[str, ...] = ("image",)  # keys under "observation"; one token set per view
+    dino_path: str | None = None
+    siglip_path: str | None = None
+
+
+@dataclass
+class PerceptionConfig:
+    """SE-bottleneck compression of the raw visual tokens to perceptual tokens."""
+
+    hidden: int = 128  # reference 512
+    se_reduction: int = 16  # 512 -> 32 in the reference
+    width: int = 64  # d_p, reference 256
+
+
+@dataclass
+class CognitionConfig:
+    """Causal LM over [projected visual tokens; tokenised prompt]; EOS hidden state -> c."""
+
+    width: int = 128  # d_c
+    depth: int = 2
+    heads: int = 4
+    max_prompt_bytes: int = 96
+    visual_tokens: int = 16  # visual tokens fed to the LM (patch grid average-pooled to this)
+    prompt: str = "What action should the robot take to {instruction}?"
+    lm_path: str | None = None
+
+
+@dataclass
+class MemoryConfig:
+    """The perceptual-cognitive memory bank and its Table VII ablation switches."""
+
+    enabled: bool = True
+    length: int = 16  # L
+    layers: int = 2
+    heads: int = 4
+    streams: Literal["both", "perceptual", "cognitive"] = "both"
+    fusion: Literal["gate", "add"] = "gate"
+    consolidation: Literal["merge", "fifo"] = "merge"
+    merged_timestep: Literal["earliest", "mean"] = "earliest"
+    timestep_encoding: bool = True
+    write: Literal["fused", "raw"] = "fused"  # the paper writes the fused tokens
+
+
+@dataclass
+class ActionConfig:
+    """DiT diffusion action expert with classifier-free guidance."""
+
+    action_dim: int = 7
+    chunk: int = 16
+    width: int = 128
+    depth: int = 4
+    heads: int = 4
+    train_steps: int = 100
+    inference_steps: int = 10
+    cfg_scale: float = 1.5
+    cfg_dropout: float = 0.1
+    repeat: int = 4  # each batch repeated with fresh noise and timesteps
+
+
+@dataclass
+class ExecutionConfig:
+    """How chunks become actions: CogACT adaptive ensemble, or open loop."""
+
+    mode: Literal["ensemble", "open_loop"] = "ensemble"
+    ensemble_chunks: int = 2  # K
+    ensemble_alpha: float = 0.1
+    open_loop_steps: int = 8
+    binarize_gripper: bool = True
+
+
+@dataclass
+class PolicyConfig:
+    vision: VisionConfig = field(default_factory=VisionConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    cognition: CognitionConfig = field(default_factory=CognitionConfig)
+    memory: MemoryConfig = field(default_factory=MemoryConfig)
+    action: ActionConfig = field(default_factory=ActionConfig)
+    execution: ExecutionConfig = field(default_factory=ExecutionConfig)
+
+    @classmethod
+    def memoryvla(cls, **overrides: Any) -> PolicyConfig:
+        """Memory on (the paper's MemoryVLA)."""
+        return cls.from_dict(overrides)
+
+    @classmethod
+    def reactive(cls, **overrides: Any) -> PolicyConfig:
+        """The same network without the memory bank (the CogACT-like baseline)."""
+        cfg = cls.from_dict(overrides)
+        cfg.memory.enabled = False
+        return cfg
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
+        """Build from a (possibly partial) nested dict; unknown keys are errors."""
+        kwargs = {}
+        for f in dataclasses.fields(cls):
+            sub_cls = f.default_factory  # type: ignore[misc]
+            given = dict(data.get(f.name, {}))
+            names = {g.name for g in dataclasses.fields(sub_cls)}
+            unknown = set(given) - names
+            if unknown:
+                raise ValueError(f"unknown {f.name} config keys: {sorted(unknown)}")
+            if "cameras" in given:
+                given["cameras"] = tuple(given["cameras"])
+            kwargs[f.name] = sub_cls(**given)
+        unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown config sections: {sorted(unknown)}")
+        return cls(**kwargs)

@@ -1,0 +1,75 @@
+"""The vision-language-cognition module (paper Sec. III-B)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from mvla_rl.config import PolicyConfig
+from mvla_rl.encoders.cognitive import BuiltinCognition
+from mvla_rl.encoders.hf import HFCognition, HFVision
+from mvla_rl.encoders.perceptual import SEBottleneck
+from mvla_rl.encoders.vit import PatchViT
+
+
+class VisionLanguageCognition(nn.Module):
+    """Images (one uint8 [B, 3, H, W] per camera) + instructions -> (p, c).
+
+    p [B, views * N_p, d_p]: per view, DINO- and SigLIP-style patch tokens concatenated
+    along channels, then the SE bottleneck. c [B, d_c]: the LM's EOS hidden state over
+    [projected visual tokens of every view; "What action should the robot take to ...?"].
+    """
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        v, pc, cc = cfg.vision, cfg.perception, cfg.cognition
+        self.dino = (
+            HFVision(v.dino_path, "dino")
+            if v.dino_path
+            else PatchViT(v.image_size, v.patch_size, v.dino_width, v.depth, v.heads)
+        )
+        self.siglip = (
+            HFVision(v.siglip_path, "siglip")
+            if v.siglip_path
+            else PatchViT(v.image_size, v.patch_size, v.siglip_width, v.depth, v.heads)
+        )
+        self.grid = self.dino.grid
+        raw = self.dino.width + self.siglip.width
+        self.perception = SEBottleneck(raw, pc.hidden, pc.se_reduction, pc.width)
+        pool = int(math.isqrt(cc.visual_tokens)) if cc.visual_tokens else self.grid
+        if pool * pool != (cc.visual_tokens or self.grid * self.grid):
+            raise ValueError(f"cognition.visual_tokens={cc.visual_tokens} must be a square number")
+        self.pool = pool
+        visual = len(v.cameras) * pool * pool
+        if cc.lm_path:
+            self.cognition = HFCognition(cc.lm_path, raw)
+        else:
+            self.cognition = BuiltinCognition(raw, cc.width, cc.depth, cc.heads, cc.max_prompt_bytes, visual)
+        self.prompt = cc.prompt
+        self.tokens_per_view = self.grid * self.grid
+        self.perceptual_width = pc.width
+        self.cognitive_width = self.cognition.width
+
+    def _raw(self, image: Tensor) -> Tensor:
+        x = image.float() / 255.0
+        a, b = self.dino(x), self.siglip(x)
+        if a.shape[1] != b.shape[1]:  # HF towers with different patch grids: match the DINO grid
+            b = _resize_grid(b, self.grid)
+        return torch.cat([a, b], -1)
+
+    def forward(self, images: list[Tensor], instructions: list[str]) -> tuple[Tensor, Tensor]:
+        raws = [self._raw(img) for img in images]
+        p = torch.cat([self.perception(r, self.grid) for r in raws], 1)
+        visual = torch.cat([_resize_grid(r, self.pool) if self.pool != self.grid else r for r in raws], 1)
+        c = self.cognition(visual, [self.prompt.format(instruction=s) for s in instructions])
+        return p, c
+
+
+def _resize_grid(tokens: Tensor, grid: int) -> Tensor:
+    b, n, c = tokens.shape
+    side = int(math.isqrt(n))
+    x = tokens.transpose(1, 2).reshape(b, c, side, side)
+    return F.adaptive_avg_pool2d(x, grid).flatten(2).transpose(1, 2)

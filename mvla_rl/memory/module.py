@@ -1,0 +1,146 @@
+"""The PCMB as TorchRL recurrent state (paper Sec. III-C).
+
+Like ``LSTMModule``: the bank is read at the root (``"memory"``) and written to
+``("next", "memory")``; ``primer()`` declares it for ``TensorDictPrimer``; ``is_init``
+clears it per environment. Step mode processes one step of a batch ``[*B]``; under
+``torchrl.modules.set_recurrent_mode(True)`` a ``[B, T]`` TensorDict is processed in
+time order (entries detached when written: no backpropagation through time).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import Tensor, nn
+from torchrl.data import Composite, Unbounded
+from torchrl.modules.tensordict_module.rnn import recurrent_mode
+
+from mvla_rl.config import MemoryConfig
+from mvla_rl.memory import bank
+from mvla_rl.memory.retrieval import MemoryStream
+
+FEATURES = "vla_features"
+P, C = (FEATURES, "perceptual"), (FEATURES, "cognitive")
+P_MEM, C_MEM = (FEATURES, "perceptual_mem"), (FEATURES, "cognitive_mem")
+STREAMS = {"perceptual": ("perceptual",), "cognitive": ("cognitive",), "both": ("perceptual", "cognitive")}
+
+
+class PerceptualCognitiveMemory(TensorDictModuleBase):
+    """Retrieval + fusion + write-back/consolidation for the enabled streams."""
+
+    def __init__(self, cfg: MemoryConfig, n_tokens: int, perceptual_width: int, cognitive_width: int):
+        super().__init__()
+        if cfg.streams not in STREAMS:
+            raise ValueError(f"unknown memory streams {cfg.streams!r}: use {list(STREAMS)}")
+        self.cfg = cfg
+        self.streams = STREAMS[cfg.streams]
+        self.shapes = {"perceptual": (n_tokens, perceptual_width), "cognitive": (1, cognitive_width)}
+        self.stream = nn.ModuleDict(
+            {
+                s: MemoryStream(self.shapes[s][1], cfg.layers, cfg.heads, cfg.fusion, cfg.timestep_encoding)
+                for s in self.streams
+            }
+        )
+        self.state_keys = [("memory", "step")] + [
+            ("memory", f"{s}{suffix}") for s in self.streams for suffix in ("", "_time", "_valid")
+        ]
+        self.in_keys = [P, C, "is_init", *self.state_keys]
+        self.out_keys = [P_MEM, C_MEM, *[("next", *k) for k in self.state_keys]]
+        self.attention: dict[str, Tensor] = {}
+
+    def primer(self) -> Composite:
+        """The state's spec per environment, for ``TensorDictPrimer`` (zeros = empty bank)."""
+        cap = self.cfg.length
+        spec = {"step": Unbounded((1,), dtype=torch.int64)}
+        for s in self.streams:
+            n, d = self.shapes[s]
+            spec[s] = Unbounded((cap, n, d) if s == "perceptual" else (cap, d))
+            spec[f"{s}_time"] = Unbounded((cap,))
+            spec[f"{s}_valid"] = Unbounded((cap,), dtype=torch.bool)
+        return Composite(memory=Composite(spec))
+
+    def empty(self, batch: tuple[int, ...], device: torch.device | str = "cpu") -> TensorDict:
+        return self.primer().zero().expand(*batch).clone().to(device)
+
+    def _check(self, memory: TensorDictBase) -> None:
+        expected = self.primer()["memory"]
+        batch = memory.batch_size
+        for key, spec in expected.items():
+            value = memory.get(key, None)
+            if value is None:
+                raise KeyError(f"memory state has no {key!r} (expected keys {sorted(expected.keys())})")
+            if tuple(value.shape) != (*batch, *spec.shape):
+                raise ValueError(
+                    f"memory state {key!r} has shape {tuple(value.shape)}, this policy's memory "
+                    f"expects {(*batch, *spec.shape)} (length={self.cfg.length}, streams={self.cfg.streams})"
+                )
+
+    def step(
+        self, p: Tensor, c: Tensor, memory: TensorDictBase, is_init: Tensor
+    ) -> tuple[Tensor, Tensor, TensorDict]:
+        """One step for a flat batch: p [B, N, d_p], c [B, d_c], memory [B], is_init [B]."""
+        step = torch.where(is_init.view(-1, 1), 0, memory["step"])
+        out = {"perceptual": p, "cognitive": c[:, None]}
+        new_state = {"step": step + 1}
+        for s in self.streams:
+            entries = memory[s] if s == "perceptual" else memory[s][:, :, None]
+            entries, times, valid = bank.clear(
+                entries, memory[f"{s}_time"], memory[f"{s}_valid"], is_init.view(-1)
+            )
+            fused, self.attention[s] = self.stream[s](out[s], entries, times, valid)
+            written = fused if self.cfg.write == "fused" else out[s]
+            entries, times, valid = bank.write(
+                entries,
+                times,
+                valid,
+                written,
+                step.view(-1),
+                self.cfg.consolidation,
+                self.cfg.merged_timestep,
+            )
+            out[s] = fused
+            new_state[s] = entries if s == "perceptual" else entries[:, :, 0]
+            new_state[f"{s}_time"], new_state[f"{s}_valid"] = times, valid
+        return out["perceptual"], out["cognitive"][:, 0], TensorDict(new_state, batch_size=[p.shape[0]])
+
+    def sequence(
+        self, p: Tensor, c: Tensor, is_init: Tensor, memory: TensorDictBase
+    ) -> tuple[Tensor, Tensor, TensorDict]:
+        """[B, T] in time order from the state ``memory [B]``; returns the final state."""
+        ps, cs = [], []
+        for t in range(p.shape[1]):
+            pt, ct, memory = self.step(p[:, t], c[:, t], memory, is_init[:, t])
+            ps.append(pt)
+            cs.append(ct)
+        return torch.stack(ps, 1), torch.stack(cs, 1), memory
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        p, c = tensordict.get(P), tensordict.get(C)
+        batch = tensordict.batch_size
+        is_init = tensordict.get("is_init", None)
+        if is_init is None:
+            is_init = torch.zeros((*batch, 1), dtype=torch.bool, device=p.device)
+        memory = tensordict.get("memory", None)
+        if recurrent_mode():
+            if len(batch) != 2:
+                raise ValueError(f"sequence mode expects a [B, T] TensorDict, got batch {tuple(batch)}")
+            start = memory[:, 0] if memory is not None else self.empty(batch[:1], p.device)
+            self._check(start)
+            pm, cm, _ = self.sequence(p, c, is_init.squeeze(-1), start)
+            tensordict.set(P_MEM, pm)
+            tensordict.set(C_MEM, cm)
+            return tensordict
+        flat = batch.numel()
+        memory = self.empty(batch, p.device) if memory is None else memory
+        self._check(memory)
+        pm, cm, new = self.step(
+            p.reshape(flat, *p.shape[len(batch) :]),
+            c.reshape(flat, -1),
+            memory.reshape(flat),
+            is_init.reshape(flat),
+        )
+        tensordict.set(P_MEM, pm.reshape(p.shape))
+        tensordict.set(C_MEM, cm.reshape(c.shape))
+        tensordict.set(("next", "memory"), new.reshape(batch))
+        return tensordict

@@ -1,0 +1,87 @@
+"""Memory retrieval (cross-attention with timestep encoding on the keys) and gate fusion."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+
+def sinusoidal(t: Tensor, dim: int, max_period: float = 10000.0) -> Tensor:
+    """Sinusoidal embedding of (possibly fractional) steps ``t [...] -> [..., dim]``."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    args = t.float()[..., None] * freqs
+    emb = torch.cat([torch.cos(args), torch.sin(args)], -1)
+    return torch.nn.functional.pad(emb, (0, dim % 2))
+
+
+class TimestepEncoder(nn.Module):
+    """sinusoidal(t) -> Linear -> SiLU -> Linear, to the stream width."""
+
+    def __init__(self, width: int):
+        super().__init__()
+        self.width = width
+        self.mlp = nn.Sequential(nn.Linear(width, width), nn.SiLU(), nn.Linear(width, width))
+
+    def forward(self, t: Tensor) -> Tensor:
+        return self.mlp(sinusoidal(t, self.width))
+
+
+class RetrievalLayer(nn.Module):
+    """Cross-attention (query: current tokens; key: memory + TE; value: memory),
+    residual + LayerNorm, FFN (D -> 4D -> D, GELU), residual + LayerNorm."""
+
+    def __init__(self, width: int, heads: int):
+        super().__init__()
+        self.attn = nn.MultiheadAttention(width, heads, batch_first=True)
+        self.norm1 = nn.LayerNorm(width)
+        self.ffn = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width))
+        self.norm2 = nn.LayerNorm(width)
+
+    def forward(self, q: Tensor, k: Tensor, v: Tensor, ignore: Tensor) -> tuple[Tensor, Tensor]:
+        h, weights = self.attn(q, k, v, key_padding_mask=ignore, need_weights=True, average_attn_weights=True)
+        q = self.norm1(q + h)
+        return self.norm2(q + self.ffn(q)), weights
+
+
+class MemoryStream(nn.Module):
+    """Retrieval over one stream's bank, then fusion with the current tokens.
+
+    ``forward(x [B, N, D], entries [B, L, N, D], times [B, L], valid [B, L])`` returns
+    the memory-augmented tokens [B, N, D] and the last layer's attention [B, N, L * N].
+    An empty bank retrieves the current tokens.
+    """
+
+    def __init__(self, width: int, layers: int, heads: int, fusion: str, timestep_encoding: bool):
+        super().__init__()
+        if fusion not in ("gate", "add"):
+            raise ValueError(f"unknown fusion {fusion!r}: use 'gate' or 'add'")
+        self.layers = nn.ModuleList(RetrievalLayer(width, heads) for _ in range(layers))
+        self.te = TimestepEncoder(width) if timestep_encoding else None
+        self.fusion = fusion
+        if fusion == "gate":
+            self.gate = nn.Linear(2 * width, width)
+            nn.init.normal_(self.gate.weight, std=1e-3)
+            nn.init.zeros_(self.gate.bias)
+
+    def forward(self, x: Tensor, entries: Tensor, times: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+        b, cap, n, d = entries.shape
+        values = entries.flatten(1, 2)
+        keys = values
+        if self.te is not None:
+            keys = values + self.te(times)[:, :, None, :].expand(-1, -1, n, -1).flatten(1, 2)
+        empty = ~valid.any(-1)
+        ignore = ~valid[:, :, None].expand(-1, -1, n).flatten(1)
+        first = torch.zeros_like(ignore)
+        first[:, 0] = True
+        ignore = ignore & ~(empty[:, None] & first)  # an empty bank attends to one slot; replaced below
+        h = x
+        for layer in self.layers:
+            h, weights = layer(h, keys, values, ignore)
+        retrieved = torch.where(empty[:, None, None], x, h)
+        if self.fusion == "add":
+            return x + retrieved, weights
+        g = torch.sigmoid(self.gate(torch.cat([x, retrieved], -1)))
+        return g * retrieved + (1 - g) * x, weights

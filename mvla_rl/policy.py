@@ -1,0 +1,234 @@
+"""MemoryVLAPolicy: the whole flow of one policy call, as a TensorDict module.
+
+    images + instruction --encoder--> p, c --memory (reads "memory")--> p~, c~
+      --diffusion expert--> ("vla_action", "chunk") --execution--> action
+
+Recurrent state (the memory bank, the chunk history) is read at the root and written
+to ``("next", ...)``; ``env_transforms()`` gives the ``InitTracker`` and
+``TensorDictPrimer`` that make an env (and ``Collector``) carry it. The module holds no
+hidden state: the same input TensorDict gives the same output (for a fixed seed).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_model, save_model
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import Tensor, nn
+from torchrl.data import Composite
+from torchrl.envs import InitTracker, TensorDictPrimer, Transform
+
+from mvla_rl.action import ActionNormalizer, ChunkExecutor, DiffusionActionExpert
+from mvla_rl.config import PolicyConfig
+from mvla_rl.encoders import VisionLanguageCognition
+from mvla_rl.memory import PerceptualCognitiveMemory
+
+CHUNK_KEY = ("vla_action", "chunk")
+CONFIG_FILE, WEIGHTS_FILE, STATS_FILE = "config.json", "model.safetensors", "action_stats.json"
+FORMAT = "mvla-policy/1"
+
+
+def instructions_of(td: TensorDictBase, n: int) -> list[str]:
+    """The ``n`` instruction strings of a TensorDict batch, or a clear error."""
+    value = td.get("language_instruction", None)
+    if value is None:
+        raise KeyError(
+            "the input has no 'language_instruction': the policy needs an instruction per environment"
+        )
+    texts = value if isinstance(value, str) else (value.tolist() if hasattr(value, "tolist") else value)
+    if isinstance(texts, str):
+        texts = [texts] * n
+    flat: list = []
+    stack = [texts]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, (list, tuple)):
+            stack.extend(reversed(item))
+        else:
+            flat.append(item)
+    if len(flat) == 1 and n > 1:
+        flat = flat * n
+    if len(flat) != n or not all(isinstance(s, str) and s.strip() for s in flat):
+        raise ValueError(f"expected {n} non-empty instruction strings, got {flat!r}")
+    return flat
+
+
+class MemoryVLAPolicy(TensorDictModuleBase):
+    """MemoryVLA (memory on) or the reactive baseline (memory off), per ``config``."""
+
+    def __init__(self, config: PolicyConfig, seed: int | None = None):
+        super().__init__()
+        self.config = config
+        self.encoder = VisionLanguageCognition(config)
+        n_tokens = self.encoder.tokens_per_view * len(config.vision.cameras)
+        pw, cw = self.encoder.perceptual_width, self.encoder.cognitive_width
+        self.memory = (
+            PerceptualCognitiveMemory(config.memory, n_tokens, pw, cw) if config.memory.enabled else None
+        )
+        self.expert = DiffusionActionExpert(config.action, cw, pw)
+        self.normalizer = ActionNormalizer(config.action.action_dim)
+        self.executor = ChunkExecutor(config.execution, config.action.chunk, config.action.action_dim)
+        self.image_keys = [("observation", cam) for cam in config.vision.cameras]
+        state = (self.memory.state_keys if self.memory else []) + self.executor.state_keys
+        self.in_keys = [*self.image_keys, "language_instruction", "is_init", *state]
+        self.out_keys = ["action", CHUNK_KEY, *[("next", *k) for k in state]]
+        self.seed = seed
+
+    # ---- the policy call -------------------------------------------------------------
+    def _images(self, td: TensorDictBase, batch: tuple[int, ...]) -> list[Tensor]:
+        n = self.config.vision.image_size
+        out = []
+        for key in self.image_keys:
+            img = td.get(key, None)
+            if img is None:
+                raise KeyError(f"the input has no image at {key!r}")
+            if img.dtype != torch.uint8:
+                raise TypeError(f"image {key!r} must be uint8 RGB, got {img.dtype}")
+            if tuple(img.shape) != (*batch, 3, n, n):
+                raise ValueError(f"image {key!r} must have shape {(*batch, 3, n, n)}, got {tuple(img.shape)}")
+            out.append(img.reshape(-1, 3, n, n))
+        return out
+
+    def encode(self, td: TensorDictBase) -> tuple[Tensor, Tensor]:
+        """Perceptual [B*, N, d_p] and cognitive [B*, d_c] tokens of a flat view of ``td``."""
+        batch = tuple(td.batch_size)
+        flat = int(torch.Size(batch).numel())
+        return self.encoder(self._images(td, batch), instructions_of(td, flat))
+
+    def _generator(self, device: torch.device) -> torch.Generator | None:
+        if self.seed is None:
+            return None
+        return torch.Generator(device=device).manual_seed(self.seed)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tuple(tensordict.batch_size)
+        flat = int(torch.Size(batch).numel())
+        is_init = tensordict.get("is_init", None)
+        is_init = torch.zeros(flat, dtype=torch.bool) if is_init is None else is_init.reshape(flat)
+        exec_state = tensordict.get("execution", None)
+        exec_state = self.executor.empty(batch) if exec_state is None else exec_state
+        exec_state = exec_state.reshape(flat)
+        need = self.executor.needs_chunk(exec_state, is_init)
+
+        p, c = self.encode(tensordict)
+        if self.memory is not None:
+            memory = tensordict.get("memory", None)
+            memory = self.memory.empty(batch, p.device) if memory is None else memory
+            self.memory._check(memory)
+            memory = memory.reshape(flat)
+            p_mem, c_mem, new_memory = self.memory.step(p, c, memory, is_init)
+            new_memory = torch.where(need, new_memory, memory)  # written only when a chunk is made
+            tensordict.set(("next", "memory"), new_memory.reshape(batch))
+            p, c = p_mem, c_mem
+        chunk = self.normalizer.unnormalize(self.expert.sample(p, c, self._generator(p.device)))
+        action, new_exec = self.executor.step(exec_state, chunk, is_init, need)
+        if not torch.isfinite(action).all():
+            raise FloatingPointError("the policy produced non-finite actions (are the weights corrupt?)")
+        tensordict.set(CHUNK_KEY, chunk.reshape(*batch, *chunk.shape[1:]))
+        tensordict.set("action", action.reshape(*batch, -1))
+        tensordict.set(("next", "execution"), new_exec.reshape(batch))
+        return tensordict
+
+    # ---- training ----------------------------------------------------------------------
+    def loss(self, batch: TensorDictBase) -> tuple[Tensor, TensorDict | None]:
+        """Diffusion BC loss on a [B, T] batch in time order (memory in sequence mode).
+
+        Reads images, instructions, ``is_init``, ``("vla_action", "chunk")`` [B, T, chunk, A]
+        (raw actions) and optionally ``action_is_pad`` [B, T, chunk] and ``memory`` (the
+        state before the first step, for stream sampling). Returns the loss and the final
+        memory state (detached), or None without memory.
+        """
+        if batch.ndim != 2:
+            raise ValueError(f"loss expects a [B, T] TensorDict, got batch {tuple(batch.batch_size)}")
+        b, t = batch.batch_size
+        p, c = self.encode(batch)
+        final = None
+        if self.memory is not None:
+            is_init = batch.get("is_init", torch.zeros(b, t, 1, dtype=torch.bool)).reshape(b, t)
+            start = batch.get("memory", None)
+            start = self.memory.empty((b,), p.device) if start is None else start[:, 0]
+            self.memory._check(start)
+            p, c, final = self.memory.sequence(p.view(b, t, *p.shape[1:]), c.view(b, t, -1), is_init, start)
+            p, c = p.flatten(0, 1), c.flatten(0, 1)
+        target = self.normalizer.normalize(batch.get(CHUNK_KEY)).flatten(0, 1)
+        pad = batch.get("action_is_pad", None)
+        pad = pad.flatten(0, 1) if pad is not None else None
+        return self.expert.loss(p, c, target, pad), final
+
+    # ---- TorchRL plumbing --------------------------------------------------------------
+    def state_spec(self) -> Composite:
+        spec = self.executor.primer()
+        if self.memory is not None:
+            spec.update(self.memory.primer())
+        return spec
+
+    def env_transforms(self) -> list[Transform]:
+        """Append these to an env so that rollouts and collectors carry the policy's state."""
+        return [InitTracker(), TensorDictPrimer(self.state_spec(), expand_specs=True)]
+
+    def initial_state(self, batch: tuple[int, ...] = ()) -> TensorDict:
+        return self.state_spec().zero().expand(*batch).clone()
+
+    # ---- checkpoints -------------------------------------------------------------------
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """config.json + model.safetensors + action_stats.json, written atomically."""
+        directory = Path(directory)
+        tmp = directory.with_name(f"{directory.name}.tmp-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        (tmp / CONFIG_FILE).write_text(
+            json.dumps({"format": FORMAT, "config": self.config.to_dict()}, indent=1)
+        )
+        stats = {"low": self.normalizer.low.tolist(), "high": self.normalizer.high.tolist()}
+        (tmp / STATS_FILE).write_text(json.dumps(stats, indent=1))
+        save_model(self, str(tmp / WEIGHTS_FILE))
+        if directory.exists():
+            shutil.rmtree(directory)
+        os.rename(tmp, directory)
+        return directory
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path, **kwargs: Any) -> MemoryVLAPolicy:
+        directory = Path(directory)
+        for name in (CONFIG_FILE, WEIGHTS_FILE):
+            if not (directory / name).exists():
+                raise FileNotFoundError(f"{directory} is not a policy checkpoint: {name} is missing")
+        try:
+            meta = json.loads((directory / CONFIG_FILE).read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{directory / CONFIG_FILE} is corrupt: {e}") from e
+        if meta.get("format") != FORMAT:
+            raise ValueError(f"{directory}: unknown checkpoint format {meta.get('format')!r}")
+        policy = cls(PolicyConfig.from_dict(meta["config"]), **kwargs)
+        try:
+            missing, unexpected = load_model(policy, str(directory / WEIGHTS_FILE), strict=False)
+        except (SafetensorError, OSError, RuntimeError) as e:
+            raise ValueError(
+                f"{directory / WEIGHTS_FILE} is corrupt or does not match its config: {e}"
+            ) from e
+        if missing or unexpected:
+            raise ValueError(
+                f"{directory / WEIGHTS_FILE} does not match its config: missing {sorted(missing)[:5]}, "
+                f"unexpected {sorted(unexpected)[:5]}"
+            )
+        return policy
+
+    def num_parameters(self) -> dict[str, int]:
+        parts: dict[str, nn.Module] = {
+            "vision (DINO-style)": self.encoder.dino,
+            "vision (SigLIP-style)": self.encoder.siglip,
+            "perceptual SE bottleneck": self.encoder.perception,
+            "cognitive LM": self.encoder.cognition,
+            "action expert (DiT)": self.expert,
+        }
+        if self.memory is not None:
+            parts["memory (retrieval + gates)"] = self.memory
+        return {k: sum(p.numel() for p in m.parameters()) for k, m in parts.items()}
