@@ -1,0 +1,260 @@
+"""Expert demonstrations: collection (multi-process, resumable) and the dataset on disk.
+
+Layout of a dataset directory::
+
+    config.json            what was asked for (checked on resume)
+    episodes/<task>/<i>/   one finished episode, a memory-mapped TensorDict (atomic)
+    frames/                all episodes, one memory-mapped TensorDict [N] (atomic)
+    card.json              tasks, seeds, counts, expert success rate, frame keys
+
+Each frame holds the VLA-schema fields (``("observation", "image")`` uint8 [3, H, W],
+``("observation", "state")``, ``language_instruction``, ``action``), the privileged
+state (zero-padded to the widest task's size; ``card["privileged_size"]`` gives
+each task's own), and ``reward``, ``done``, ``terminated``, ``truncated``, ``success``, ``score``
+(after the action), ``episode``, ``step``, ``task_id`` and ``is_init``.
+Episode ``i`` of a task always has the seed ``episode_seed(seed, task, i)``, so a
+dataset does not depend on the number of workers or on interruptions.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import shutil
+import zlib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.data import TensorDictReplayBuffer, TensorStorage
+from tqdm import tqdm
+
+from mvla_rl.data.atomic import remove_partial, write_json, write_memmap
+
+FORMAT = "mvla-demos/1"
+NEXT_KEYS = ("reward", "done", "terminated", "truncated", "success", "score")
+
+
+@dataclass
+class DemoConfig:
+    """What to collect. ``tasks`` is one name or a list; ``episodes`` is per task."""
+
+    tasks: list[str] = field(default_factory=lambda: ["ShellGameTouch"])
+    episodes: int = 10
+    seed: int = 0
+    workers: int = 1
+    image_size: int = 64
+    wrist_camera: bool = False
+    out_dir: str = "data/demos"
+    memoryless: bool = False
+
+    def __post_init__(self) -> None:
+        if isinstance(self.tasks, str):
+            self.tasks = [self.tasks]
+        self.tasks = list(self.tasks)
+
+    def identity(self) -> dict:
+        """The fields that determine the dataset's content."""
+        d = asdict(self)
+        d.pop("workers")
+        d.pop("out_dir")
+        return d
+
+
+def episode_seed(seed: int, task: str, index: int) -> int:
+    """The layout seed of episode ``index`` of ``task`` in a dataset made with ``seed``."""
+    return int(np.random.SeedSequence([seed, zlib.crc32(task.encode()), index]).generate_state(1)[0])
+
+
+def record_episode(env, expert, seed: int, max_steps: int) -> TensorDict:
+    """Roll the expert out for one episode of ``env`` (batch []) with a given seed."""
+    from envs import SEED_KEY
+
+    start = env.reset(TensorDict({SEED_KEY: torch.tensor(seed)}, []))
+    traj = env.rollout(max_steps, expert, auto_reset=False, tensordict=start, break_when_any_done=True)
+    nxt = traj.get("next")
+    frames = traj.exclude("next", SEED_KEY, *NEXT_KEYS)
+    for key in NEXT_KEYS:
+        frames.set(key, nxt.get(key))
+    steps = torch.arange(traj.shape[0])
+    frames.set("step", steps)
+    frames.set("is_init", (steps == 0).unsqueeze(-1))
+    return frames
+
+
+_ENVS: dict = {}
+
+
+def _collect_one(job: tuple) -> dict:
+    """Worker: collect and write one episode shard; returns its summary."""
+    import envs
+
+    task, task_id, index, seed, path, cfg = job
+    if task not in _ENVS:
+        env = envs.make(task, image_size=cfg["image_size"], wrist_camera=cfg["wrist_camera"])
+        _ENVS[task] = (env, envs.make_expert(task, memoryless=cfg["memoryless"]))
+    env, expert = _ENVS[task]
+    frames = record_episode(env, expert, seed, envs.task_class(task).max_steps)
+    n = frames.shape[0]
+    frames.set("task_id", torch.full((n,), task_id, dtype=torch.int64))
+    write_memmap(frames, Path(path))
+    return _summary(task, index, seed, frames)
+
+
+def _summary(task: str, index: int, seed: int, frames: TensorDict) -> dict:
+    return {
+        "task": task,
+        "index": index,
+        "seed": seed,
+        "length": int(frames.shape[0]),
+        "success": bool(frames["success"].any()),
+        "score": float(frames["score"][-1]),
+    }
+
+
+def _shard(root: Path, task: str, index: int) -> Path:
+    return root / "episodes" / task / f"{index:06d}"
+
+
+def collect_demos(cfg: DemoConfig, progress: bool = True, limit: int | None = None) -> Path:
+    """Collect (or finish collecting) the dataset ``cfg`` describes; returns its path.
+
+    Finished episodes already on disk are kept, so a killed run resumes where it
+    stopped. ``limit`` stops after that many new episodes (for tests of resuming).
+    """
+    import envs
+
+    for task in cfg.tasks:
+        envs.task_class(task)
+    root = Path(cfg.out_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    config_path = root / "config.json"
+    if config_path.exists():
+        old = json.loads(config_path.read_text())
+        if old != cfg.identity():
+            raise ValueError(
+                f"{root} holds a dataset made with other settings ({old}); "
+                f"use another out_dir or the same settings to resume"
+            )
+    else:
+        write_json(config_path, cfg.identity())
+    if (root / "card.json").exists() and (root / "frames").exists():
+        return root
+    remove_partial(root)
+
+    jobs = []
+    for task_id, task in enumerate(cfg.tasks):
+        for i in range(cfg.episodes):
+            path = _shard(root, task, i)
+            if not path.exists():
+                path.parent.mkdir(parents=True, exist_ok=True)
+                jobs.append((task, task_id, i, episode_seed(cfg.seed, task, i), str(path), cfg.identity()))
+    if limit is not None:
+        jobs = jobs[:limit]
+    bar = tqdm(total=len(jobs), desc="episodes", disable=not progress, unit="ep")
+    if cfg.workers > 1 and len(jobs) > 1:
+        with mp.get_context("spawn").Pool(cfg.workers) as pool:
+            for s in pool.imap_unordered(_collect_one, jobs):
+                bar.update()
+                bar.set_postfix(success=s["success"])
+    else:
+        for job in jobs:
+            s = _collect_one(job)
+            bar.update()
+            bar.set_postfix(success=s["success"])
+    bar.close()
+    if limit is not None and any(not _shard(root, t, i).exists() for t in cfg.tasks for i in range(cfg.episodes)):
+        return root
+    _consolidate(root, cfg)
+    return root
+
+
+def _consolidate(root: Path, cfg: DemoConfig) -> None:
+    """Join the episode shards into ``frames/`` and write the card (both atomically)."""
+    import envs
+
+    sizes = {t: envs.task_class(t).layout().size for t in cfg.tasks}
+    width = max(sizes.values())
+    parts, episodes = [], []
+    for task in cfg.tasks:
+        for i in range(cfg.episodes):
+            td = TensorDict.load_memmap(_shard(root, task, i))
+            episodes.append(_summary(task, i, episode_seed(cfg.seed, task, i), td))
+            td = td.clone()
+            priv = td.get("privileged")
+            td.set("privileged", torch.nn.functional.pad(priv, (0, width - priv.shape[-1])))
+            td.set("episode", torch.full((td.shape[0],), len(parts), dtype=torch.int64))
+            parts.append(td)
+    frames = torch.cat(parts)
+    write_memmap(frames, root / "frames")
+    rates = {
+        t: float(np.mean([e["success"] for e in episodes if e["task"] == t])) for t in cfg.tasks
+    }
+    card = {
+        "format": FORMAT,
+        **cfg.identity(),
+        "frames": int(frames.shape[0]),
+        "num_episodes": len(episodes),
+        "expert_success": rates,
+        "privileged_size": sizes,
+        "episodes": episodes,
+        "keys": sorted("/".join(k) if isinstance(k, tuple) else k for k in frames.keys(True, True)),
+    }
+    write_json(root / "card.json", card)
+
+
+class DemoDataset:
+    """A finished dataset directory: frames as a memory-mapped TensorDict, plus the card."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        card = self.path / "card.json"
+        frames = self.path / "frames"
+        if not card.exists() or not frames.exists():
+            raise FileNotFoundError(
+                f"{self.path} is not a finished demo dataset (card.json and frames/ are written last; "
+                f"rerun collect_demos with the same settings to finish it)"
+            )
+        try:
+            self.card = json.loads(card.read_text())
+            self.frames = TensorDict.load_memmap(frames)
+        except (json.JSONDecodeError, RuntimeError, ValueError, OSError) as e:
+            raise ValueError(f"{self.path} is corrupt: {e}") from e
+        if self.card.get("format") != FORMAT:
+            raise ValueError(f"{self.path}: unknown dataset format {self.card.get('format')!r}")
+        if self.frames.shape[0] != self.card["frames"]:
+            raise ValueError(
+                f"{self.path} is corrupt: card says {self.card['frames']} frames, "
+                f"frames/ holds {self.frames.shape[0]}"
+            )
+
+    def __len__(self) -> int:
+        return self.frames.shape[0]
+
+    @property
+    def tasks(self) -> list[str]:
+        return self.card["tasks"]
+
+    def episode(self, i: int) -> TensorDict:
+        return self.frames[self.frames["episode"] == i]
+
+    def replay_buffer(self, **kwargs) -> TensorDictReplayBuffer:
+        """A TorchRL replay buffer over the frames (pass ``sampler=``, ``batch_size=``)."""
+        return TensorDictReplayBuffer(storage=TensorStorage(self.frames), **kwargs)
+
+    def content_hash(self) -> str:
+        """SHA-256 of every file of ``frames/`` and of the card: equal datasets, equal hash."""
+        h = hashlib.sha256()
+        for p in sorted((self.path / "frames").rglob("*")):
+            if p.is_file():
+                h.update(str(p.relative_to(self.path)).encode())
+                h.update(p.read_bytes())
+        h.update((self.path / "card.json").read_bytes())
+        return h.hexdigest()
+
+
+def remove_dataset(path: str | Path) -> None:
+    shutil.rmtree(path, ignore_errors=True)
