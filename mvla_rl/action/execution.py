@@ -47,7 +47,7 @@ class ChunkExecutor:
         return [("execution", k) for k in self.primer()["execution"].keys()]
 
     def empty(self, batch: tuple[int, ...]) -> TensorDict:
-        return self.primer().zero().expand(*batch).clone()
+        return self.primer()["execution"].zero().expand(*batch).clone()
 
     def needs_chunk(self, state: TensorDictBase, is_init: Tensor) -> Tensor:
         """[B] bool: which environments need a new chunk this step."""

@@ -61,7 +61,7 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
         return Composite(memory=Composite(spec))
 
     def empty(self, batch: tuple[int, ...], device: torch.device | str = "cpu") -> TensorDict:
-        return self.primer().zero().expand(*batch).clone().to(device)
+        return self.primer()["memory"].zero().expand(*batch).clone().to(device)
 
     def _check(self, memory: TensorDictBase) -> None:
         expected = self.primer()["memory"]

@@ -1,0 +1,111 @@
+"""Diffusion expert (CFG, seeded DDIM, zero-init), normaliser and chunk execution."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+
+from mvla_rl.action import ActionNormalizer, ChunkExecutor, DiffusionActionExpert
+from mvla_rl.config import ActionConfig, ExecutionConfig
+
+
+def _expert(**kw) -> DiffusionActionExpert:
+    torch.manual_seed(0)
+    return DiffusionActionExpert(ActionConfig(width=32, depth=2, heads=4, chunk=4, **kw), 16, 8)
+
+
+def _randomise(expert):
+    with torch.no_grad():
+        for p in expert.parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+
+
+def test_cfg_scale_one_is_the_conditional_prediction_in_one_batch():
+    expert = _expert()
+    _randomise(expert)
+    x, tau = torch.randn(3, 4, 7), torch.tensor([5, 50, 99])
+    p, c = torch.randn(3, 6, 8), torch.randn(3, 16)
+    batches = []
+    hook = expert.model.register_forward_hook(lambda m, args, out: batches.append(args[0].shape[0]))
+    cond = expert.predict_noise(x, tau, p, c, scale=1.0)
+    torch.testing.assert_close(cond, expert.model(x, tau, c, p))
+    guided = expert.predict_noise(x, tau, p, c, scale=1.5)
+    uncond = expert.model(x, tau, expert.null_cognitive.expand_as(c), p)
+    torch.testing.assert_close(guided, uncond + 1.5 * (cond - uncond))
+    hook.remove()
+    assert batches == [3, 3, 6, 3]  # no doubling at scale 1; one doubled batch at 1.5
+
+
+def test_seeded_ddim_sampling_is_reproducible():
+    expert = _expert()
+    _randomise(expert)
+    p, c = torch.randn(2, 6, 8), torch.randn(2, 16)
+    a = expert.sample(p, c, torch.Generator().manual_seed(3))
+    b = expert.sample(p, c, torch.Generator().manual_seed(3))
+    d = expert.sample(p, c, torch.Generator().manual_seed(4))
+    torch.testing.assert_close(a, b)
+    assert not torch.allclose(a, d) and a.shape == (2, 4, 7) and a.abs().max() <= 1
+
+
+def test_only_the_perception_output_projection_starts_at_zero_and_the_branch_learns():
+    expert = _expert()
+    attn = expert.model.blocks[0].perception_attn
+    assert attn.out_proj.weight.abs().sum() == 0 and attn.in_proj_weight is None
+    assert attn.q_proj_weight.abs().sum() > 0 and attn.k_proj_weight.abs().sum() > 0
+    opt = torch.optim.SGD(expert.parameters(), lr=0.1)
+    p, c, a = torch.randn(4, 6, 8), torch.randn(4, 16), torch.rand(4, 4, 7) * 2 - 1
+    for _ in range(3):  # the final layer and the branch's output start at zero: 3 steps
+        opt.zero_grad()
+        expert.loss(p, c, a).backward()
+        opt.step()
+    assert attn.k_proj_weight.grad.abs().sum() > 0  # gradient reaches the branch's inputs
+
+
+def test_padded_chunk_steps_do_not_count():
+    expert = _expert(cfg_dropout=0.0)
+    p, c, a = torch.randn(2, 6, 8), torch.randn(2, 16), torch.zeros(2, 4, 7)
+    pad = torch.tensor([[False, False, True, True]] * 2)
+    torch.manual_seed(1)
+    clean = expert.loss(p, c, a, pad)
+    a2 = a.clone()
+    a2[:, 2:] = 0.9  # changing padded targets changes nothing
+    torch.manual_seed(1)
+    torch.testing.assert_close(expert.loss(p, c, a2, pad), clean)
+
+
+def test_normalizer_maps_percentiles_to_unit_range():
+    actions = torch.linspace(-3, 5, 1001)[:, None].repeat(1, 7)
+    actions[:, 6] = 1.0  # a constant dimension
+    norm = ActionNormalizer(7).fit(actions)
+    torch.testing.assert_close(norm.low[0], torch.tensor(-3 + 0.08), atol=1e-3, rtol=0)
+    x = torch.tensor([[1.0] * 7])
+    torch.testing.assert_close(norm.unnormalize(norm.normalize(x)), x, atol=1e-5, rtol=0)
+    assert norm.normalize(torch.full((1, 7), 100.0)).max() == 1.0
+
+
+def test_ensemble_weights_chunks_by_agreement_with_the_newest():
+    ex = ChunkExecutor(ExecutionConfig(mode="ensemble", ensemble_chunks=2, ensemble_alpha=0.1), chunk=3, action_dim=2)
+    state = ex.empty((1,))
+    first = torch.tensor([[[1.0, 0.5], [0.0, 1.0], [5.0, 5.0]]])
+    a0, state = ex.step(state, first, torch.tensor([True]), torch.tensor([True]))
+    assert a0.tolist() == [[1.0, 1.0]]  # the gripper (last dim) is binarised
+    second = torch.tensor([[[1.0, -1.0], [9.0, 9.0], [9.0, 9.0]]])
+    a1, state = ex.step(state, second, torch.tensor([False]), torch.tensor([True]))
+    preds = torch.tensor([[1.0, -1.0], [0.0, 1.0]])  # newest's step 0, the older chunk's step 1
+    w = torch.exp(0.1 * torch.nn.functional.cosine_similarity(preds, preds[:1], dim=-1))
+    expected = (w[:, None] * preds).sum(0) / w.sum()
+    assert abs(a1[0, 0] - expected[0]) < 1e-6 and a1[0, 1] == -1.0
+    a2, _ = ex.step(state, second, torch.tensor([True]), torch.tensor([True]))  # reset: history gone
+    assert a2[0, 0] == 1.0
+
+
+def test_open_loop_runs_k_actions_then_asks_again():
+    ex = ChunkExecutor(ExecutionConfig(mode="open_loop", open_loop_steps=2), chunk=4, action_dim=1)
+    state = TensorDict({"queue": torch.zeros(1, 2, 1), "left": torch.zeros(1, 1, dtype=torch.long)}, [1])
+    chunk = torch.tensor([[[1.0], [2.0], [3.0], [4.0]]])
+    got = []
+    for _ in range(4):
+        need = ex.needs_chunk(state, torch.tensor([False]))
+        a, state = ex.step(state, chunk + 10 * len(got), torch.tensor([False]), need)
+        got.append((bool(need), a.item()))
+    assert got == [(True, 1.0), (False, 2.0), (True, 21.0), (False, 22.0)]

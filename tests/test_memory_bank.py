@@ -1,0 +1,91 @@
+"""Memory bank tensor ops and retrieval, on hand-built banks."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+
+from mvla_rl.config import MemoryConfig
+from mvla_rl.memory import PerceptualCognitiveMemory, bank
+from mvla_rl.memory.retrieval import MemoryStream
+
+
+def _entries(vectors: list[list[float]]) -> torch.Tensor:
+    """One batch row, one token per entry: [1, L, 1, D]."""
+    return torch.tensor(vectors, dtype=torch.float32)[None, :, None, :]
+
+
+def test_merge_averages_exactly_the_most_similar_adjacent_pair():
+    # adjacent cosines: (e0,e1)=0, (e1,e2)=0.8, (e2,e3)=0.6; with the new entry (e3,new)=0
+    entries = _entries([[1, 0], [0, 1], [0.6, 0.8], [1, 0]])
+    times = torch.tensor([[0.0, 1.0, 2.0, 3.0]])
+    valid = torch.ones(1, 4, dtype=torch.bool)
+    new = torch.tensor([[[0.0, 1.0]]])
+    out, t, v = bank.write(entries, times, valid, new, torch.tensor([4]), "merge", "earliest")
+    expected = _entries([[1, 0], [0.3, 0.9], [1, 0], [0, 1]])
+    torch.testing.assert_close(out, expected)
+    assert t.tolist() == [[0.0, 1.0, 3.0, 4.0]] and v.all()
+    _, t_mean, _ = bank.write(entries, times, valid, new, torch.tensor([4]), "merge", "mean")
+    assert t_mean.tolist() == [[0.0, 1.5, 3.0, 4.0]]
+
+
+def test_fifo_drops_the_oldest_and_a_free_slot_is_filled_first():
+    entries = _entries([[1, 0], [0, 1], [2, 2]])
+    times = torch.tensor([[5.0, 6.0, 7.0]])
+    out, t, _ = bank.write(entries, times, torch.ones(1, 3, dtype=torch.bool), torch.tensor([[[9.0, 9.0]]]),
+                           torch.tensor([8]), "fifo")
+    torch.testing.assert_close(out, _entries([[0, 1], [2, 2], [9, 9]]))
+    assert t.tolist() == [[6.0, 7.0, 8.0]]
+    valid = torch.tensor([[True, False, False]])
+    out, t, v = bank.write(entries, times, valid, torch.tensor([[[9.0, 9.0]]]), torch.tensor([8]), "merge")
+    torch.testing.assert_close(out[0, :2], _entries([[1, 0], [9, 9]])[0])
+    assert v.tolist() == [[True, True, False]] and t[0, 1] == 8
+
+
+def test_capacity_is_never_exceeded_and_times_stay_ordered():
+    torch.manual_seed(0)
+    b, cap = 5, 4
+    entries, times = torch.zeros(b, cap, 3, 8), torch.zeros(b, cap)
+    valid = torch.zeros(b, cap, dtype=torch.bool)
+    for step in range(20):
+        entries, times, valid = bank.write(entries, times, valid, torch.randn(b, 3, 8), torch.full((b,), step))
+        assert (valid.sum(-1) == min(step + 1, cap)).all()
+        assert (times[:, 1:] > times[:, :-1])[valid[:, 1:]].all()  # strictly in time order
+        assert (times <= step).all()
+
+
+def test_empty_bank_retrieves_the_current_tokens():
+    torch.manual_seed(0)
+    for fusion in ("gate",):
+        stream = MemoryStream(16, layers=2, heads=4, fusion=fusion, timestep_encoding=True)
+        x = torch.randn(2, 5, 16)
+        out, _ = stream(x, torch.randn(2, 4, 5, 16), torch.zeros(2, 4), torch.zeros(2, 4, dtype=torch.bool))
+        torch.testing.assert_close(out, x)
+        valid = torch.tensor([[True, False, False, False], [False] * 4])
+        out, _ = stream(x, torch.randn(2, 4, 5, 16), torch.zeros(2, 4), valid)
+        assert not torch.allclose(out[0], x[0]) and torch.allclose(out[1], x[1])
+
+
+def test_is_init_clears_only_the_environments_that_reset():
+    torch.manual_seed(0)
+    mem = PerceptualCognitiveMemory(MemoryConfig(length=3), n_tokens=4, perceptual_width=8, cognitive_width=8)
+    state = mem.empty((3,))
+    feats = {"perceptual": torch.randn(3, 4, 8), "cognitive": torch.randn(3, 8)}
+    for _ in range(2):
+        td = TensorDict({"vla_features": feats, "is_init": torch.zeros(3, 1, dtype=torch.bool), "memory": state}, [3])
+        state = mem(td)["next", "memory"]
+    td = TensorDict({"vla_features": feats, "is_init": torch.tensor([[False], [True], [False]]), "memory": state}, [3])
+    after = mem(td)["next", "memory"]
+    assert after["perceptual_valid"].sum(-1).tolist() == [3, 1, 3]
+    assert after["step"].squeeze(-1).tolist() == [3, 1, 3]
+    assert after["cognitive_time"][1].tolist() == [0.0, 0.0, 0.0]
+    torch.testing.assert_close(after["perceptual"][0, :2], state["perceptual"][0, :2])
+
+
+def test_written_entries_are_detached():
+    mem = PerceptualCognitiveMemory(MemoryConfig(length=2), n_tokens=2, perceptual_width=4, cognitive_width=4)
+    p = torch.randn(1, 2, 4, requires_grad=True)
+    td = TensorDict({"vla_features": {"perceptual": p, "cognitive": torch.randn(1, 4)}}, [1])
+    out = mem(td)
+    assert out["vla_features", "perceptual_mem"].requires_grad
+    assert not out["next", "memory", "perceptual"].requires_grad
