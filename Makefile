@@ -25,7 +25,7 @@ demo: setup
 	$(BIN)/python recipes/render_episode.py task=ShellGameTouch seed=1 out=videos/demo_ShellGameTouch.mp4
 
 test: setup
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -q
 
 lint: setup
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .

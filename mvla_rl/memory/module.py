@@ -47,7 +47,6 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
         ]
         self.in_keys = [P, C, "is_init", *self.state_keys]
         self.out_keys = [P_MEM, C_MEM, *[("next", *k) for k in self.state_keys]]
-        self.attention: dict[str, Tensor] = {}
 
     def primer(self) -> Composite:
         """The state's spec per environment, for ``TensorDictPrimer`` (zeros = empty bank)."""
@@ -88,7 +87,7 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
             entries, times, valid = bank.clear(
                 entries, memory[f"{s}_time"], memory[f"{s}_valid"], is_init.view(-1)
             )
-            fused, self.attention[s] = self.stream[s](out[s], entries, times, valid)
+            fused, _ = self.stream[s](out[s], entries, times, valid)
             written = fused if self.cfg.write == "fused" else out[s]
             entries, times, valid = bank.write(
                 entries,

@@ -1,0 +1,39 @@
+"""A tiny policy config shared by the policy tests (fast on CPU)."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import NonTensorStack, TensorDict
+
+from mvla_rl import MemoryVLAPolicy, PolicyConfig
+
+
+def tiny_config(with_memory: bool = True, **sections) -> PolicyConfig:
+    base = {
+        "vision": {"image_size": 32, "patch_size": 8, "dino_width": 16, "siglip_width": 16, "depth": 1, "heads": 2},
+        "perception": {"hidden": 16, "se_reduction": 4, "width": 16},
+        "cognition": {"width": 32, "depth": 1, "heads": 2, "max_prompt_bytes": 64, "visual_tokens": 4},
+        "memory": {"length": 4, "heads": 2, "enabled": with_memory},
+        "action": {"width": 32, "depth": 1, "heads": 2, "chunk": 4, "inference_steps": 3},
+    }
+    for name, values in sections.items():
+        base[name] = {**base.get(name, {}), **values}
+    return PolicyConfig.from_dict(base)
+
+
+def tiny_policy(with_memory: bool = True, seed: int = 0, **sections) -> MemoryVLAPolicy:
+    torch.manual_seed(seed)
+    policy = MemoryVLAPolicy(tiny_config(with_memory, **sections), seed=seed)
+    with torch.no_grad():  # leave the zero-initialised outputs: make the untrained net non-trivial
+        for p in policy.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    return policy.eval()
+
+
+def obs(images: torch.Tensor, texts: list[str], is_init: list[bool]) -> TensorDict:
+    b = images.shape[0]
+    td = TensorDict(
+        {"observation": {"image": images}, "is_init": torch.tensor(is_init).view(b, 1)}, batch_size=[b]
+    )
+    td.set("language_instruction", NonTensorStack.from_list(texts))
+    return td

@@ -1,0 +1,157 @@
+"""MemoryVLAPolicy as a TorchRL module: state in the TensorDict, isolation, checkpoints."""
+
+from __future__ import annotations
+
+import functools
+import json
+
+import pytest
+import torch
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.envs import Compose, ParallelEnv, StepCounter, TransformedEnv
+from torchrl.envs.utils import step_mdp
+
+import envs
+from mvla_rl import MemoryVLAPolicy
+from tests.policy_utils import obs, tiny_policy
+
+
+def _images(seed: int, b: int = 2) -> torch.Tensor:
+    return torch.randint(0, 256, (b, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(seed))
+
+
+def _run(policy, frames: list[torch.Tensor], texts: list[str]) -> list[torch.Tensor]:
+    """Step the policy over frames with the state carried as a collector would."""
+    b = frames[0].shape[0]
+    td = obs(frames[0], texts, [True] * b)
+    td.update(policy.initial_state((b,)))
+    actions = []
+    for i, frame in enumerate(frames):
+        td.set(("observation", "image"), frame)
+        td.set("is_init", torch.full((b, 1), i == 0))
+        out = policy(td.clone())
+        actions.append(out["action"])
+        td.update(out["next"].select("memory", "execution", strict=False))
+    return actions
+
+
+def test_changing_one_envs_history_leaves_the_others_action_unchanged():
+    policy = tiny_policy()
+    texts = ["touch the cup", "press red"]
+    a = [_images(0), _images(1), _images(2)]
+    b = [img.clone() for img in a]
+    b[0][1], b[1][1] = _images(7)[1], _images(8)[1]  # env 1 sees another past; env 0 the same
+    ra, rb = _run(policy, a, texts), _run(policy, b, texts)
+    torch.testing.assert_close(ra[-1][0], rb[-1][0])
+    assert not torch.allclose(ra[-1][1], rb[-1][1])
+
+
+def test_memory_changes_the_action_and_the_reactive_policy_ignores_the_past():
+    texts = ["touch the cup"]
+    past1, past2, now = _images(1, 1), _images(2, 1), _images(3, 1)
+    mem = tiny_policy(with_memory=True)
+    assert not torch.allclose(_run(mem, [past1, now], texts)[-1], _run(mem, [past2, now], texts)[-1])
+    reactive = tiny_policy(with_memory=False, execution={"mode": "open_loop", "open_loop_steps": 1})
+    torch.testing.assert_close(_run(reactive, [past1, now], texts)[-1], _run(reactive, [past2, now], texts)[-1])
+
+
+def test_no_hidden_state_same_input_same_output():
+    policy = tiny_policy()
+    td = obs(_images(0), ["a", "b"], [True, False])
+    td.update(policy.initial_state((2,)))
+    one, two = policy(td.clone()), policy(td.clone())
+    torch.testing.assert_close(one["action"], two["action"])
+    torch.testing.assert_close(one["next", "memory", "perceptual"], two["next", "memory", "perceptual"])
+
+
+def _env(policy, max_steps=4):
+    base = envs.make("ShellGameTouch", image_size=32)
+    return TransformedEnv(base, Compose(StepCounter(max_steps=max_steps), *policy.env_transforms()))
+
+
+def test_collector_carries_the_memory_and_restarts_it_at_each_reset():
+    policy = tiny_policy()
+    collector = Collector(
+        _env(policy), policy, frames_per_batch=10, total_frames=10, auto_register_policy_transforms=False
+    )
+    batch = next(iter(collector))
+    collector.shutdown()
+    steps = batch["memory", "step"].squeeze(-1).tolist()
+    assert steps == [0, 1, 2, 3, 0, 1, 2, 3, 0, 1]
+    assert batch["memory", "perceptual_valid"].sum(-1).tolist() == steps
+    assert batch["next", "memory", "step"].squeeze(-1).tolist() == [s + 1 for s in steps]
+    assert batch["execution", "valid"].sum(-1).tolist() == [0, 1, 2, 2, 0, 1, 2, 2, 0, 1]
+
+
+def test_rollout_check_specs_and_step_mdp_keep_the_state():
+    policy = tiny_policy()
+    env = _env(policy, max_steps=20)
+    td = env.rollout(3, policy)
+    assert td["memory", "step"].squeeze(-1).tolist() == [0, 1, 2]
+    nxt = step_mdp(td[-1])
+    assert nxt["memory", "step"].item() == 3
+
+
+def _make_env():
+    return envs.make("ShellGameTouch", image_size=32)
+
+
+def test_parallel_env_and_multisync_collector_carry_the_memory():
+    policy = tiny_policy()
+    env = TransformedEnv(ParallelEnv(2, _make_env, mp_start_method="spawn"), Compose(*policy.env_transforms()))
+    try:
+        td = env.rollout(3, policy)
+        assert td["memory", "step"].squeeze(-1).tolist() == [[0, 1, 2], [0, 1, 2]]
+    finally:
+        env.close()
+
+    make = functools.partial(_env, policy)  # picklable for the spawned workers
+    collector = MultiSyncCollector(
+        [make, make], policy, frames_per_batch=8, total_frames=8, auto_register_policy_transforms=False
+    )
+    try:
+        batch = next(iter(collector))
+        steps = batch["memory", "step"].reshape(-1).tolist()
+        assert sorted(set(steps)) == [0, 1, 2, 3]
+    finally:
+        collector.shutdown()
+
+
+def test_save_and_load_give_the_same_policy_and_bad_checkpoints_are_clear_errors(tmp_path):
+    policy = tiny_policy()
+    policy.normalizer.low.fill_(-2.0)
+    path = policy.save_pretrained(tmp_path / "ckpt")
+    loaded = MemoryVLAPolicy.from_pretrained(path, seed=0).eval()
+    td = obs(_images(0), ["a", "b"], [True, True])
+    torch.testing.assert_close(policy(td.clone())["action"], loaded(td.clone())["action"])
+    assert loaded.normalizer.low[0] == -2.0
+    assert json.loads((path / "action_stats.json").read_text())["low"][0] == -2.0
+
+    meta = json.loads((path / "config.json").read_text())
+    meta["config"]["action"]["width"] = 64
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "config.json").write_text(json.dumps(meta))
+    (tmp_path / "bad" / "model.safetensors").write_bytes((path / "model.safetensors").read_bytes())
+    with pytest.raises(ValueError, match="does not match its config"):
+        MemoryVLAPolicy.from_pretrained(tmp_path / "bad")
+    data = (path / "model.safetensors").read_bytes()
+    (path / "model.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="corrupt"):
+        MemoryVLAPolicy.from_pretrained(path)
+    with pytest.raises(FileNotFoundError, match="not a policy checkpoint"):
+        MemoryVLAPolicy.from_pretrained(tmp_path / "nothing")
+
+
+def test_bad_inputs_are_clear_errors():
+    policy = tiny_policy()
+    good = obs(_images(0), ["a", "b"], [True, True])
+    with pytest.raises(ValueError, match=r"image \('observation', 'image'\) must have shape \(2, 3, 32, 32\)"):
+        policy(obs(torch.zeros(2, 3, 64, 64, dtype=torch.uint8), ["a", "b"], [True, True]))
+    with pytest.raises(TypeError, match="must be uint8"):
+        policy(obs(torch.zeros(2, 3, 32, 32), ["a", "b"], [True, True]))
+    with pytest.raises(KeyError, match="language_instruction"):
+        policy(good.exclude("language_instruction"))
+    wrong = good.clone()
+    wrong.update(tiny_policy(memory={"length": 8}).initial_state((2,)))  # a bank of another length
+    with pytest.raises(ValueError, match="memory state 'perceptual' has shape"):
+        policy(wrong)
