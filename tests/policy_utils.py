@@ -10,7 +10,14 @@ from mvla_rl import MemoryVLAPolicy, PolicyConfig
 
 def tiny_config(with_memory: bool = True, **sections) -> PolicyConfig:
     base = {
-        "vision": {"image_size": 32, "patch_size": 8, "dino_width": 16, "siglip_width": 16, "depth": 1, "heads": 2},
+        "vision": {
+            "image_size": 32,
+            "patch_size": 8,
+            "dino_width": 16,
+            "siglip_width": 16,
+            "depth": 1,
+            "heads": 2,
+        },
         "perception": {"hidden": 16, "se_reduction": 4, "width": 16},
         "cognition": {"width": 32, "depth": 1, "heads": 2, "max_prompt_bytes": 64, "visual_tokens": 4},
         "memory": {"length": 4, "heads": 2, "enabled": with_memory},

@@ -84,7 +84,9 @@ def test_normalizer_maps_percentiles_to_unit_range():
 
 
 def test_ensemble_weights_chunks_by_agreement_with_the_newest():
-    ex = ChunkExecutor(ExecutionConfig(mode="ensemble", ensemble_chunks=2, ensemble_alpha=0.1), chunk=3, action_dim=2)
+    ex = ChunkExecutor(
+        ExecutionConfig(mode="ensemble", ensemble_chunks=2, ensemble_alpha=0.1), chunk=3, action_dim=2
+    )
     state = ex.empty((1,))
     first = torch.tensor([[[1.0, 0.5], [0.0, 1.0], [5.0, 5.0]]])
     a0, state = ex.step(state, first, torch.tensor([True]), torch.tensor([True]))

@@ -32,8 +32,14 @@ def test_merge_averages_exactly_the_most_similar_adjacent_pair():
 def test_fifo_drops_the_oldest_and_a_free_slot_is_filled_first():
     entries = _entries([[1, 0], [0, 1], [2, 2]])
     times = torch.tensor([[5.0, 6.0, 7.0]])
-    out, t, _ = bank.write(entries, times, torch.ones(1, 3, dtype=torch.bool), torch.tensor([[[9.0, 9.0]]]),
-                           torch.tensor([8]), "fifo")
+    out, t, _ = bank.write(
+        entries,
+        times,
+        torch.ones(1, 3, dtype=torch.bool),
+        torch.tensor([[[9.0, 9.0]]]),
+        torch.tensor([8]),
+        "fifo",
+    )
     torch.testing.assert_close(out, _entries([[0, 1], [2, 2], [9, 9]]))
     assert t.tolist() == [[6.0, 7.0, 8.0]]
     valid = torch.tensor([[True, False, False]])
@@ -48,7 +54,9 @@ def test_capacity_is_never_exceeded_and_times_stay_ordered():
     entries, times = torch.zeros(b, cap, 3, 8), torch.zeros(b, cap)
     valid = torch.zeros(b, cap, dtype=torch.bool)
     for step in range(20):
-        entries, times, valid = bank.write(entries, times, valid, torch.randn(b, 3, 8), torch.full((b,), step))
+        entries, times, valid = bank.write(
+            entries, times, valid, torch.randn(b, 3, 8), torch.full((b,), step)
+        )
         assert (valid.sum(-1) == min(step + 1, cap)).all()
         assert (times[:, 1:] > times[:, :-1])[valid[:, 1:]].all()  # strictly in time order
         assert (times <= step).all()
@@ -72,9 +80,13 @@ def test_is_init_clears_only_the_environments_that_reset():
     state = mem.empty((3,))
     feats = {"perceptual": torch.randn(3, 4, 8), "cognitive": torch.randn(3, 8)}
     for _ in range(2):
-        td = TensorDict({"vla_features": feats, "is_init": torch.zeros(3, 1, dtype=torch.bool), "memory": state}, [3])
+        td = TensorDict(
+            {"vla_features": feats, "is_init": torch.zeros(3, 1, dtype=torch.bool), "memory": state}, [3]
+        )
         state = mem(td)["next", "memory"]
-    td = TensorDict({"vla_features": feats, "is_init": torch.tensor([[False], [True], [False]]), "memory": state}, [3])
+    td = TensorDict(
+        {"vla_features": feats, "is_init": torch.tensor([[False], [True], [False]]), "memory": state}, [3]
+    )
     after = mem(td)["next", "memory"]
     assert after["perceptual_valid"].sum(-1).tolist() == [3, 1, 3]
     assert after["step"].squeeze(-1).tolist() == [3, 1, 3]

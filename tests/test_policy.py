@@ -17,7 +17,9 @@ from tests.policy_utils import obs, tiny_policy
 
 
 def _images(seed: int, b: int = 2) -> torch.Tensor:
-    return torch.randint(0, 256, (b, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(seed))
+    return torch.randint(
+        0, 256, (b, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(seed)
+    )
 
 
 def _run(policy, frames: list[torch.Tensor], texts: list[str]) -> list[torch.Tensor]:
@@ -52,7 +54,9 @@ def test_memory_changes_the_action_and_the_reactive_policy_ignores_the_past():
     mem = tiny_policy(with_memory=True)
     assert not torch.allclose(_run(mem, [past1, now], texts)[-1], _run(mem, [past2, now], texts)[-1])
     reactive = tiny_policy(with_memory=False, execution={"mode": "open_loop", "open_loop_steps": 1})
-    torch.testing.assert_close(_run(reactive, [past1, now], texts)[-1], _run(reactive, [past2, now], texts)[-1])
+    torch.testing.assert_close(
+        _run(reactive, [past1, now], texts)[-1], _run(reactive, [past2, now], texts)[-1]
+    )
 
 
 def test_no_hidden_state_same_input_same_output():
@@ -98,7 +102,9 @@ def _make_env():
 
 def test_parallel_env_and_multisync_collector_carry_the_memory():
     policy = tiny_policy()
-    env = TransformedEnv(ParallelEnv(2, _make_env, mp_start_method="spawn"), Compose(*policy.env_transforms()))
+    env = TransformedEnv(
+        ParallelEnv(2, _make_env, mp_start_method="spawn"), Compose(*policy.env_transforms())
+    )
     try:
         td = env.rollout(3, policy)
         assert td["memory", "step"].squeeze(-1).tolist() == [[0, 1, 2], [0, 1, 2]]
@@ -145,7 +151,9 @@ def test_save_and_load_give_the_same_policy_and_bad_checkpoints_are_clear_errors
 def test_bad_inputs_are_clear_errors():
     policy = tiny_policy()
     good = obs(_images(0), ["a", "b"], [True, True])
-    with pytest.raises(ValueError, match=r"image \('observation', 'image'\) must have shape \(2, 3, 32, 32\)"):
+    with pytest.raises(
+        ValueError, match=r"image \('observation', 'image'\) must have shape \(2, 3, 32, 32\)"
+    ):
         policy(obs(torch.zeros(2, 3, 64, 64, dtype=torch.uint8), ["a", "b"], [True, True]))
     with pytest.raises(TypeError, match="must be uint8"):
         policy(obs(torch.zeros(2, 3, 32, 32), ["a", "b"], [True, True]))

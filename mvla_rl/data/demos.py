@@ -166,7 +166,9 @@ def collect_demos(cfg: DemoConfig, progress: bool = True, limit: int | None = No
             bar.update()
             bar.set_postfix(success=s["success"])
     bar.close()
-    if limit is not None and any(not _shard(root, t, i).exists() for t in cfg.tasks for i in range(cfg.episodes)):
+    if limit is not None and any(
+        not _shard(root, t, i).exists() for t in cfg.tasks for i in range(cfg.episodes)
+    ):
         return root
     _consolidate(root, cfg)
     return root
@@ -190,9 +192,7 @@ def _consolidate(root: Path, cfg: DemoConfig) -> None:
             parts.append(td)
     frames = torch.cat(parts)
     write_memmap(frames, root / "frames")
-    rates = {
-        t: float(np.mean([e["success"] for e in episodes if e["task"] == t])) for t in cfg.tasks
-    }
+    rates = {t: float(np.mean([e["success"] for e in episodes if e["task"] == t])) for t in cfg.tasks}
     card = {
         "format": FORMAT,
         **cfg.identity(),

@@ -2,6 +2,9 @@
 
 1x1 conv C -> hidden, ReLU, squeeze-excite (pool, hidden -> hidden/r -> hidden,
 sigmoid, rescale), 1x1 conv hidden -> d_p. The token count stays; channels shrink.
+The tokens are layer-normalised at the end (our choice; the paper is silent): unscaled,
+they come out ~0.05 per channel, too small for memory retrieval and the expert's
+perception attention to pass on or learn from.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ class SEBottleneck(nn.Module):
             nn.Sigmoid(),
         )
         self.expand = nn.Conv2d(hidden, out_channels, 1)
+        self.norm = nn.LayerNorm(out_channels)
 
     def forward(self, tokens: Tensor, grid: int) -> Tensor:
         """tokens [B, grid*grid, C] -> [B, grid*grid, out_channels]."""
@@ -28,4 +32,4 @@ class SEBottleneck(nn.Module):
         x = tokens.transpose(1, 2).reshape(b, c, grid, grid)
         x = self.reduce(x)
         x = self.expand(x * self.excite(x))
-        return x.flatten(2).transpose(1, 2)
+        return self.norm(x.flatten(2).transpose(1, 2))

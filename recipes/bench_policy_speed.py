@@ -1,0 +1,125 @@
+"""Policy call latency on the default config: reactive vs memory, side by side.
+
+    python recipes/bench_policy_speed.py
+
+(1) reactive vs MemoryVLA at batch 1 and 8 (a full bank of L = 16 entries);
+(2) MemoryVLA at episode step 1000 vs step 16 (the bank is bounded, so the same cost);
+(3) for contrast, the same network fed the last 16 frames instead of a memory bank
+(the encoder runs on 16 frames and the expert attends to all their perceptual tokens).
+Rounds alternate between the variants; the median round is kept. Writes JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig
+from tensordict import NonTensorStack, TensorDict
+
+from mvla_rl import MemoryVLAPolicy, PolicyConfig
+
+
+def inputs(policy: MemoryVLAPolicy, batch: int, step: int) -> TensorDict:
+    """A batch mid-episode: a full memory bank whose newest entry is at ``step``."""
+    n = policy.config.vision.image_size
+    td = TensorDict(
+        {
+            "observation": {"image": torch.randint(0, 256, (batch, 3, n, n), dtype=torch.uint8)},
+            "is_init": torch.zeros(batch, 1, dtype=torch.bool),
+        },
+        batch_size=[batch],
+    )
+    td.set("language_instruction", NonTensorStack.from_list(["touch the cup that hides the ball"] * batch))
+    td.update(policy.initial_state((batch,)))
+    if policy.memory is not None:
+        cap = policy.config.memory.length
+        for s in policy.memory.streams:
+            td["memory", s] = torch.randn_like(td["memory", s])
+            td["memory", f"{s}_valid"] = torch.ones(batch, cap, dtype=torch.bool)
+            td["memory", f"{s}_time"] = (
+                torch.linspace(step - 5 * cap, step - 1, cap).expand(batch, cap).clone()
+            )
+        td["memory", "step"] = torch.full((batch, 1), step)
+    return td
+
+
+@torch.no_grad()
+def history_call(policy: MemoryVLAPolicy, frames: torch.Tensor, texts: list[str]) -> torch.Tensor:
+    """The reactive network fed the last k frames [B, k, 3, H, W]: perceptual tokens of all
+    frames, the cognitive token of the newest, no memory bank."""
+    b, k = frames.shape[:2]
+    p, c = policy.encoder([frames.flatten(0, 1)], [t for t in texts for _ in range(k)])
+    p = p.view(b, k * p.shape[1], p.shape[2])
+    c = c.view(b, k, -1)[:, -1]
+    return policy.expert.sample(p, c)
+
+
+def timed(fn, calls: int) -> float:
+    fn()
+    start = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    return (time.perf_counter() - start) / calls * 1e3
+
+
+@hydra.main(config_path="configs", config_name="bench_policy_speed", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(0)
+    policies = {
+        "reactive": MemoryVLAPolicy(PolicyConfig.reactive()).eval(),
+        "memoryvla": MemoryVLAPolicy(PolicyConfig.memoryvla()).eval(),
+    }
+    results: dict = {
+        "threads": cfg.threads,
+        "parameters": {k: p.num_parameters() for k, p in policies.items()},
+    }
+    for batch in cfg.batches:
+        cases = {
+            "reactive": (policies["reactive"], inputs(policies["reactive"], batch, 16)),
+            "memoryvla_step16": (policies["memoryvla"], inputs(policies["memoryvla"], batch, 16)),
+            "memoryvla_step1000": (policies["memoryvla"], inputs(policies["memoryvla"], batch, 1000)),
+        }
+        n = policies["reactive"].config.vision.image_size
+        frames = torch.randint(0, 256, (batch, 16, 3, n, n), dtype=torch.uint8)
+        texts = ["touch the cup that hides the ball"] * batch
+        rounds: dict[str, list[float]] = {k: [] for k in [*cases, "history16"]}
+        with torch.no_grad():
+            for _ in range(cfg.repeats):
+                for name, (policy, td) in cases.items():
+                    rounds[name].append(timed(lambda p=policy, t=td: p(t.clone()), cfg.calls))
+                rounds["history16"].append(
+                    timed(
+                        lambda f=frames, t=texts: history_call(policies["reactive"], f, t),
+                        max(cfg.calls // 4, 2),
+                    )
+                )
+        ms = {k: statistics.median(v) for k, v in rounds.items()}
+        row = {
+            "latency_ms": ms,
+            "calls_per_s": {k: 1e3 / v for k, v in ms.items()},
+            "actions_per_s": {k: batch * 1e3 / v for k, v in ms.items()},
+            "memory_over_reactive": ms["memoryvla_step16"] / ms["reactive"],
+            "step1000_over_step16": ms["memoryvla_step1000"] / ms["memoryvla_step16"],
+            "history16_over_reactive": ms["history16"] / ms["reactive"],
+        }
+        results[f"batch{batch}"] = row
+        print(
+            f"batch {batch}: reactive {ms['reactive']:.1f} ms | memory {ms['memoryvla_step16']:.1f} ms "
+            f"({row['memory_over_reactive']:.3f}x) | step 1000 vs 16: {row['step1000_over_step16']:.3f}x | "
+            f"last-16-frames network {ms['history16']:.1f} ms ({row['history16_over_reactive']:.2f}x)",
+            flush=True,
+        )
+    out = Path(cfg.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=1))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
