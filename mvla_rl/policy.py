@@ -125,7 +125,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             self.memory._check(memory)
             memory = memory.reshape(flat)
             p_mem, c_mem, new_memory = self.memory.step(p, c, memory, is_init)
-            new_memory = torch.where(need, new_memory, memory)  # written only when a chunk is made
+            if not need.all():  # open loop: the bank is written only when a chunk is made
+                new_memory = torch.where(need, new_memory, memory)
             tensordict.set(("next", "memory"), new_memory.reshape(batch))
             p, c = p_mem, c_mem
         chunk = self.normalizer.unnormalize(self.expert.sample(p, c, self._generator(p.device)))

@@ -163,3 +163,17 @@ def test_bad_inputs_are_clear_errors():
     wrong.update(tiny_policy(memory={"length": 8}).initial_state((2,)))  # a bank of another length
     with pytest.raises(ValueError, match="memory state 'perceptual' has shape"):
         policy(wrong)
+
+
+def test_two_cameras_give_twice_the_perceptual_tokens_and_run_in_the_env():
+    policy = tiny_policy(vision={"cameras": ("image", "wrist_image")})
+    single = tiny_policy()
+    env = TransformedEnv(
+        envs.make("PickPlace", image_size=32, wrist_camera=True), Compose(*policy.env_transforms())
+    )
+    td = env.reset()
+    p, _ = policy.encode(td.unsqueeze(0))
+    p1, _ = single.encode(td.unsqueeze(0))
+    assert p.shape[1] == 2 * p1.shape[1]
+    traj = env.rollout(2, policy)
+    assert traj["memory", "perceptual"].shape[-2] == 2 * p1.shape[1]

@@ -33,6 +33,7 @@ class DiffusionActionExpert(nn.Module):
         }
         self.train_scheduler = DDPMScheduler(**schedule)
         self.sampler = DDIMScheduler(**schedule)
+        self.sampler.set_timesteps(cfg.inference_steps)
 
     def loss(
         self, perceptual: Tensor, cognitive: Tensor, actions: Tensor, pad: Tensor | None = None
@@ -87,10 +88,11 @@ class DiffusionActionExpert(nn.Module):
         x = torch.randn(
             (b, self.cfg.chunk, self.cfg.action_dim), generator=generator, device=perceptual.device
         )
-        sampler = DDIMScheduler.from_config(self.sampler.config)
-        sampler.set_timesteps(steps or self.cfg.inference_steps, device=perceptual.device)
-        for tau in sampler.timesteps:
+        steps = steps or self.cfg.inference_steps
+        if self.sampler.num_inference_steps != steps:
+            self.sampler.set_timesteps(steps)
+        for tau in self.sampler.timesteps:  # DDIM's step reads only the schedule: safe to share
             t = torch.full((b,), int(tau), device=perceptual.device, dtype=torch.long)
             eps = self.predict_noise(x, t, perceptual, cognitive, scale)
-            x = sampler.step(eps, tau, x, eta=0.0).prev_sample
+            x = self.sampler.step(eps, tau, x, eta=0.0).prev_sample
         return x.clamp(-1.0, 1.0)

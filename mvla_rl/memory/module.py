@@ -47,9 +47,13 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
         ]
         self.in_keys = [P, C, "is_init", *self.state_keys]
         self.out_keys = [P_MEM, C_MEM, *[("next", *k) for k in self.state_keys]]
+        self._spec = self._make_primer()
 
     def primer(self) -> Composite:
         """The state's spec per environment, for ``TensorDictPrimer`` (zeros = empty bank)."""
+        return self._spec.clone()
+
+    def _make_primer(self) -> Composite:
         cap = self.cfg.length
         spec = {"step": Unbounded((1,), dtype=torch.int64)}
         for s in self.streams:
@@ -63,7 +67,7 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
         return self.primer()["memory"].zero().expand(*batch).clone().to(device)
 
     def _check(self, memory: TensorDictBase) -> None:
-        expected = self.primer()["memory"]
+        expected = self._spec["memory"]
         batch = memory.batch_size
         for key, spec in expected.items():
             value = memory.get(key, None)
@@ -87,7 +91,7 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
             entries, times, valid = bank.clear(
                 entries, memory[f"{s}_time"], memory[f"{s}_valid"], is_init.view(-1)
             )
-            fused, _ = self.stream[s](out[s], entries, times, valid)
+            fused = self.stream[s](out[s], entries, times, valid)
             written = fused if self.cfg.write == "fused" else out[s]
             entries, times, valid = bank.write(
                 entries,

@@ -40,18 +40,17 @@ class RetrievalLayer(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width))
         self.norm2 = nn.LayerNorm(width)
 
-    def forward(self, q: Tensor, k: Tensor, v: Tensor, ignore: Tensor) -> tuple[Tensor, Tensor]:
-        h, weights = self.attn(q, k, v, key_padding_mask=ignore, need_weights=True, average_attn_weights=True)
-        q = self.norm1(q + h)
-        return self.norm2(q + self.ffn(q)), weights
+    def forward(self, q: Tensor, k: Tensor, v: Tensor, ignore: Tensor) -> Tensor:
+        q = self.norm1(q + self.attn(q, k, v, key_padding_mask=ignore, need_weights=False)[0])
+        return self.norm2(q + self.ffn(q))
 
 
 class MemoryStream(nn.Module):
     """Retrieval over one stream's bank, then fusion with the current tokens.
 
     ``forward(x [B, N, D], entries [B, L, N, D], times [B, L], valid [B, L])`` returns
-    the memory-augmented tokens [B, N, D] and the last layer's attention [B, N, L * N].
-    An empty bank retrieves the current tokens.
+    the memory-augmented tokens [B, N, D]. An empty bank retrieves the current tokens,
+    so both fusions then return them unchanged.
     """
 
     def __init__(self, width: int, layers: int, heads: int, fusion: str, timestep_encoding: bool):
@@ -66,7 +65,7 @@ class MemoryStream(nn.Module):
             nn.init.normal_(self.gate.weight, std=1e-3)
             nn.init.zeros_(self.gate.bias)
 
-    def forward(self, x: Tensor, entries: Tensor, times: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(self, x: Tensor, entries: Tensor, times: Tensor, valid: Tensor) -> Tensor:
         b, cap, n, d = entries.shape
         values = entries.flatten(1, 2)
         keys = values
@@ -79,9 +78,9 @@ class MemoryStream(nn.Module):
         ignore = ignore & ~(empty[:, None] & first)  # an empty bank attends to one slot; replaced below
         h = x
         for layer in self.layers:
-            h, weights = layer(h, keys, values, ignore)
+            h = layer(h, keys, values, ignore)
         retrieved = torch.where(empty[:, None, None], x, h)
-        if self.fusion == "add":
-            return x + retrieved, weights
+        if self.fusion == "add":  # nothing to add from an empty bank
+            return x + torch.where(empty[:, None, None], torch.zeros_like(h), h)
         g = torch.sigmoid(self.gate(torch.cat([x, retrieved], -1)))
-        return g * retrieved + (1 - g) * x, weights
+        return g * retrieved + (1 - g) * x
