@@ -26,6 +26,7 @@ from omegaconf import DictConfig
 import envs
 from envs.scene import SUBSTEPS, build_model
 from mvla_rl.data import DemoConfig, collect_demos
+from mvla_rl.data.atomic import write_json
 
 
 def bare_loop(task: str, image_size: int, steps: int) -> float:
@@ -103,10 +104,8 @@ def main(cfg: DictConfig) -> None:
             f"({best['batched_vs_bare']:.0%}), ParallelEnv {cfg.workers}x{cfg.batch} {best['parallel']:6.0f} "
             f"({best['parallel_per_core']:.0f}/core) | collect {best['collect_fps']:5.0f} frames/s  [steps/s]"
         )
-    out = Path(cfg.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=1))
-    print(f"wrote {out}")
+    write_json(Path(cfg.out), results)
+    print(f"wrote {cfg.out}")
 
 
 if __name__ == "__main__":

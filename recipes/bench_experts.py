@@ -5,7 +5,6 @@ python recipes/bench_experts.py            # 200 seeds per task
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -17,6 +16,7 @@ from tensordict import TensorDict
 
 import envs
 from mvla_rl.data import episode_seed
+from mvla_rl.data.atomic import write_json
 
 
 def success_rate(task: str, seeds: list[int], batch: int, memoryless: bool) -> tuple[float, float]:
@@ -60,10 +60,8 @@ def main(cfg: DictConfig) -> None:
             else ""
         )
         print(f"{task:20s} expert {rate:6.1%} score {score:5.1f}{extra}  [{row['seconds']:.0f}s]", flush=True)
-    out = Path(cfg.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=1))
-    print(f"wrote {out}")
+    write_json(Path(cfg.out), results)
+    print(f"wrote {cfg.out}")
 
 
 if __name__ == "__main__":

@@ -11,7 +11,6 @@ Rounds alternate between the variants; the median round is kept. Writes JSON.
 
 from __future__ import annotations
 
-import json
 import statistics
 import time
 from pathlib import Path
@@ -22,6 +21,7 @@ from omegaconf import DictConfig
 from tensordict import NonTensorStack, TensorDict
 
 from mvla_rl import MemoryVLAPolicy, PolicyConfig
+from mvla_rl.data.atomic import write_json
 
 
 def inputs(policy: MemoryVLAPolicy, batch: int, step: int) -> TensorDict:
@@ -115,10 +115,8 @@ def main(cfg: DictConfig) -> None:
             f"last-16-frames network {ms['history16']:.1f} ms ({row['history16_over_reactive']:.2f}x)",
             flush=True,
         )
-    out = Path(cfg.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=1))
-    print(f"wrote {out}")
+    write_json(Path(cfg.out), results)
+    print(f"wrote {cfg.out}")
 
 
 if __name__ == "__main__":

@@ -177,3 +177,12 @@ def test_two_cameras_give_twice_the_perceptual_tokens_and_run_in_the_env():
     assert p.shape[1] == 2 * p1.shape[1]
     traj = env.rollout(2, policy)
     assert traj["memory", "perceptual"].shape[-2] == 2 * p1.shape[1]
+
+
+def test_non_finite_memory_is_a_clear_error():
+    policy = tiny_policy()
+    td = obs(_images(0), ["a", "b"], [False, False])
+    td.update(policy.initial_state((2,)))
+    td["memory", "cognitive"][1, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="memory state 'cognitive' has non-finite values"):
+        policy(td)

@@ -19,6 +19,8 @@ def tmp_path(path: Path) -> Path:
 
 def write_json(path: Path, data: Any) -> None:
     """Write JSON so that ``path`` holds either the old or the whole new content."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = tmp_path(path)
     with open(tmp, "w") as f:
         json.dump(data, f, indent=1, sort_keys=True)

@@ -78,6 +78,8 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
                     f"memory state {key!r} has shape {tuple(value.shape)}, this policy's memory "
                     f"expects {(*batch, *spec.shape)} (length={self.cfg.length}, streams={self.cfg.streams})"
                 )
+            if value.is_floating_point() and not torch.isfinite(value).all():
+                raise ValueError(f"memory state {key!r} has non-finite values")
 
     def step(
         self, p: Tensor, c: Tensor, memory: TensorDictBase, is_init: Tensor
