@@ -11,7 +11,7 @@ from torchrl.envs.utils import check_env_specs
 import envs
 
 
-@pytest.mark.parametrize("task", ["ShellGameTouch", "InterceptSlow", "ConveyorPickMid"])
+@pytest.mark.parametrize("task", envs.TASKS)
 def test_specs_single_and_batched(task):
     check_env_specs(envs.make(task))
     check_env_specs(envs.make(task, num_envs=3, num_workers=0))
