@@ -54,10 +54,24 @@ def bare_loop(task: str, image_size: int, steps: int) -> float:
 
 
 def torchrl_rate(env, steps: int, scenes: int) -> float:
+    """``env.rollout`` with random actions: stepping plus stacking the trajectory."""
     env.set_seed(0)
     env.rollout(5, break_when_any_done=False)  # warm up (worker start, first render)
     start = time.perf_counter()
     env.rollout(steps, break_when_any_done=False)
+    return steps * scenes / (time.perf_counter() - start)
+
+
+def step_loop_rate(env, steps: int, scenes: int) -> float:
+    """A ``step_and_maybe_reset`` loop with random actions, as a collector steps an env
+    (without ``rollout``'s stacking of the whole trajectory at the end)."""
+    env.set_seed(0)
+    td = env.reset()
+    actions = env.action_spec.rand(torch.Size([steps]))
+    start = time.perf_counter()
+    for t in range(steps):
+        td.set("action", actions[t])
+        _, td = env.step_and_maybe_reset(td)
     return steps * scenes / (time.perf_counter() - start)
 
 
@@ -85,15 +99,18 @@ def main(cfg: DictConfig) -> None:
         parallel = envs.make(
             task, num_envs=cfg.batch * cfg.workers, num_workers=cfg.workers, image_size=cfg.image_size
         )
-        best = {"bare": 0.0, "single": 0.0, "batched": 0.0, "parallel": 0.0}
+        best = {"bare": 0.0, "single": 0.0, "batched": 0.0, "batched_loop": 0.0, "parallel": 0.0}
         for _ in range(cfg.repeats):
             best["bare"] = max(best["bare"], bare_loop(task, cfg.image_size, cfg.steps))
             best["single"] = max(best["single"], torchrl_rate(single, cfg.steps, 1))
             best["batched"] = max(best["batched"], torchrl_rate(batched, cfg.steps // cfg.batch, cfg.batch))
+            loop = step_loop_rate(batched, cfg.steps // cfg.batch, cfg.batch)
+            best["batched_loop"] = max(best["batched_loop"], loop)
             n = cfg.batch * cfg.workers
             best["parallel"] = max(best["parallel"], torchrl_rate(parallel, cfg.steps // cfg.batch, n))
         parallel.close()
         best["batched_vs_bare"] = best["batched"] / best["bare"]
+        best["batched_loop_vs_bare"] = best["batched_loop"] / best["bare"]
         best["single_vs_bare"] = best["single"] / best["bare"]
         best["parallel_per_core"] = best["parallel"] / cfg.workers
         best["collect_fps"] = collection_rate(task, cfg.collect_episodes, cfg.workers, cfg.image_size)
@@ -101,7 +118,9 @@ def main(cfg: DictConfig) -> None:
         print(
             f"{task:18s} bare {best['bare']:7.0f} | torchrl: 1 env {best['single']:6.0f} "
             f"({best['single_vs_bare']:.0%}), {cfg.batch} in 1 proc {best['batched']:6.0f} "
-            f"({best['batched_vs_bare']:.0%}), ParallelEnv {cfg.workers}x{cfg.batch} {best['parallel']:6.0f} "
+            f"({best['batched_vs_bare']:.0%}; step loop {best['batched_loop']:.0f}, "
+            f"{best['batched_loop_vs_bare']:.0%}), "
+            f"ParallelEnv {cfg.workers}x{cfg.batch} {best['parallel']:6.0f} "
             f"({best['parallel_per_core']:.0f}/core) | collect {best['collect_fps']:5.0f} frames/s  [steps/s]"
         )
     write_json(Path(cfg.out), results)
