@@ -1,0 +1,54 @@
+"""Imagination former and memory-guided integration, on hand-made latents."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from mvla_rl.imagination import ImaginationFormer, MemoryGuidedIntegration
+
+
+def test_former_attends_per_step_then_mixes_steps():
+    torch.manual_seed(0)
+    former = ImaginationFormer(horizon=3, queries=2, width=16, heads=2).eval()
+    z = torch.randn(2, 3, 5, 16)
+    out = former(z)
+    assert out.shape == (2, 3, 2, 16)
+    # spatial attention is over a step's tokens: their order within a step does not matter
+    torch.testing.assert_close(former(z[:, :, torch.randperm(5)]), out)
+    # temporal attention mixes steps: changing the last imagined step changes the first step's output
+    z2 = z.clone()
+    z2[:, 2] += 1.0
+    assert not torch.allclose(former(z2)[:, 0], out[:, 0])
+    # and the batch rows stay independent
+    torch.testing.assert_close(former(z2)[1:], former(torch.cat([z[:1], z2[1:]]))[1:])
+    with pytest.raises(ValueError, match="expected 3 imagined steps"):
+        former(torch.randn(1, 4, 5, 16))
+
+
+def test_temporal_embedding_tells_the_steps_apart():
+    torch.manual_seed(0)
+    former = ImaginationFormer(horizon=2, queries=1, width=8, heads=2).eval()
+    with torch.no_grad():
+        former.queries.copy_(former.queries[:1].expand(2, -1, -1))  # the same query for both steps
+    same = torch.randn(1, 1, 4, 8).expand(1, 2, 4, 8)  # both steps imagine the same tokens
+    out = former(same)
+    assert not torch.allclose(out[:, 0], out[:, 1])  # only e_time differs between them
+
+
+def test_integration_gate_and_add_follow_the_equations():
+    torch.manual_seed(0)
+    p, z = torch.randn(2, 6, 16), torch.randn(2, 3, 4, 16)
+    gated = MemoryGuidedIntegration(16, 2)
+    with torch.no_grad():
+        for layer in (gated.gate[0], gated.gate[2]):
+            layer.weight.zero_()
+    h = gated.imagined(p, z)
+    torch.testing.assert_close(gated(p, z), 0.5 * p + 0.5 * h)  # g = sigmoid(0)
+    add = MemoryGuidedIntegration(16, 2, mode="add")
+    torch.testing.assert_close(add(p, z), p + add.imagined(p, z))
+    # the imagined tokens are a set for cross-attention: their order does not matter
+    perm = z.flatten(1, 2)[:, torch.randperm(12)].reshape(2, 3, 4, 16)
+    torch.testing.assert_close(gated(p, perm), gated(p, z))
+    with pytest.raises(ValueError, match="unknown integration"):
+        MemoryGuidedIntegration(16, 2, mode="concat")
