@@ -199,18 +199,16 @@ class TaskEnv(gym.Env):
         image_size: int = 64,
         wrist_camera: bool = False,
         render_mode: str | None = "rgb_array",
-        model: mujoco.MjModel | None = None,
-        renderer: mujoco.Renderer | None = None,
         instruction_format: str = "text",
     ):
         if instruction_format not in ("text", "bytes"):
             raise ValueError(f"instruction_format must be 'text' or 'bytes', got {instruction_format!r}")
         self.instruction_format = instruction_format
         self.image_size = check_image_size(image_size)
-        self.sim = TaskSim(task, model)
+        self.sim = TaskSim(task)
         self.wrist_camera = wrist_camera
         self.render_mode = render_mode
-        self._renderer = renderer
+        self._renderer: mujoco.Renderer | None = None
         n = self.image_size
         spaces = {
             "image": gym.spaces.Box(0, 255, (n, n, 3), np.uint8),

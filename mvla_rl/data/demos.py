@@ -21,7 +21,6 @@ from __future__ import annotations
 import hashlib
 import json
 import multiprocessing as mp
-import shutil
 import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -254,7 +253,3 @@ class DemoDataset:
                 h.update(p.read_bytes())
         h.update((self.path / "card.json").read_bytes())
         return h.hexdigest()
-
-
-def remove_dataset(path: str | Path) -> None:
-    shutil.rmtree(path, ignore_errors=True)
