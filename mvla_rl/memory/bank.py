@@ -15,7 +15,8 @@ from torch import Tensor
 def adjacent_similarity(entries: Tensor) -> Tensor:
     """Cosine similarity of temporally adjacent entries [B, M, N, D] -> [B, M - 1]
     (per token over channels, averaged over the N tokens)."""
-    return F.cosine_similarity(entries[:, :-1], entries[:, 1:], dim=-1).mean(-1)
+    unit = F.normalize(entries, dim=-1)
+    return (unit[:, :-1] * unit[:, 1:]).sum(-1).mean(-1)
 
 
 def write(
@@ -34,40 +35,42 @@ def write(
     the later one dropped (the merged timestep is the earlier one, or the mean);
     ``fifo``: the oldest entry is dropped. Capacity is never exceeded.
     """
+    if consolidation not in ("merge", "fifo"):
+        raise ValueError(f"unknown consolidation {consolidation!r}: use 'merge' or 'fifo'")
     b, cap = valid.shape
     new = new.detach().to(entries.dtype)
-    t = t.to(times.dtype)
+    t = t.to(times.dtype).view(b, 1)
     slots = torch.arange(cap, device=valid.device).expand(b, cap)
-    count = valid.sum(-1)
-    full = (count >= cap).view(b, 1)
+    count = valid.sum(-1, keepdim=True)
+    full = count >= cap
+    all_full, none_full = bool(full.all()), not bool(full.any())  # the common cases compute one branch
 
-    at = slots == count.view(b, 1)
-    grown = torch.where(at[..., None, None], new[:, None], entries)
-    grown_t = torch.where(at, t.view(b, 1), times)
-    grown_valid = slots <= count.view(b, 1)
+    if not all_full:
+        at = slots == count
+        grown = torch.where(at[..., None, None], new[:, None], entries)
+        grown_t = torch.where(at, t, times)
+        grown_valid = slots <= count
+        if none_full:
+            return grown, grown_t, grown_valid
 
     ext = torch.cat([entries, new[:, None]], 1)
-    ext_t = torch.cat([times, t.view(b, 1)], 1)
+    ext_t = torch.cat([times, t], 1)
     if consolidation == "fifo":
         kept, kept_t = ext[:, 1:], ext_t[:, 1:]
-    elif consolidation == "merge":
-        i = adjacent_similarity(ext).argmax(-1).view(b, 1)  # merge slots i and i + 1
+    else:
+        i = adjacent_similarity(ext).argmax(-1, keepdim=True)  # merge slots i and i + 1
         src = slots + (slots > i).long()
         kept = torch.gather(ext, 1, src[..., None, None].expand(-1, -1, *ext.shape[2:]))
         kept_t = torch.gather(ext_t, 1, src)
         rows = torch.arange(b, device=ext.device)
-        merged = (ext[rows, i[:, 0]] + ext[rows, i[:, 0] + 1]) / 2
-        first, second = ext_t[rows, i[:, 0]], ext_t[rows, i[:, 0] + 1]
-        merged_t = first if merged_timestep == "earliest" else (first + second) / 2
-        kept = torch.where((slots == i)[..., None, None], merged[:, None], kept)
-        kept_t = torch.where(slots == i, merged_t.view(b, 1), kept_t)
-    else:
-        raise ValueError(f"unknown consolidation {consolidation!r}: use 'merge' or 'fifo'")
-
+        first, second = ext[rows, i[:, 0]], ext[rows, i[:, 0] + 1]
+        kept[rows, i[:, 0]] = (first + second) / 2
+        t_first, t_second = ext_t[rows, i[:, 0]], ext_t[rows, i[:, 0] + 1]
+        kept_t[rows, i[:, 0]] = t_first if merged_timestep == "earliest" else (t_first + t_second) / 2
+    if all_full:
+        return kept, kept_t, torch.ones_like(valid)
     out = torch.where(full[..., None, None], kept, grown)
-    out_t = torch.where(full, kept_t, grown_t)
-    out_valid = torch.where(full, torch.ones_like(valid), grown_valid)
-    return out, out_t, out_valid
+    return out, torch.where(full, kept_t, grown_t), torch.where(full, torch.ones_like(valid), grown_valid)
 
 
 def clear(entries: Tensor, times: Tensor, valid: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
