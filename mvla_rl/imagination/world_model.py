@@ -1,0 +1,202 @@
+"""The world model: current frame + instruction -> K future frames, by video diffusion.
+
+Stable-Video-Diffusion style, in the latent space of a small KL autoencoder (measured
+on this CPU: the same 1.3M-parameter spatio-temporal UNet takes ~22 ms per forward on
+8x8x4 latents vs ~146 ms on 32x32 pixels, 8 frames, batch 1). The UNet is diffusers'
+``UNetSpatioTemporalConditionModel``, the class real SVD weights load into. The current
+frame's latent is concatenated to every noisy future latent (SVD's image conditioning);
+the instruction, embedded byte by byte and averaged, is the cross-attention context.
+It predicts x0 (the paper adapts the world model with an x0-reconstruction loss).
+
+``features()`` runs partial denoising (1, 3 or 5 steps from seeded noise) and returns
+the multi-scale intermediate UNet features (mid block and every up block, read with
+forward hooks) of the last step: the input of the imagination FPN.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from diffusers import AutoencoderKL, DDIMScheduler, DDPMScheduler, UNetSpatioTemporalConditionModel
+from torch import Tensor, nn
+
+from mvla_rl.encoders.tokenizer import PAD, ByteTokenizer
+
+
+@dataclass
+class WorldModelConfig:
+    horizon: int = 4  # K imagined frames
+    image_size: int = 64
+    latent_channels: int = 4
+    vae_channels: tuple[int, ...] = (16, 32, 32, 32)  # three downsamplings: 64 -> 8
+    unet_channels: tuple[int, ...] = (32, 64)
+    text_width: int = 64
+    max_prompt_bytes: int = 96
+    train_steps: int = 100
+
+
+class LatentVideoWorldModel(nn.Module):
+    def __init__(self, cfg: WorldModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        n = len(cfg.vae_channels)
+        self.vae = AutoencoderKL(
+            in_channels=3,
+            out_channels=3,
+            down_block_types=("DownEncoderBlock2D",) * n,
+            up_block_types=("UpDecoderBlock2D",) * n,
+            block_out_channels=cfg.vae_channels,
+            latent_channels=cfg.latent_channels,
+            norm_num_groups=8,
+            sample_size=cfg.image_size,
+        )
+        self.latent_size = cfg.image_size // 2 ** (n - 1)
+        heads = tuple(max(c // 16, 1) for c in cfg.unet_channels)
+        self.unet = UNetSpatioTemporalConditionModel(
+            sample_size=self.latent_size,
+            in_channels=2 * cfg.latent_channels,
+            out_channels=cfg.latent_channels,
+            down_block_types=("CrossAttnDownBlockSpatioTemporal",)
+            + ("DownBlockSpatioTemporal",) * (len(heads) - 1),
+            up_block_types=("UpBlockSpatioTemporal",) * (len(heads) - 1)
+            + ("CrossAttnUpBlockSpatioTemporal",),
+            block_out_channels=cfg.unet_channels,
+            layers_per_block=1,
+            cross_attention_dim=cfg.text_width,
+            transformer_layers_per_block=1,
+            num_attention_heads=heads,
+            addition_time_embed_dim=16,
+            projection_class_embeddings_input_dim=48,
+            num_frames=cfg.horizon,
+        )
+        self.tokenizer = ByteTokenizer(cfg.max_prompt_bytes)
+        self.text = nn.Embedding(self.tokenizer.vocab_size, cfg.text_width)
+        schedule = {
+            "num_train_timesteps": cfg.train_steps,
+            "beta_schedule": "squaredcos_cap_v2",
+            "prediction_type": "sample",
+        }
+        self.scheduler = DDPMScheduler(**schedule)
+        self.sampler = DDIMScheduler(**schedule, clip_sample=False)
+        self.feature_channels = [cfg.unet_channels[-1], *reversed(cfg.unet_channels)]  # mid, then up blocks
+
+    # ---- pieces -------------------------------------------------------------------------
+    def encode(self, frames: Tensor) -> Tensor:
+        """uint8 [..., 3, H, W] -> latents [..., C, h, w] (the posterior mean, scaled)."""
+        lead = frames.shape[:-3]
+        x = frames.reshape(-1, *frames.shape[-3:]).float() / 127.5 - 1
+        z = self.vae.encode(x).latent_dist.mean * self.vae.config.scaling_factor
+        return z.reshape(*lead, *z.shape[1:])
+
+    def decode(self, latents: Tensor) -> Tensor:
+        """latents [..., C, h, w] -> images float [..., 3, H, W] in [0, 1]."""
+        lead = latents.shape[:-3]
+        x = self.vae.decode(latents.reshape(-1, *latents.shape[-3:]) / self.vae.config.scaling_factor).sample
+        return ((x.clamp(-1, 1) + 1) / 2).reshape(*lead, *x.shape[1:])
+
+    def context(self, instructions: list[str]) -> Tensor:
+        ids, _ = self.tokenizer.encode(instructions)
+        ids = ids.to(self.text.weight.device)
+        keep = (ids != PAD).float()[..., None]
+        return ((self.text(ids) * keep).sum(1) / keep.sum(1)).unsqueeze(1)  # [B, 1, text_width]
+
+    def _unet(self, noisy: Tensor, tau: Tensor, current: Tensor, context: Tensor) -> Tensor:
+        cond = current[:, None].expand(-1, noisy.shape[1], -1, -1, -1)
+        ids = torch.zeros(noisy.shape[0], 3, device=noisy.device)
+        return self.unet(torch.cat([noisy, cond], 2), tau, context, ids).sample
+
+    # ---- training -------------------------------------------------------------------------
+    def vae_loss(self, frames: Tensor) -> Tensor:
+        """Autoencoder reconstruction (+ a small KL) on uint8 frames [..., 3, H, W]."""
+        x = frames.reshape(-1, *frames.shape[-3:]).float() / 127.5 - 1
+        post = self.vae.encode(x).latent_dist
+        recon = self.vae.decode(post.sample()).sample
+        return F.mse_loss(recon, x) + 1e-6 * post.kl().mean()
+
+    def loss(self, current: Tensor, future: Tensor, instructions: list[str]) -> Tensor:
+        """x0-reconstruction loss: current uint8 [B, 3, H, W], future uint8 [B, K, 3, H, W]."""
+        with torch.no_grad():
+            z0, zc = self.encode(future), self.encode(current)
+        noise = torch.randn_like(z0)
+        tau = torch.randint(0, self.cfg.train_steps, (z0.shape[0],), device=z0.device)
+        noisy = self.scheduler.add_noise(z0, noise, tau)
+        return F.mse_loss(self._unet(noisy, tau, zc, self.context(instructions)), z0)
+
+    # ---- imagination ----------------------------------------------------------------------
+    def _denoise(
+        self, current: Tensor, instructions: list[str], steps: int, generator: torch.Generator | None
+    ) -> Tensor:
+        zc, ctx = self.encode(current), self.context(instructions)
+        b = zc.shape[0]
+        x = torch.randn((b, self.cfg.horizon, *zc.shape[1:]), generator=generator, device=zc.device)
+        self.sampler.set_timesteps(steps)
+        x0 = x
+        for tau in self.sampler.timesteps:
+            x0 = self._unet(x, torch.full((b,), int(tau), device=x.device), zc, ctx)
+            x = self.sampler.step(x0, tau, x, eta=0.0).prev_sample
+        return x0
+
+    @torch.no_grad()
+    def imagine(
+        self,
+        current: Tensor,
+        instructions: list[str],
+        steps: int = 10,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """Imagined future frames float [B, K, 3, H, W] in [0, 1] after ``steps`` denoising steps."""
+        return self.decode(self._denoise(current, instructions, steps, generator))
+
+    def features(
+        self,
+        current: Tensor,
+        instructions: list[str],
+        steps: int = 1,
+        generator: torch.Generator | None = None,
+    ) -> list[Tensor]:
+        """Multi-scale UNet features of the last of ``steps`` denoising steps, coarse to fine,
+        each [B, K, C_s, H_s, W_s]."""
+        captured: list[Tensor] = []
+
+        def grab(module, args, out):
+            captured.append(out if torch.is_tensor(out) else out[0])
+
+        blocks = [self.unet.mid_block, *self.unet.up_blocks]
+        hooks = [blk.register_forward_hook(grab) for blk in blocks]
+        try:
+            self._denoise(current, instructions, steps, generator)
+        finally:
+            for h in hooks:
+                h.remove()
+        last = captured[-len(blocks) :]
+        b, k = current.shape[0], self.cfg.horizon
+        return [f.reshape(b, k, *f.shape[1:]) for f in last]
+
+
+class FeaturePyramid(nn.Module):
+    """FPN over coarse-to-fine features [B, K, C_s, H_s, W_s] -> tokens [B, K, N_z, d].
+
+    1x1 lateral convs to ``width``, top-down (upsample the coarser map and add), then the
+    finest map is average-pooled to a sqrt(N_z) x sqrt(N_z) grid of tokens.
+    """
+
+    def __init__(self, in_channels: list[int], width: int, tokens: int):
+        super().__init__()
+        side = int(tokens**0.5)
+        if side * side != tokens:
+            raise ValueError(f"tokens={tokens} must be a square number")
+        self.side = side
+        self.lateral = nn.ModuleList(nn.Conv2d(c, width, 1) for c in in_channels)
+        self.smooth = nn.Conv2d(width, width, 3, padding=1)
+        self.norm = nn.LayerNorm(width)
+
+    def forward(self, features: list[Tensor]) -> Tensor:
+        b, k = features[0].shape[:2]
+        x = None
+        for lateral, f in zip(self.lateral, features, strict=True):
+            y = lateral(f.flatten(0, 1))
+            x = y if x is None else y + F.interpolate(x, size=y.shape[-2:], mode="nearest")
+        x = F.adaptive_avg_pool2d(self.smooth(x), self.side)
+        return self.norm(x.flatten(2).transpose(1, 2)).reshape(b, k, self.side * self.side, -1)
