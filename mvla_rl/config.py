@@ -67,6 +67,26 @@ class MemoryConfig:
 
 
 @dataclass
+class ImaginationConfig:
+    """MemoryVLA++ latent imagination (paper Sec. III-D) and its Table VIII switches."""
+
+    enabled: bool = False
+    horizon: int = 4  # K imagined steps
+    denoise_steps: int = 1  # partial denoising: 1, 3 or 5
+    tokens: int = 16  # N_z latent tokens per imagined step (FPN output)
+    queries: int = 8  # N_q former queries per step
+    heads: int = 4
+    refresh: int = 1  # run the world model every n policy calls, reuse the carried latents between
+    integration: Literal["mem_guided", "add"] = "mem_guided"
+    trainable_world_model: bool = False  # the paper freezes it
+    noise_seed: int = 0  # fixed noise: a frame's features never change (cacheable)
+    latent_channels: int = 4
+    vae_channels: tuple[int, ...] = (16, 32, 32, 32)
+    unet_channels: tuple[int, ...] = (32, 64)  # multiples of 32 (the SVD UNet's GroupNorm)
+    text_width: int = 64
+
+
+@dataclass
 class ActionConfig:
     """DiT diffusion action expert with classifier-free guidance."""
 
@@ -99,6 +119,7 @@ class PolicyConfig:
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     cognition: CognitionConfig = field(default_factory=CognitionConfig)
     memory: MemoryConfig = field(default_factory=MemoryConfig)
+    imagination: ImaginationConfig = field(default_factory=ImaginationConfig)
     action: ActionConfig = field(default_factory=ActionConfig)
     execution: ExecutionConfig = field(default_factory=ExecutionConfig)
 
@@ -108,10 +129,18 @@ class PolicyConfig:
         return cls.from_dict(overrides)
 
     @classmethod
+    def memoryvla_pp(cls, **overrides: Any) -> PolicyConfig:
+        """Memory and latent imagination on (the paper's MemoryVLA++)."""
+        cfg = cls.from_dict(overrides)
+        cfg.imagination.enabled = True
+        return cfg
+
+    @classmethod
     def reactive(cls, **overrides: Any) -> PolicyConfig:
         """The same network without the memory bank (the CogACT-like baseline)."""
         cfg = cls.from_dict(overrides)
         cfg.memory.enabled = False
+        cfg.imagination.enabled = False
         return cfg
 
     def to_dict(self) -> dict[str, Any]:
@@ -128,8 +157,9 @@ class PolicyConfig:
             unknown = set(given) - names
             if unknown:
                 raise ValueError(f"unknown {f.name} config keys: {sorted(unknown)}")
-            if "cameras" in given:
-                given["cameras"] = tuple(given["cameras"])
+            for key in ("cameras", "vae_channels", "unet_channels"):
+                if key in given:
+                    given[key] = tuple(given[key])
             kwargs[f.name] = sub_cls(**given)
         unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
         if unknown:

@@ -1,6 +1,7 @@
 """MemoryVLAPolicy: the whole flow of one policy call, as a TensorDict module.
 
     images + instruction --encoder--> p, c --memory (reads "memory")--> p~, c~
+      --imagination (reads "imagination"; MemoryVLA++)--> p_bar
       --diffusion expert--> ("vla_action", "chunk") --execution--> action
 
 Recurrent state (the memory bank, the chunk history) is read at the root and written
@@ -29,6 +30,7 @@ from torchrl.envs import InitTracker, TensorDictPrimer, Transform
 from mvla_rl.action import ActionNormalizer, ChunkExecutor, DiffusionActionExpert
 from mvla_rl.config import PolicyConfig
 from mvla_rl.encoders import VisionLanguageCognition
+from mvla_rl.imagination.module import LatentImagination
 from mvla_rl.memory import PerceptualCognitiveMemory
 
 CHUNK_KEY = ("vla_action", "chunk")
@@ -73,11 +75,17 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         self.memory = (
             PerceptualCognitiveMemory(config.memory, n_tokens, pw, cw) if config.memory.enabled else None
         )
+        self.imagination = (
+            LatentImagination(config.imagination, config.vision.image_size, pw)
+            if config.imagination.enabled
+            else None
+        )
         self.expert = DiffusionActionExpert(config.action, cw, pw)
         self.normalizer = ActionNormalizer(config.action.action_dim)
         self.executor = ChunkExecutor(config.execution, config.action.chunk, config.action.action_dim)
         self.image_keys = [("observation", cam) for cam in config.vision.cameras]
         state = (self.memory.state_keys if self.memory else []) + self.executor.state_keys
+        state += self.imagination.state_keys if self.imagination else []
         self.in_keys = [*self.image_keys, "language_instruction", "is_init", *state]
         self.out_keys = ["action", CHUNK_KEY, *[("next", *k) for k in state]]
         self.seed = seed
@@ -129,6 +137,13 @@ class MemoryVLAPolicy(TensorDictModuleBase):
                 new_memory = torch.where(need, new_memory, memory)
             tensordict.set(("next", "memory"), new_memory.reshape(batch))
             p, c = p_mem, c_mem
+        if self.imagination is not None:
+            state = tensordict.get("imagination", None)
+            state = self.imagination.empty(batch) if state is None else state
+            texts = instructions_of(tensordict, flat)
+            image = self._images(tensordict, batch)[0]
+            p, new_imagination, _ = self.imagination.step(p, image, texts, state.reshape(flat), is_init)
+            tensordict.set(("next", "imagination"), new_imagination.reshape(batch))
         chunk = self.normalizer.unnormalize(self.expert.sample(p, c, self._generator(p.device)))
         action, new_exec = self.executor.step(exec_state, chunk, is_init, need)
         if not torch.isfinite(action).all():
@@ -159,6 +174,10 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             self.memory._check(start)
             p, c, final = self.memory.sequence(p.view(b, t, *p.shape[1:]), c.view(b, t, -1), is_init, start)
             p, c = p.flatten(0, 1), c.flatten(0, 1)
+        if self.imagination is not None:  # every frame imagines (refresh 1) in training
+            image = self._images(batch, (b, t))[0]
+            z = self.imagination.imagine(image, instructions_of(batch, b * t))
+            p = self.imagination.integration(p, z)
         target = self.normalizer.normalize(batch.get(CHUNK_KEY)).flatten(0, 1)
         pad = batch.get("action_is_pad", None)
         pad = pad.flatten(0, 1) if pad is not None else None
@@ -169,6 +188,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         spec = self.executor.primer()
         if self.memory is not None:
             spec.update(self.memory.primer())
+        if self.imagination is not None:
+            spec.update(self.imagination.primer())
         return spec
 
     def env_transforms(self) -> list[Transform]:
@@ -232,4 +253,9 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         }
         if self.memory is not None:
             parts["memory (retrieval + gates)"] = self.memory
+        if self.imagination is not None:
+            parts["world model (frozen)"] = self.imagination.world_model
+            parts["imagination FPN + former + integration"] = nn.ModuleList(
+                [self.imagination.fpn, self.imagination.former, self.imagination.integration]
+            )
         return {k: sum(p.numel() for p in m.parameters()) for k, m in parts.items()}

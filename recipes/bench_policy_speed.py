@@ -5,7 +5,8 @@
 (1) reactive vs MemoryVLA at batch 1 and 8 (a full bank of L = 16 entries);
 (2) MemoryVLA at episode step 1000 vs step 16 (the bank is bounded, so the same cost);
 (3) for contrast, the same network fed the last 16 frames instead of a memory bank
-(the encoder runs on 16 frames and the expert attends to all their perceptual tokens).
+(the encoder runs on 16 frames and the expert attends to all their perceptual tokens);
+(4) MemoryVLA++ (imagination on) with the world model run every call and every 4th.
 Rounds alternate between the variants; the median round is kept. Writes JSON.
 """
 
@@ -59,6 +60,14 @@ def history_call(policy: MemoryVLAPolicy, frames: torch.Tensor, texts: list[str]
     return policy.expert.sample(p, c)
 
 
+def call(policy: MemoryVLAPolicy, td: TensorDict) -> None:
+    """One policy call; the imagination state is carried to the next call (so that the
+    refresh interval acts), the memory bank stays full and fixed."""
+    out = policy(td.clone())
+    if ("next", "imagination") in out.keys(True):
+        td.set("imagination", out["next", "imagination"])
+
+
 def timed(fn, calls: int) -> float:
     fn()
     start = time.perf_counter()
@@ -74,6 +83,10 @@ def main(cfg: DictConfig) -> None:
     policies = {
         "reactive": MemoryVLAPolicy(PolicyConfig.reactive()).eval(),
         "memoryvla": MemoryVLAPolicy(PolicyConfig.memoryvla()).eval(),
+        "memoryvla_pp": MemoryVLAPolicy(PolicyConfig.memoryvla_pp()).eval(),
+        "memoryvla_pp_refresh4": MemoryVLAPolicy(
+            PolicyConfig.memoryvla_pp(imagination={"refresh": 4})
+        ).eval(),
     }
     results: dict = {
         "threads": cfg.threads,
@@ -84,6 +97,11 @@ def main(cfg: DictConfig) -> None:
             "reactive": (policies["reactive"], inputs(policies["reactive"], batch, 16)),
             "memoryvla_step16": (policies["memoryvla"], inputs(policies["memoryvla"], batch, 16)),
             "memoryvla_step1000": (policies["memoryvla"], inputs(policies["memoryvla"], batch, 1000)),
+            "memoryvla_pp": (policies["memoryvla_pp"], inputs(policies["memoryvla_pp"], batch, 16)),
+            "memoryvla_pp_refresh4": (
+                policies["memoryvla_pp_refresh4"],
+                inputs(policies["memoryvla_pp_refresh4"], batch, 16),
+            ),
         }
         n = policies["reactive"].config.vision.image_size
         frames = torch.randint(0, 256, (batch, 16, 3, n, n), dtype=torch.uint8)
@@ -92,7 +110,7 @@ def main(cfg: DictConfig) -> None:
         with torch.no_grad():
             for _ in range(cfg.repeats):
                 for name, (policy, td) in cases.items():
-                    rounds[name].append(timed(lambda p=policy, t=td: p(t.clone()), cfg.calls))
+                    rounds[name].append(timed(lambda p=policy, t=td: call(p, t), cfg.calls))
                 rounds["history16"].append(
                     timed(
                         lambda f=frames, t=texts: history_call(policies["reactive"], f, t),
@@ -107,12 +125,16 @@ def main(cfg: DictConfig) -> None:
             "memory_over_reactive": ms["memoryvla_step16"] / ms["reactive"],
             "step1000_over_step16": ms["memoryvla_step1000"] / ms["memoryvla_step16"],
             "history16_over_reactive": ms["history16"] / ms["reactive"],
+            "pp_over_memoryvla": ms["memoryvla_pp"] / ms["memoryvla_step16"],
+            "pp_refresh4_over_memoryvla": ms["memoryvla_pp_refresh4"] / ms["memoryvla_step16"],
         }
         results[f"batch{batch}"] = row
         print(
             f"batch {batch}: reactive {ms['reactive']:.1f} ms | memory {ms['memoryvla_step16']:.1f} ms "
             f"({row['memory_over_reactive']:.3f}x) | step 1000 vs 16: {row['step1000_over_step16']:.3f}x | "
-            f"last-16-frames network {ms['history16']:.1f} ms ({row['history16_over_reactive']:.2f}x)",
+            f"last-16-frames network {ms['history16']:.1f} ms ({row['history16_over_reactive']:.2f}x) | "
+            f"MemoryVLA++ {ms['memoryvla_pp']:.1f} ms ({row['pp_over_memoryvla']:.2f}x of MemoryVLA), "
+            f"refresh 4: {ms['memoryvla_pp_refresh4']:.1f} ms ({row['pp_refresh4_over_memoryvla']:.2f}x)",
             flush=True,
         )
     write_json(Path(cfg.out), results)

@@ -52,3 +52,52 @@ def test_integration_gate_and_add_follow_the_equations():
     torch.testing.assert_close(gated(p, perm), gated(p, z))
     with pytest.raises(ValueError, match="unknown integration"):
         MemoryGuidedIntegration(16, 2, mode="concat")
+
+
+def _pp_policy(refresh: int):
+    from tests.policy_utils import tiny_policy
+
+    small = {
+        "vae_channels": (8, 16, 16),
+        "unet_channels": (32, 32),
+        "text_width": 16,
+        "heads": 2,
+        "queries": 2,
+    }
+    return tiny_policy(imagination={"enabled": True, "refresh": refresh, "horizon": 2, "tokens": 4, **small})
+
+
+def test_imagination_is_recurrent_state_refreshed_every_n_calls_and_on_reset():
+    from tests.policy_utils import obs
+
+    policy = _pp_policy(refresh=2)
+    calls = []
+    policy.imagination.world_model.unet.register_forward_hook(lambda m, a, o: calls.append(a[0].shape[0]))
+    frames = torch.randint(
+        0, 256, (5, 2, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(0)
+    )
+    td = obs(frames[0], ["push", "pull"], [True, True])
+    td.update(policy.initial_state((2,)))
+    ages, latents = [], []
+    for i in range(5):
+        td.set(("observation", "image"), frames[i])
+        td.set("is_init", torch.tensor([[i == 0], [i in (0, 3)]]))  # env 1 resets at call 3
+        out = policy(td.clone())
+        ages.append(out["next", "imagination", "age"].squeeze(-1).tolist())
+        latents.append(out["next", "imagination", "latents"])
+        td.update(out["next"].select("memory", "execution", "imagination"))
+    assert ages == [[1, 1], [2, 2], [1, 1], [2, 1], [1, 2]]
+    assert calls == [2, 2, 1, 1]  # rows refreshed per call: both, both, env 1 (reset), env 0
+    torch.testing.assert_close(latents[1], latents[0])  # carried between refreshes
+    assert not torch.allclose(latents[2][0], latents[1][0])
+
+
+def test_memoryvla_pp_trains_the_former_not_the_frozen_world_model():
+    from tests.test_policy_learning import _episode_batch
+
+    policy = _pp_policy(refresh=1).train()
+    loss, _ = policy.loss(_episode_batch(torch.tensor([0, 1])))
+    loss.backward()
+    assert all(p.grad is None for p in policy.imagination.world_model.parameters())
+    assert policy.imagination.former.queries.grad is not None
+    assert policy.imagination.integration.attn.in_proj_weight.grad.abs().sum() > 0
