@@ -105,11 +105,14 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             out.append(img.reshape(-1, 3, n, n))
         return out
 
+    def inputs(self, td: TensorDictBase) -> tuple[list[Tensor], list[str]]:
+        """Checked images (one flat uint8 [B*, 3, H, W] per camera) and instructions of ``td``."""
+        batch = tuple(td.batch_size)
+        return self._images(td, batch), instructions_of(td, int(torch.Size(batch).numel()))
+
     def encode(self, td: TensorDictBase) -> tuple[Tensor, Tensor]:
         """Perceptual [B*, N, d_p] and cognitive [B*, d_c] tokens of a flat view of ``td``."""
-        batch = tuple(td.batch_size)
-        flat = int(torch.Size(batch).numel())
-        return self.encoder(self._images(td, batch), instructions_of(td, flat))
+        return self.encoder(*self.inputs(td))
 
     def _generator(self, device: torch.device) -> torch.Generator | None:
         if self.seed is None:
@@ -126,7 +129,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         exec_state = exec_state.reshape(flat)
         need = self.executor.needs_chunk(exec_state, is_init)
 
-        p, c = self.encode(tensordict)
+        images, texts = self.inputs(tensordict)
+        p, c = self.encoder(images, texts)
         if self.memory is not None:
             memory = tensordict.get("memory", None)
             memory = self.memory.empty(batch, p.device) if memory is None else memory
@@ -140,9 +144,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         if self.imagination is not None:
             state = tensordict.get("imagination", None)
             state = self.imagination.empty(batch) if state is None else state
-            texts = instructions_of(tensordict, flat)
-            image = self._images(tensordict, batch)[0]
-            p, new_imagination, _ = self.imagination.step(p, image, texts, state.reshape(flat), is_init)
+            p, new_imagination, _ = self.imagination.step(p, images[0], texts, state.reshape(flat), is_init)
             tensordict.set(("next", "imagination"), new_imagination.reshape(batch))
         chunk = self.normalizer.unnormalize(self.expert.sample(p, c, self._generator(p.device)))
         action, new_exec = self.executor.step(exec_state, chunk, is_init, need)
@@ -165,7 +167,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         if batch.ndim != 2:
             raise ValueError(f"loss expects a [B, T] TensorDict, got batch {tuple(batch.batch_size)}")
         b, t = batch.batch_size
-        p, c = self.encode(batch)
+        images, texts = self.inputs(batch)
+        p, c = self.encoder(images, texts)
         final = None
         if self.memory is not None:
             is_init = batch.get("is_init", torch.zeros(b, t, 1, dtype=torch.bool)).reshape(b, t)
@@ -175,8 +178,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             p, c, final = self.memory.sequence(p.view(b, t, *p.shape[1:]), c.view(b, t, -1), is_init, start)
             p, c = p.flatten(0, 1), c.flatten(0, 1)
         if self.imagination is not None:  # every frame imagines (refresh 1) in training
-            image = self._images(batch, (b, t))[0]
-            z = self.imagination.imagine(image, instructions_of(batch, b * t))
+            z = self.imagination.imagine(images[0], texts)
             p = self.imagination.integration(p, z)
         target = self.normalizer.normalize(batch.get(CHUNK_KEY)).flatten(0, 1)
         pad = batch.get("action_is_pad", None)
