@@ -1,0 +1,45 @@
+"""Training checkpoints: model, optimiser, step and RNG state, written atomically.
+
+``resume`` continues exactly: the RNG states of torch and numpy are restored with the
+weights, so a resumed run draws the same batches as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+
+def save_checkpoint(path: str | Path, **state: Any) -> Path:
+    """``save_checkpoint(path, model=..., optimizer=..., step=...)``: modules and optimisers
+    are stored by ``state_dict()``, anything else as is."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = {k: (v.state_dict() if hasattr(v, "state_dict") else v) for k, v in state.items()}
+    data["rng"] = {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    torch.save(data, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path: str | Path, **targets: Any) -> dict[str, Any]:
+    """Load into ``targets`` (modules / optimisers by name) and restore the RNG; returns the
+    other stored values. A truncated or foreign file is a clear error."""
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # torch raises several types for a damaged file
+        raise ValueError(f"checkpoint {path} is corrupt: {e}") from e
+    missing = [k for k in targets if k not in data]
+    if missing:
+        raise ValueError(f"checkpoint {path} has no {missing}")
+    for name, target in targets.items():
+        target.load_state_dict(data.pop(name))
+    rng = data.pop("rng")
+    torch.set_rng_state(rng["torch"])
+    np.random.set_state(rng["numpy"])
+    return data

@@ -1,0 +1,25 @@
+# Adapt the world model on demonstrations: python recipes/train_world_model.py dataset=data/demos/...
+defaults:
+  - _self_
+  - override hydra/job_logging: disabled
+  - override hydra/hydra_logging: disabled
+
+dataset: data/demo
+horizon: 4
+stride: 1
+steps: 600
+vae_steps: 200          # autoencoder first, then the video UNet on its latents (with the VAE loss kept)
+batch: 16
+lr: 1e-3
+seed: 0
+held_out_every: 5       # episodes whose id % held_out_every == 0 are held out for the metrics
+eval_clips: 24
+eval_steps_full: 10     # "full" denoising for the figure and metrics (1 step is the policy's)
+checkpoint_every: 100
+resume: true
+out_dir: runs/world_model
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null

@@ -1,0 +1,33 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mvla_rl.training.checkpoint import load_checkpoint, save_checkpoint
+
+
+def test_resume_restores_weights_optimiser_and_rng(tmp_path):
+    torch.manual_seed(0)
+    model = torch.nn.Linear(3, 2)
+    opt = torch.optim.Adam(model.parameters(), lr=0.1)
+    model(torch.randn(4, 3)).sum().backward()
+    opt.step()
+    path = save_checkpoint(tmp_path / "ckpt.pt", model=model, optimizer=opt, step=7)
+    expected = (torch.rand(3), np.random.rand(2))  # what the uninterrupted run draws next
+    other, other_opt = torch.nn.Linear(3, 2), None
+    other_opt = torch.optim.Adam(other.parameters(), lr=0.1)
+    meta = load_checkpoint(path, model=other, optimizer=other_opt)
+    assert meta["step"] == 7
+    torch.testing.assert_close(other.weight, model.weight)
+    assert other_opt.state_dict()["state"][0]["step"] == 1
+    torch.testing.assert_close(torch.rand(3), expected[0])
+    np.testing.assert_array_equal(np.random.rand(2), expected[1])
+    assert not list(tmp_path.glob("*.tmp-*"))
+
+
+def test_damaged_checkpoint_is_a_clear_error(tmp_path):
+    path = save_checkpoint(tmp_path / "ckpt.pt", model=torch.nn.Linear(2, 2), step=1)
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(ValueError, match="corrupt"):
+        load_checkpoint(path, model=torch.nn.Linear(2, 2))
