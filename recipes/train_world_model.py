@@ -20,7 +20,7 @@ from tqdm import tqdm
 from mvla_rl.data import DemoDataset
 from mvla_rl.data.atomic import write_json
 from mvla_rl.evaluation.video import write_png
-from mvla_rl.imagination.metrics import flow_epe, future_clips, psnr, ssim
+from mvla_rl.imagination.metrics import flow_epe, future_clips, mse, psnr_of_mse, ssim
 from mvla_rl.imagination.world_model import LatentVideoWorldModel, WorldModelConfig
 from mvla_rl.training.checkpoint import load_checkpoint, save_checkpoint
 
@@ -33,7 +33,7 @@ def hwc(x: torch.Tensor) -> np.ndarray:
 
 
 def evaluate(wm, images, texts, current, future, cfg) -> tuple[dict, list]:
-    rows, scores = [], {k: [] for k in ("psnr", "ssim", "epe")}
+    rows, scores = [], {k: [] for k in ("mse", "ssim", "epe")}
     copy = {k: [] for k in scores}
     full = {k: [] for k in scores}
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -49,7 +49,7 @@ def evaluate(wm, images, texts, current, future, cfg) -> tuple[dict, list]:
             (hwc(many[0]), full),
             (np.repeat(c[None], len(t), 0), copy),
         ):
-            bucket["psnr"].append(psnr(t, pred))
+            bucket["mse"].append(mse(t, pred))
             bucket["ssim"].append(ssim(t, pred))
             bucket["epe"].append(flow_epe(c, t, pred))
         if len(rows) < 2:
@@ -64,14 +64,11 @@ def evaluate(wm, images, texts, current, future, cfg) -> tuple[dict, list]:
                 )
             )
     wm.train()
-    summary = {
-        name: {k: float(np.mean(v)) for k, v in b.items()}
-        for name, b in (
-            ("world_model_1_step", scores),
-            ("world_model_full", full),
-            ("copy_current_frame", copy),
-        )
-    }
+    summary = {}
+    for name, b in (("world_model_1_step", scores), ("world_model_full", full), ("copy_current_frame", copy)):
+        m = {k: float(np.mean(v)) for k, v in b.items()}
+        m["psnr"] = psnr_of_mse(m["mse"])  # PSNR of the mean MSE: clips with a static future stay finite
+        summary[name] = m
     return summary, rows
 
 

@@ -12,9 +12,17 @@ import cv2
 import numpy as np
 
 
+def mse(true: np.ndarray, pred: np.ndarray) -> float:
+    return float(np.mean((true.astype(np.float64) - pred.astype(np.float64)) ** 2))
+
+
 def psnr(true: np.ndarray, pred: np.ndarray) -> float:
-    mse = np.mean((true.astype(np.float64) - pred.astype(np.float64)) ** 2)
-    return float("inf") if mse == 0 else float(10 * np.log10(255.0**2 / mse))
+    """PSNR in dB (inf for identical frames: average MSEs, then convert, over a dataset)."""
+    return psnr_of_mse(mse(true, pred))
+
+
+def psnr_of_mse(value: float) -> float:
+    return float("inf") if value == 0 else float(10 * np.log10(255.0**2 / value))
 
 
 def _blur(z: np.ndarray) -> np.ndarray:
