@@ -122,10 +122,13 @@ class MemoryVLAPolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tuple(tensordict.batch_size)
         flat = int(torch.Size(batch).numel())
+        device = tensordict.device or next(self.parameters()).device
         is_init = tensordict.get("is_init", None)
-        is_init = torch.zeros(flat, dtype=torch.bool) if is_init is None else is_init.reshape(flat)
+        is_init = (
+            torch.zeros(flat, dtype=torch.bool, device=device) if is_init is None else is_init.reshape(flat)
+        )
         exec_state = tensordict.get("execution", None)
-        exec_state = self.executor.empty(batch) if exec_state is None else exec_state
+        exec_state = self.executor.empty(batch, device) if exec_state is None else exec_state
         exec_state = exec_state.reshape(flat)
         need = self.executor.needs_chunk(exec_state, is_init)
 
@@ -143,7 +146,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             p, c = p_mem, c_mem
         if self.imagination is not None:
             state = tensordict.get("imagination", None)
-            state = self.imagination.empty(batch) if state is None else state
+            state = self.imagination.empty(batch, device) if state is None else state
             p, new_imagination, _ = self.imagination.step(p, images[0], texts, state.reshape(flat), is_init)
             tensordict.set(("next", "imagination"), new_imagination.reshape(batch))
         chunk = self.normalizer.unnormalize(self.expert.sample(p, c, self._generator(p.device)))

@@ -46,13 +46,13 @@ class ChunkExecutor:
     def state_keys(self) -> list[tuple[str, str]]:
         return [("execution", k) for k in self.primer()["execution"].keys()]
 
-    def empty(self, batch: tuple[int, ...]) -> TensorDict:
-        return self.primer()["execution"].zero().expand(*batch).clone()
+    def empty(self, batch: tuple[int, ...], device: torch.device | str = "cpu") -> TensorDict:
+        return self.primer()["execution"].zero().expand(*batch).clone().to(device)
 
     def needs_chunk(self, state: TensorDictBase, is_init: Tensor) -> Tensor:
         """[B] bool: which environments need a new chunk this step."""
         if self.cfg.mode == "ensemble":
-            return torch.ones(state.batch_size, dtype=torch.bool)
+            return torch.ones(state.batch_size, dtype=torch.bool, device=is_init.device)
         return (state["left"].squeeze(-1) <= 0) | is_init
 
     def step(

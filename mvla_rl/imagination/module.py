@@ -51,8 +51,8 @@ class LatentImagination(nn.Module):
     def primer(self) -> Composite:
         return self._spec.clone()
 
-    def empty(self, batch: tuple[int, ...]) -> TensorDict:
-        return self._spec["imagination"].zero().expand(*batch).clone()
+    def empty(self, batch: tuple[int, ...], device: torch.device | str = "cpu") -> TensorDict:
+        return self._spec["imagination"].zero().expand(*batch).clone().to(device)
 
     def imagine(self, image: Tensor, instructions: list[str]) -> Tensor:
         """z_img [B, K, N_q, d] from the current frame (uint8 [B, 3, H, W]) and instructions."""
