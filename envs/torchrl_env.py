@@ -8,7 +8,9 @@ plus ``privileged`` float32 [*B, P] (for experts and critics, never a policy inp
 by default), ``success`` bool [*B, 1] and ``score`` float32 [*B, 1].
 
 A reset TensorDict may carry ``episode_seed`` (int64 [*B]) to choose each episode's
-layout exactly; otherwise seeds are drawn from the env's generator (``set_seed``).
+layout exactly. Otherwise scene ``i`` takes its seeds from ``episode_seeds[i::num_scenes]``
+in order, one per reset (so that auto-resetting collectors play a fixed set of
+held-out episodes), and then from the env's generator (``set_seed``).
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ class MvlaEnv(EnvBase):
         wrist_camera: bool = False,
         seed: int | None = None,
         device: str | torch.device = "cpu",
+        episode_seeds: list[int] | None = None,
     ):
         self.task_cls = task_class(task)
         self.image_size = check_image_size(image_size)
@@ -52,6 +55,8 @@ class MvlaEnv(EnvBase):
         self.renderer = make_renderer(model, self.image_size)
         self.wrist_camera = wrist_camera
         self.rng = np.random.default_rng(seed)
+        n = len(self.sims)
+        self._seed_queues = [list(episode_seeds[i::n]) if episode_seeds else [] for i in range(n)]
         self._make_specs()
         self._instructions = None
         n, size, p = len(self.sims), self.image_size, self.task_cls.layout().size
@@ -137,7 +142,12 @@ class MvlaEnv(EnvBase):
         indices = np.flatnonzero(mask)
         self._instructions = None
         for i in indices:
-            seed = int(seeds[i]) if seeds is not None else int(self.rng.integers(2**31 - 1))
+            if seeds is not None:
+                seed = int(seeds[i])
+            elif self._seed_queues[i]:
+                seed = int(self._seed_queues[i].pop(0))
+            else:
+                seed = int(self.rng.integers(2**31 - 1))
             self.sims[i].reset(seed)
         # scenes that were not reset keep their cached observation: TorchRL only reads
         # the entries of the scenes it asked to reset

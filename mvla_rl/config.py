@@ -24,6 +24,7 @@ class VisionConfig:
     depth: int = 2
     heads: int = 4
     cameras: tuple[str, ...] = ("image",)  # keys under "observation"; one token set per view
+    history: int = 1  # frames per camera: k > 1 reads the last k frames stacked on channels (CatFrames)
     dino_path: str | None = None
     siglip_path: str | None = None
 
@@ -133,6 +134,14 @@ class PolicyConfig:
         """Memory and latent imagination on (the paper's MemoryVLA++)."""
         cfg = cls.from_dict(overrides)
         cfg.imagination.enabled = True
+        return cfg
+
+    @classmethod
+    def framestack(cls, frames: int, **overrides: Any) -> PolicyConfig:
+        """The reactive network fed the last ``frames`` frames (the paper's DP(k) rows):
+        the perceptual tokens of every frame, the cognitive token of the newest."""
+        cfg = cls.reactive(**overrides)
+        cfg.vision.history = frames
         return cfg
 
     @classmethod

@@ -25,7 +25,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 from torchrl.data import Composite
-from torchrl.envs import InitTracker, TensorDictPrimer, Transform
+from torchrl.envs import CatFrames, InitTracker, TensorDictPrimer, Transform
 
 from mvla_rl.action import ActionNormalizer, ChunkExecutor, DiffusionActionExpert
 from mvla_rl.config import PolicyConfig
@@ -34,6 +34,7 @@ from mvla_rl.imagination.module import LatentImagination
 from mvla_rl.memory import PerceptualCognitiveMemory
 
 CHUNK_KEY = ("vla_action", "chunk")
+ATTENTION_KEY = ("vla_features", "memory_attention")  # {stream: [*B, L], stream_time, stream_valid}
 CONFIG_FILE, WEIGHTS_FILE, STATS_FILE = "config.json", "model.safetensors", "action_stats.json"
 FORMAT = "mvla-policy/1"
 
@@ -66,12 +67,17 @@ def instructions_of(td: TensorDictBase, n: int) -> list[str]:
 class MemoryVLAPolicy(TensorDictModuleBase):
     """MemoryVLA (memory on) or the reactive baseline (memory off), per ``config``."""
 
-    def __init__(self, config: PolicyConfig, seed: int | None = None):
+    def __init__(self, config: PolicyConfig, seed: int | None = None, record_attention: bool = False):
         super().__init__()
         self.config = config
         self.encoder = VisionLanguageCognition(config)
-        n_tokens = self.encoder.tokens_per_view * len(config.vision.cameras)
+        history = config.vision.history
+        if history < 1:
+            raise ValueError(f"vision.history must be >= 1, got {history}")
+        n_tokens = self.encoder.tokens_per_view * len(config.vision.cameras) * history
         pw, cw = self.encoder.perceptual_width, self.encoder.cognitive_width
+        # frame stacks: which of the k frames a perceptual token comes from (oldest first)
+        self.frame_embedding = nn.Parameter(torch.zeros(history, 1, pw)) if history > 1 else None
         self.memory = (
             PerceptualCognitiveMemory(config.memory, n_tokens, pw, cw) if config.memory.enabled else None
         )
@@ -88,11 +94,16 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         state += self.imagination.state_keys if self.imagination else []
         self.in_keys = [*self.image_keys, "language_instruction", "is_init", *state]
         self.out_keys = ["action", CHUNK_KEY, *[("next", *k) for k in state]]
+        if record_attention:
+            if self.memory is None:
+                raise ValueError("record_attention needs the memory bank (memory.enabled=True)")
+            self.out_keys.append(ATTENTION_KEY)
         self.seed = seed
+        self.record_attention = record_attention
 
     # ---- the policy call -------------------------------------------------------------
     def _images(self, td: TensorDictBase, batch: tuple[int, ...]) -> list[Tensor]:
-        n = self.config.vision.image_size
+        n, k = self.config.vision.image_size, self.config.vision.history
         out = []
         for key in self.image_keys:
             img = td.get(key, None)
@@ -100,19 +111,37 @@ class MemoryVLAPolicy(TensorDictModuleBase):
                 raise KeyError(f"the input has no image at {key!r}")
             if img.dtype != torch.uint8:
                 raise TypeError(f"image {key!r} must be uint8 RGB, got {img.dtype}")
-            if tuple(img.shape) != (*batch, 3, n, n):
-                raise ValueError(f"image {key!r} must have shape {(*batch, 3, n, n)}, got {tuple(img.shape)}")
-            out.append(img.reshape(-1, 3, n, n))
+            if tuple(img.shape) != (*batch, 3 * k, n, n):
+                extra = f" (the last {k} frames stacked on channels, see env_transforms)" if k > 1 else ""
+                raise ValueError(
+                    f"image {key!r} must have shape {(*batch, 3 * k, n, n)}{extra}, got {tuple(img.shape)}"
+                )
+            out.append(img.reshape(-1, 3, n, n))  # k frames per row: [B* k, 3, H, W]
         return out
 
     def inputs(self, td: TensorDictBase) -> tuple[list[Tensor], list[str]]:
-        """Checked images (one flat uint8 [B*, 3, H, W] per camera) and instructions of ``td``."""
+        """Checked images (one flat uint8 [B* k, 3, H, W] per camera, k = vision.history)
+        and the B* instructions of ``td``."""
         batch = tuple(td.batch_size)
         return self._images(td, batch), instructions_of(td, int(torch.Size(batch).numel()))
 
     def encode(self, td: TensorDictBase) -> tuple[Tensor, Tensor]:
         """Perceptual [B*, N, d_p] and cognitive [B*, d_c] tokens of a flat view of ``td``."""
-        return self.encoder(*self.inputs(td))
+        return self._encode(*self.inputs(td))
+
+    def _encode(self, images: list[Tensor], texts: list[str]) -> tuple[Tensor, Tensor]:
+        k = self.config.vision.history
+        if k == 1:
+            return self.encoder(images, texts)
+        p, c = self.encoder(images, [t for t in texts for _ in range(k)])
+        b = len(texts)
+        p = (p.view(b, k, *p.shape[1:]) + self.frame_embedding).flatten(1, 2)
+        return p, c.view(b, k, -1)[:, -1]  # every frame's perceptual tokens, the newest's cognition
+
+    def _newest(self, image: Tensor) -> Tensor:
+        """The newest frame of each row of a flat [B* k, 3, H, W] camera batch (for imagination)."""
+        k = self.config.vision.history
+        return image if k == 1 else image.view(-1, k, *image.shape[1:])[:, -1]
 
     def _generator(self, device: torch.device) -> torch.Generator | None:
         if self.seed is None:
@@ -133,21 +162,27 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         need = self.executor.needs_chunk(exec_state, is_init)
 
         images, texts = self.inputs(tensordict)
-        p, c = self.encoder(images, texts)
+        p, c = self._encode(images, texts)
         if self.memory is not None:
             memory = tensordict.get("memory", None)
             memory = self.memory.empty(batch, p.device) if memory is None else memory
             self.memory._check(memory)
             memory = memory.reshape(flat)
-            p_mem, c_mem, new_memory = self.memory.step(p, c, memory, is_init)
+            p_mem, c_mem, new_memory, attention = self.memory.step(
+                p, c, memory, is_init, need_weights=self.record_attention
+            )
             if not need.all():  # open loop: the bank is written only when a chunk is made
                 new_memory = torch.where(need, new_memory, memory)
             tensordict.set(("next", "memory"), new_memory.reshape(batch))
+            if attention is not None:
+                tensordict.set(ATTENTION_KEY, attention.reshape(batch))
             p, c = p_mem, c_mem
         if self.imagination is not None:
             state = tensordict.get("imagination", None)
             state = self.imagination.empty(batch, device) if state is None else state
-            p, new_imagination, _ = self.imagination.step(p, images[0], texts, state.reshape(flat), is_init)
+            p, new_imagination, _ = self.imagination.step(
+                p, self._newest(images[0]), texts, state.reshape(flat), is_init
+            )
             tensordict.set(("next", "imagination"), new_imagination.reshape(batch))
         chunk = self.normalizer.unnormalize(self.expert.sample(p, c, self._generator(p.device)))
         action, new_exec = self.executor.step(exec_state, chunk, is_init, need)
@@ -159,29 +194,34 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         return tensordict
 
     # ---- training ----------------------------------------------------------------------
-    def loss(self, batch: TensorDictBase) -> tuple[Tensor, TensorDict | None]:
+    def loss(
+        self, batch: TensorDictBase, memory: TensorDictBase | None = None
+    ) -> tuple[Tensor, TensorDict | None]:
         """Diffusion BC loss on a [B, T] batch in time order (memory in sequence mode).
 
         Reads images, instructions, ``is_init``, ``("vla_action", "chunk")`` [B, T, chunk, A]
-        (raw actions) and optionally ``action_is_pad`` [B, T, chunk] and ``memory`` (the
-        state before the first step, for stream sampling). Returns the loss and the final
-        memory state (detached), or None without memory.
+        (raw actions) and optionally ``action_is_pad`` [B, T, chunk], ``step`` [B, T] (the
+        frames' episode steps, the memory entries' timesteps; else one per frame).
+        ``memory [B]``: the bank before the first step (stream sampling carries it
+        between optimiser steps); empty if None. Returns the loss and the final memory
+        state (detached), or None without memory.
         """
         if batch.ndim != 2:
             raise ValueError(f"loss expects a [B, T] TensorDict, got batch {tuple(batch.batch_size)}")
         b, t = batch.batch_size
         images, texts = self.inputs(batch)
-        p, c = self.encoder(images, texts)
+        p, c = self._encode(images, texts)
         final = None
         if self.memory is not None:
             is_init = batch.get("is_init", torch.zeros(b, t, 1, dtype=torch.bool)).reshape(b, t)
-            start = batch.get("memory", None)
-            start = self.memory.empty((b,), p.device) if start is None else start[:, 0]
+            start = self.memory.empty((b,), p.device) if memory is None else memory
             self.memory._check(start)
-            p, c, final = self.memory.sequence(p.view(b, t, *p.shape[1:]), c.view(b, t, -1), is_init, start)
+            p, c, final = self.memory.sequence(
+                p.view(b, t, *p.shape[1:]), c.view(b, t, -1), is_init, start, batch.get("step", None)
+            )
             p, c = p.flatten(0, 1), c.flatten(0, 1)
         if self.imagination is not None:  # every frame imagines (refresh 1) in training
-            z = self.imagination.imagine(images[0], texts)
+            z = self.imagination.imagine(self._newest(images[0]), texts)
             p = self.imagination.integration(p, z)
         target = self.normalizer.normalize(batch.get(CHUNK_KEY)).flatten(0, 1)
         pad = batch.get("action_is_pad", None)
@@ -198,8 +238,13 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         return spec
 
     def env_transforms(self) -> list[Transform]:
-        """Append these to an env so that rollouts and collectors carry the policy's state."""
-        return [InitTracker(), TensorDictPrimer(self.state_spec(), expand_specs=True)]
+        """Append these to an env so that rollouts and collectors carry the policy's state
+        (and, with ``vision.history = k > 1``, stack each camera's last k frames)."""
+        out: list[Transform] = [InitTracker(), TensorDictPrimer(self.state_spec(), expand_specs=True)]
+        k = self.config.vision.history
+        if k > 1:
+            out.append(CatFrames(N=k, dim=-3, in_keys=list(self.image_keys)))
+        return out
 
     def initial_state(self, batch: tuple[int, ...] = ()) -> TensorDict:
         return self.state_spec().zero().expand(*batch).clone()

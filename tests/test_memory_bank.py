@@ -67,10 +67,10 @@ def test_empty_bank_retrieves_the_current_tokens():
     for fusion in ("gate", "add"):
         stream = MemoryStream(16, layers=2, heads=4, fusion=fusion, timestep_encoding=True)
         x = torch.randn(2, 5, 16)
-        out = stream(x, torch.randn(2, 4, 5, 16), torch.zeros(2, 4), torch.zeros(2, 4, dtype=torch.bool))
+        out, _ = stream(x, torch.randn(2, 4, 5, 16), torch.zeros(2, 4), torch.zeros(2, 4, dtype=torch.bool))
         torch.testing.assert_close(out, x)
         valid = torch.tensor([[True, False, False, False], [False] * 4])
-        out = stream(x, torch.randn(2, 4, 5, 16), torch.zeros(2, 4), valid)
+        out, _ = stream(x, torch.randn(2, 4, 5, 16), torch.zeros(2, 4), valid)
         assert not torch.allclose(out[0], x[0]) and torch.allclose(out[1], x[1])
 
 

@@ -82,18 +82,35 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
                 raise ValueError(f"memory state {key!r} has non-finite values")
 
     def step(
-        self, p: Tensor, c: Tensor, memory: TensorDictBase, is_init: Tensor
-    ) -> tuple[Tensor, Tensor, TensorDict]:
-        """One step for a flat batch: p [B, N, d_p], c [B, d_c], memory [B], is_init [B]."""
+        self,
+        p: Tensor,
+        c: Tensor,
+        memory: TensorDictBase,
+        is_init: Tensor,
+        episode_step: Tensor | None = None,
+        need_weights: bool = False,
+    ) -> tuple[Tensor, Tensor, TensorDict, TensorDict | None]:
+        """One step for a flat batch: p [B, N, d_p], c [B, d_c], memory [B], is_init [B].
+
+        The new entry's timestep is the bank's own step counter (one per call, as in a
+        rollout), or ``episode_step [B]`` when given (dataset frames sampled sparsely
+        from an episode). Returns p~, c~, the new state and, with ``need_weights``, the
+        retrieval attention per entry (``{stream: [B, L]}``, before the write), else None.
+        """
         step = torch.where(is_init.view(-1, 1), 0, memory["step"])
+        if episode_step is not None:
+            step = episode_step.reshape(-1, 1).to(step.dtype)
         out = {"perceptual": p, "cognitive": c[:, None]}
         new_state = {"step": step + 1}
+        weights = {}
         for s in self.streams:
             entries = memory[s] if s == "perceptual" else memory[s][:, :, None]
             entries, times, valid = bank.clear(
                 entries, memory[f"{s}_time"], memory[f"{s}_valid"], is_init.view(-1)
             )
-            fused = self.stream[s](out[s], entries, times, valid)
+            fused, weights[s] = self.stream[s](out[s], entries, times, valid, need_weights)
+            if need_weights:
+                weights[f"{s}_time"], weights[f"{s}_valid"] = times, valid
             written = fused if self.cfg.write == "fused" else out[s]
             entries, times, valid = bank.write(
                 entries,
@@ -107,15 +124,28 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
             out[s] = fused
             new_state[s] = entries if s == "perceptual" else entries[:, :, 0]
             new_state[f"{s}_time"], new_state[f"{s}_valid"] = times, valid
-        return out["perceptual"], out["cognitive"][:, 0], TensorDict(new_state, batch_size=[p.shape[0]])
+        attention = TensorDict(weights, batch_size=[p.shape[0]]) if need_weights else None
+        return (
+            out["perceptual"],
+            out["cognitive"][:, 0],
+            TensorDict(new_state, batch_size=[p.shape[0]]),
+            attention,
+        )
 
     def sequence(
-        self, p: Tensor, c: Tensor, is_init: Tensor, memory: TensorDictBase
+        self,
+        p: Tensor,
+        c: Tensor,
+        is_init: Tensor,
+        memory: TensorDictBase,
+        episode_step: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, TensorDict]:
-        """[B, T] in time order from the state ``memory [B]``; returns the final state."""
+        """[B, T] in time order from the state ``memory [B]``; returns the final state.
+        ``episode_step [B, T]``: the frames' episode steps (see ``step``)."""
         ps, cs = [], []
         for t in range(p.shape[1]):
-            pt, ct, memory = self.step(p[:, t], c[:, t], memory, is_init[:, t])
+            ts = None if episode_step is None else episode_step[:, t]
+            pt, ct, memory, _ = self.step(p[:, t], c[:, t], memory, is_init[:, t], ts)
             ps.append(pt)
             cs.append(ct)
         return torch.stack(ps, 1), torch.stack(cs, 1), memory
@@ -139,7 +169,7 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
         flat = batch.numel()
         memory = self.empty(batch, p.device) if memory is None else memory
         self._check(memory)
-        pm, cm, new = self.step(
+        pm, cm, new, _ = self.step(
             p.reshape(flat, *p.shape[len(batch) :]),
             c.reshape(flat, -1),
             memory.reshape(flat),

@@ -40,17 +40,23 @@ class RetrievalLayer(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width))
         self.norm2 = nn.LayerNorm(width)
 
-    def forward(self, q: Tensor, k: Tensor, v: Tensor, ignore: Tensor) -> Tensor:
-        q = self.norm1(q + self.attn(q, k, v, key_padding_mask=ignore, need_weights=False)[0])
-        return self.norm2(q + self.ffn(q))
+    def forward(
+        self, q: Tensor, k: Tensor, v: Tensor, ignore: Tensor, need_weights: bool = False
+    ) -> tuple[Tensor, Tensor | None]:
+        """Returns the updated queries and, if asked, the head-averaged attention [B, Nq, Nk]."""
+        h, weights = self.attn(q, k, v, key_padding_mask=ignore, need_weights=need_weights)
+        q = self.norm1(q + h)
+        return self.norm2(q + self.ffn(q)), weights
 
 
 class MemoryStream(nn.Module):
     """Retrieval over one stream's bank, then fusion with the current tokens.
 
     ``forward(x [B, N, D], entries [B, L, N, D], times [B, L], valid [B, L])`` returns
-    the memory-augmented tokens [B, N, D]. An empty bank retrieves the current tokens,
-    so both fusions then return them unchanged.
+    the memory-augmented tokens [B, N, D] and, with ``need_weights``, the last layer's
+    attention mass per entry [B, L] (averaged over heads and queries; zeros for an
+    empty bank), else None. An empty bank retrieves the current tokens, so both fusions
+    then return them unchanged.
     """
 
     def __init__(self, width: int, layers: int, heads: int, fusion: str, timestep_encoding: bool):
@@ -65,7 +71,9 @@ class MemoryStream(nn.Module):
             nn.init.normal_(self.gate.weight, std=1e-3)
             nn.init.zeros_(self.gate.bias)
 
-    def forward(self, x: Tensor, entries: Tensor, times: Tensor, valid: Tensor) -> Tensor:
+    def forward(
+        self, x: Tensor, entries: Tensor, times: Tensor, valid: Tensor, need_weights: bool = False
+    ) -> tuple[Tensor, Tensor | None]:
         b, cap, n, d = entries.shape
         values = entries.flatten(1, 2)
         keys = values
@@ -76,11 +84,13 @@ class MemoryStream(nn.Module):
         first = torch.zeros_like(ignore)
         first[:, 0] = True
         ignore = ignore & ~(empty[:, None] & first)  # an empty bank attends to one slot; replaced below
-        h = x
-        for layer in self.layers:
-            h = layer(h, keys, values, ignore)
+        h, weights = x, None
+        for i, layer in enumerate(self.layers):
+            h, weights = layer(h, keys, values, ignore, need_weights and i == len(self.layers) - 1)
+        if weights is not None:
+            weights = weights.mean(1).view(b, cap, n).sum(-1) * (~empty)[:, None]
         retrieved = torch.where(empty[:, None, None], x, h)
         if self.fusion == "add":  # nothing to add from an empty bank
-            return x + torch.where(empty[:, None, None], torch.zeros_like(h), h)
+            return x + torch.where(empty[:, None, None], torch.zeros_like(h), h), weights
         g = torch.sigmoid(self.gate(torch.cat([x, retrieved], -1)))
-        return g * retrieved + (1 - g) * x
+        return g * retrieved + (1 - g) * x, weights

@@ -1,0 +1,149 @@
+"""Episodic samplers over a demo dataset's frames, and the index maps training needs.
+
+Both samplers return frame indices ``[B, T]`` in time order and an ``is_init`` mask
+``[B, T]`` (True where the memory bank must be cleared), with the paper's semantics:
+
+- ``GroupSampler``: each row is one episode; T frames drawn from it without replacement
+  and sorted in time (a "group"); the bank is cleared at the start of every group.
+- ``StreamSampler``: each row walks its own episode in order, T frames per call, and
+  moves on to the next episode (from a shuffled queue) when one ends; the bank is
+  carried across calls and cleared only at an episode change.
+
+Their positions and generators are in ``state_dict()``, so a resumed run draws the
+same batches as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+def episode_bounds(episode: Tensor) -> tuple[Tensor, Tensor]:
+    """First and last frame index of each frame's episode (frames of an episode are
+    contiguous and in time order, as ``collect_demos`` writes them)."""
+    n = episode.shape[0]
+    change = torch.ones(n, dtype=torch.bool)
+    change[1:] = episode[1:] != episode[:-1]
+    starts = torch.nonzero(change).squeeze(-1)
+    ends = torch.cat([starts[1:] - 1, torch.tensor([n - 1])])
+    which = torch.cumsum(change.long(), 0) - 1
+    return starts[which], ends[which]
+
+
+def chunk_indices(episode: Tensor, chunk: int) -> tuple[Tensor, Tensor]:
+    """For each frame, the frames of its next ``chunk`` actions [N, chunk] and a padding
+    mask [N, chunk]: past the episode's end the last action repeats and is masked."""
+    _, ends = episode_bounds(episode)
+    idx = torch.arange(episode.shape[0])[:, None] + torch.arange(chunk)
+    pad = idx > ends[:, None]
+    return torch.minimum(idx, ends[:, None]), pad
+
+
+def history_indices(episode: Tensor, frames: int) -> Tensor:
+    """For each frame, its last ``frames`` frames oldest first [N, frames], repeating the
+    episode's first frame before it starts (as ``CatFrames`` pads at reset)."""
+    starts, _ = episode_bounds(episode)
+    idx = torch.arange(episode.shape[0])[:, None] + torch.arange(-frames + 1, 1)
+    return torch.maximum(idx, starts[:, None])
+
+
+class _EpisodeIndex:
+    def __init__(self, episode: Tensor, seed: int):
+        episode = torch.as_tensor(episode)
+        change = torch.ones(episode.shape[0], dtype=torch.bool)
+        change[1:] = episode[1:] != episode[:-1]
+        self.starts = torch.nonzero(change).squeeze(-1)
+        self.lengths = torch.diff(torch.cat([self.starts, torch.tensor([episode.shape[0]])]))
+        if len(self.starts) == 0:
+            raise ValueError("the dataset has no frames")
+        self.generator = torch.Generator().manual_seed(seed)
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.starts)
+
+
+class GroupSampler(_EpisodeIndex):
+    """``batch`` groups of ``group`` time-sorted frames, each from one random episode
+    (sampled with replacement when an episode is shorter than the group)."""
+
+    def __init__(self, episode: Tensor, batch: int, group: int, seed: int = 0):
+        super().__init__(episode, seed)
+        self.batch, self.group = batch, group
+
+    def sample(self) -> tuple[Tensor, Tensor]:
+        eps = torch.randint(0, self.num_episodes, (self.batch,), generator=self.generator)
+        lengths = self.lengths[eps]
+        # without replacement: the T smallest of uniform keys over each episode's frames
+        width = int(lengths.max())
+        keys = torch.rand(self.batch, width, generator=self.generator)
+        keys[torch.arange(width)[None] >= lengths[:, None]] = 2.0
+        if width >= self.group:
+            offsets = keys.topk(self.group, dim=1, largest=False).indices
+        else:
+            offsets = torch.empty(self.batch, 0, dtype=torch.long)
+        short = lengths < self.group
+        if short.any():  # with replacement for the rows whose episode is too short
+            draw = (torch.rand(self.batch, self.group, generator=self.generator) * lengths[:, None]).long()
+            offsets = draw if offsets.numel() == 0 else torch.where(short[:, None], draw, offsets)
+        offsets = offsets.sort(1).values
+        is_init = torch.zeros(self.batch, self.group, dtype=torch.bool)
+        is_init[:, 0] = True
+        return self.starts[eps][:, None] + offsets, is_init
+
+    def state_dict(self) -> dict:
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+
+
+class StreamSampler(_EpisodeIndex):
+    """``batch`` rows, each streaming whole episodes in order, ``window`` frames per call."""
+
+    def __init__(self, episode: Tensor, batch: int, window: int, seed: int = 0):
+        super().__init__(episode, seed)
+        self.batch, self.window = batch, window
+        self.queue = torch.randperm(self.num_episodes, generator=self.generator)
+        self.next_in_queue = 0
+        self.current = torch.stack([self._next_episode() for _ in range(batch)])
+        self.position = torch.zeros(batch, dtype=torch.long)
+
+    def _next_episode(self) -> Tensor:
+        if self.next_in_queue == len(self.queue):
+            self.queue = torch.randperm(self.num_episodes, generator=self.generator)
+            self.next_in_queue = 0
+        ep = self.queue[self.next_in_queue]
+        self.next_in_queue += 1
+        return ep
+
+    def sample(self) -> tuple[Tensor, Tensor]:
+        idx = torch.empty(self.batch, self.window, dtype=torch.long)
+        is_init = torch.empty(self.batch, self.window, dtype=torch.bool)
+        for t in range(self.window):  # a loop over the window (T), vectorised over rows
+            done = self.position >= self.lengths[self.current]
+            for row in torch.nonzero(done).squeeze(-1).tolist():  # only rows whose episode ended
+                self.current[row] = self._next_episode()
+            self.position[done] = 0
+            idx[:, t] = self.starts[self.current] + self.position
+            is_init[:, t] = self.position == 0
+            self.position += 1
+        return idx, is_init
+
+    def state_dict(self) -> dict:
+        return {
+            "generator": self.generator.get_state(),
+            "queue": self.queue.clone(),
+            "next_in_queue": self.next_in_queue,
+            "current": self.current.clone(),
+            "position": self.position.clone(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+        self.queue, self.next_in_queue = state["queue"].clone(), state["next_in_queue"]
+        self.current, self.position = state["current"].clone(), state["position"].clone()
+
+
+SAMPLERS = {"group": GroupSampler, "stream": StreamSampler}

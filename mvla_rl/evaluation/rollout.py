@@ -1,0 +1,163 @@
+"""Roll a policy out on held-out episodes through TorchRL collectors.
+
+Scene ``i`` of ``num_envs`` plays the held-out seeds ``seeds[i::num_envs]`` in order
+(auto-reset by the collector) and the first ``episodes / num_envs`` episodes of every
+scene are counted, so the set of episodes is fixed by the seeds, not by which episodes
+happen to end first. ``workers = 0`` steps all scenes in this process with a
+``Collector``; ``workers >= 2`` splits them over processes with a ``MultiSyncCollector``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.envs import Compose, TransformedEnv
+
+from mvla_rl.data.demos import episode_seed
+from mvla_rl.policy import ATTENTION_KEY, MemoryVLAPolicy
+
+HELD_OUT_SEED = 1_000_003  # evaluation seeds: episode_seed(HELD_OUT_SEED, task, i), never a demo seed
+
+
+@dataclass
+class EvalConfig:
+    episodes: int = 100
+    num_envs: int = 10
+    workers: int = 0
+    seed: int = HELD_OUT_SEED
+    video_episodes: int = 1  # episodes of scene 0 whose frames are kept for videos
+    frames_per_batch: int = 0  # 0: num_envs * 16
+
+
+@dataclass
+class EpisodeResult:
+    seed: int
+    success: bool
+    score: float
+    length: int
+    frames: np.ndarray | None = None  # uint8 [T, H, W, 3] for the video episodes
+    extra: dict = field(default_factory=dict)
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate (sound at 0% and 100%, unlike the normal one)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def held_out_seeds(task: str, episodes: int, seed: int = HELD_OUT_SEED, exclude: set[int] | None = None):
+    seeds = [episode_seed(seed, task, i) for i in range(episodes)]
+    clash = set(seeds) & (exclude or set())
+    if clash:
+        raise ValueError(f"evaluation seeds {sorted(clash)[:3]} are demo seeds: choose another eval seed")
+    return seeds
+
+
+def make_eval_env(task: str, policy_config, num_scenes: int, seeds: list[int], image_size: int):
+    """One process's env: ``num_scenes`` scenes of ``task`` with the policy's transforms."""
+    import envs
+
+    env = envs.MvlaEnv(task, num_scenes=num_scenes, image_size=image_size, episode_seeds=seeds)
+    transforms = MemoryVLAPolicy(policy_config).env_transforms()
+    return TransformedEnv(env, Compose(*transforms))
+
+
+def evaluate_policy(
+    policy: MemoryVLAPolicy, task: str, cfg: EvalConfig, exclude_seeds: set[int] | None = None
+) -> dict:
+    """Success rate (with a 95% CI), mean final score and per-episode results of ``policy``."""
+    import envs
+
+    if cfg.episodes % cfg.num_envs:
+        raise ValueError(f"episodes={cfg.episodes} must be a multiple of num_envs={cfg.num_envs}")
+    per_scene = cfg.episodes // cfg.num_envs
+    seeds = held_out_seeds(task, cfg.episodes, cfg.seed, exclude_seeds)
+    max_steps = envs.task_class(task).max_steps
+    size = policy.config.vision.image_size
+    frames_per_batch = cfg.frames_per_batch or cfg.num_envs * 16
+    total = cfg.num_envs * (per_scene * max_steps + 1)
+    policy.eval()
+    start = time.perf_counter()
+    if cfg.workers >= 2:
+        if cfg.num_envs % cfg.workers:
+            raise ValueError(f"num_envs={cfg.num_envs} must be a multiple of workers={cfg.workers}")
+        each = cfg.num_envs // cfg.workers
+        # worker w holds scenes w*each .. (w+1)*each-1; give each scene its own seed queue
+        scene_seeds = [seeds[i :: cfg.num_envs] for i in range(cfg.num_envs)]
+        factories = [
+            functools.partial(
+                make_eval_env,
+                task,
+                policy.config,
+                each,
+                [s for group in zip(*scene_seeds[w * each : (w + 1) * each], strict=True) for s in group],
+                size,
+            )
+            for w in range(cfg.workers)
+        ]
+        collector = MultiSyncCollector(
+            factories, policy, frames_per_batch=frames_per_batch, total_frames=total, cat_results=0
+        )
+    else:
+        env = make_eval_env(task, policy.config, cfg.num_envs, seeds, size)
+        collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=total)
+    results: list[list[EpisodeResult]] = [[] for _ in range(cfg.num_envs)]
+    lengths = np.zeros(cfg.num_envs, int)
+    video: list[np.ndarray] = []
+    attention: list[dict] = []
+    with torch.no_grad():
+        for batch in collector:
+            batch = batch.reshape(cfg.num_envs, -1)
+            done = batch["next", "done"].reshape(cfg.num_envs, -1).numpy()
+            success = batch["next", "success"].reshape(cfg.num_envs, -1).numpy()
+            score = batch["next", "score"].reshape(cfg.num_envs, -1).numpy()
+            keep_video = len(results[0]) < cfg.video_episodes
+            for t in range(done.shape[1]):
+                if len(results[0]) < cfg.video_episodes and keep_video:
+                    video.append(batch["observation", "image"][0, t, -3:].permute(1, 2, 0).numpy())
+                    if ATTENTION_KEY in batch.keys(True):
+                        attention.append(batch[0, t][ATTENTION_KEY].to_dict())
+                lengths += 1
+                for i in np.flatnonzero(done[:, t]):
+                    if len(results[i]) < per_scene:
+                        k = len(results[i])
+                        frames = None
+                        if i == 0 and k < cfg.video_episodes:
+                            frames, video = np.stack(video), []
+                        results[i].append(
+                            EpisodeResult(
+                                seeds[i + k * cfg.num_envs],
+                                bool(success[i, t]),
+                                float(score[i, t]),
+                                int(lengths[i]),
+                                frames,
+                                {"attention": attention} if i == 0 and k < cfg.video_episodes else {},
+                            )
+                        )
+                        if i == 0:
+                            attention = []
+                    lengths[i] = 0
+            if all(len(r) >= per_scene for r in results):
+                break
+    collector.shutdown()
+    flat = [r for scene in results for r in scene]
+    wins = sum(r.success for r in flat)
+    lo, hi = wilson_interval(wins, len(flat))
+    return {
+        "success": wins / len(flat),
+        "ci95": [lo, hi],
+        "episodes": len(flat),
+        "score": float(np.mean([r.score for r in flat])),
+        "seconds": time.perf_counter() - start,
+        "results": flat,
+    }

@@ -1,0 +1,304 @@
+"""Imitation training of a MemoryVLAPolicy on demo datasets (the loop ``train_imitation.py`` runs).
+
+One optimiser step: the sampler gives frame indices [B, T] in time order; the batch
+gathers each frame's image (its last k frames for frame-stack policies), augmented,
+the instruction, the next ``chunk`` actions with a padding mask, ``is_init`` and the
+episode step; ``policy.loss`` runs the memory in sequence mode. With ``stream``
+sampling the bank's final state is carried (detached) into the next step.
+
+AdamW with linear warm-up and a cosine (or constant) schedule, grad-norm clip, EMA
+weights (``torch.optim.swa_utils``), bf16 autocast on GPU, optional ``torch.compile``.
+``checkpoint.pt`` (atomic, every ``checkpoint_every`` steps and at the end) holds the
+model, optimiser, scheduler, EMA, sampler position, carried memory and RNG, so
+``resume`` continues exactly. Periodic evaluation uses validation seeds (neither demo
+nor test seeds); the best EMA policy so far is kept in ``best/``, the last in ``final/``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import NonTensorStack, TensorDict
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+from tqdm import tqdm
+
+from mvla_rl.config import PolicyConfig
+from mvla_rl.data.atomic import write_json
+from mvla_rl.data.demos import DemoDataset
+from mvla_rl.data.sampling import SAMPLERS, chunk_indices, history_indices
+from mvla_rl.policy import CHUNK_KEY, MemoryVLAPolicy
+from mvla_rl.training.augment import AugmentConfig, FrameAugmentation
+from mvla_rl.training.checkpoint import load_checkpoint, save_checkpoint
+
+VALIDATION_SEED = 2_000_003  # periodic evaluation during training; the final test uses another seed
+PRESETS = ("reactive", "memoryvla", "memoryvla_pp", "framestack4", "framestack8")
+
+
+def policy_config(preset: str, overrides: dict[str, Any] | None = None) -> PolicyConfig:
+    """A named method's config: ``reactive``, ``memoryvla``, ``memoryvla_pp``, ``framestackK``."""
+    overrides = dict(overrides or {})
+    if preset.startswith("framestack") and preset[len("framestack") :].isdigit():
+        return PolicyConfig.framestack(int(preset[len("framestack") :]), **overrides)
+    if preset not in ("reactive", "memoryvla", "memoryvla_pp"):
+        raise ValueError(f"unknown policy preset {preset!r}: use one of {PRESETS} (or framestackK)")
+    return getattr(PolicyConfig, preset)(**overrides)
+
+
+@dataclass
+class TrainConfig:
+    datasets: list[str] = field(default_factory=lambda: ["data/demo"])
+    policy: str = "memoryvla"
+    overrides: dict = field(default_factory=dict)  # nested PolicyConfig fields
+    world_model: str | None = None  # MemoryVLA++: checkpoint.pt of train_world_model.py
+    sampler: str = "group"  # group | stream
+    batch: int = 4  # rows (groups / streams)
+    window: int = 16  # frames per row
+    steps: int = 2000
+    max_minutes: float = 0.0  # stop early when the wall-clock budget is spent (0: no budget)
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    warmup: int = 100
+    schedule: str = "cosine"  # cosine | constant
+    grad_clip: float = 1.0
+    ema: float = 0.995  # 0 disables EMA
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    bf16: bool = True  # autocast on GPU only
+    compile: bool = False
+    device: str = "auto"
+    seed: int = 0
+    checkpoint_every: int = 200
+    eval_every: int = 0  # 0: evaluate only at the end (if eval_episodes)
+    eval_episodes: int = 0  # validation episodes per task for periodic evaluation / best checkpoint
+    eval_envs: int = 10
+    resume: bool = True
+    out_dir: str = "runs/imitation"
+    logger: str = "csv"  # csv | tensorboard
+    progress: bool = True
+
+
+class FrameTable:
+    """The training view of one or more demo datasets, held in memory (small at 64 px)."""
+
+    def __init__(self, paths: list[str]):
+        if not paths:
+            raise ValueError("no datasets given")
+        parts, self.tasks, self.demo_seeds = [], [], set()
+        offset = 0
+        for path in paths:
+            ds = DemoDataset(path)
+            f = ds.frames
+            part = {
+                "image": f["observation", "image"].contiguous().clone(),
+                "action": f["action"].contiguous().clone().float(),
+                "episode": f["episode"].contiguous().clone() + offset,
+                "step": f["step"].contiguous().clone(),
+            }
+            part["text"] = f["language_instruction"].tolist()
+            parts.append(part)
+            offset = int(part["episode"].max()) + 1
+            self.tasks += [t for t in ds.tasks if t not in self.tasks]
+            self.demo_seeds |= {e["seed"] for e in ds.card["episodes"]}
+        sizes = {p["image"].shape[-1] for p in parts}
+        if len(sizes) > 1:
+            raise ValueError(f"datasets have different image sizes {sorted(sizes)}")
+        self.image = torch.cat([p["image"] for p in parts])
+        self.action = torch.cat([p["action"] for p in parts])
+        self.episode = torch.cat([p["episode"] for p in parts])
+        self.step = torch.cat([p["step"] for p in parts])
+        self.text = [t for p in parts for t in p["text"]]
+        self.image_size = int(self.image.shape[-1])
+
+    def __len__(self) -> int:
+        return self.image.shape[0]
+
+
+class BatchBuilder:
+    """Frame indices [B, T] + is_init [B, T] -> the TensorDict ``policy.loss`` reads."""
+
+    def __init__(self, table: FrameTable, config: PolicyConfig, augment: FrameAugmentation | None):
+        self.table = table
+        self.chunk, self.pad = chunk_indices(table.episode, config.action.chunk)
+        k = config.vision.history
+        self.history = history_indices(table.episode, k) if k > 1 else None
+        self.augment = augment
+
+    def __call__(self, idx: torch.Tensor, is_init: torch.Tensor) -> TensorDict:
+        b, t = idx.shape
+        t_ = self.table
+        if self.history is not None:  # [B, T, k, 3, H, W] -> channels-stacked [B, T, 3k, H, W]
+            images = t_.image[self.history[idx]].flatten(2, 3)
+        else:
+            images = t_.image[idx]
+        if self.augment is not None:
+            images = self.augment(images)
+        td = TensorDict(
+            {
+                "observation": {"image": images},
+                "is_init": is_init[..., None],
+                "step": t_.step[idx],
+                CHUNK_KEY: t_.action[self.chunk[idx]],
+                "action_is_pad": self.pad[idx],
+            },
+            batch_size=[b, t],
+        )
+        texts = [[t_.text[j] for j in row] for row in idx.tolist()]
+        td.set("language_instruction", NonTensorStack.from_list(texts))
+        return td
+
+
+def lr_lambda(cfg: TrainConfig):
+    def factor(step: int) -> float:
+        if step < cfg.warmup:
+            return (step + 1) / cfg.warmup
+        if cfg.schedule == "constant":
+            return 1.0
+        progress = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+        return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+    if cfg.schedule not in ("cosine", "constant"):
+        raise ValueError(f"unknown schedule {cfg.schedule!r}: use 'cosine' or 'constant'")
+    return factor
+
+
+def _logger(cfg: TrainConfig, out: Path):
+    from torchrl.record.loggers import CSVLogger
+
+    if cfg.logger == "csv":
+        return CSVLogger(exp_name="imitation", log_dir=str(out))
+    if cfg.logger == "tensorboard":
+        from torchrl.record.loggers import TensorboardLogger
+
+        return TensorboardLogger(exp_name="imitation", log_dir=str(out))
+    raise ValueError(f"unknown logger {cfg.logger!r}: use 'csv' or 'tensorboard'")
+
+
+def validate(policy: MemoryVLAPolicy, tasks: list[str], cfg: TrainConfig, demo_seeds: set[int]) -> float:
+    """Mean success over ``tasks`` on validation seeds (for the best checkpoint)."""
+    from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
+
+    ecfg = EvalConfig(
+        episodes=cfg.eval_episodes,
+        num_envs=min(cfg.eval_envs, cfg.eval_episodes),
+        seed=VALIDATION_SEED,
+        video_episodes=0,
+    )
+    rates = [evaluate_policy(policy, task, ecfg, demo_seeds)["success"] for task in tasks]
+    return float(sum(rates) / len(rates))
+
+
+def train(cfg: TrainConfig) -> dict:
+    """Train (or resume) per ``cfg``; returns a summary. Writes ``cfg.out_dir``."""
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.sampler not in SAMPLERS:
+        raise ValueError(f"unknown sampler {cfg.sampler!r}: use one of {sorted(SAMPLERS)}")
+    device = torch.device(
+        ("cuda" if torch.cuda.is_available() else "cpu") if cfg.device == "auto" else cfg.device
+    )
+    torch.manual_seed(cfg.seed)
+    table = FrameTable(list(cfg.datasets))
+    overrides = {k: dict(v) for k, v in dict(cfg.overrides).items()}
+    overrides.setdefault("vision", {}).setdefault("image_size", table.image_size)
+    pcfg = policy_config(cfg.policy, overrides)
+    if pcfg.vision.image_size != table.image_size:
+        raise ValueError(
+            f"policy image_size {pcfg.vision.image_size} != dataset image size {table.image_size}"
+        )
+    policy = MemoryVLAPolicy(pcfg).to(device)
+    policy.normalizer.fit(table.action)
+    if policy.imagination is not None and cfg.world_model:
+        wm_state = torch.load(cfg.world_model, map_location="cpu", weights_only=False)["model"]
+        policy.imagination.world_model.load_state_dict(wm_state)
+    augment = FrameAugmentation(cfg.augment, table.image_size) if cfg.augment.enabled else None
+    build = BatchBuilder(table, pcfg, augment)
+    sampler = SAMPLERS[cfg.sampler](table.episode, cfg.batch, cfg.window, cfg.seed)
+    params = [p for p in policy.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
+    ema = (
+        AveragedModel(policy, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema), use_buffers=True)
+        if cfg.ema
+        else None
+    )
+    ckpt = out / "checkpoint.pt"
+    start, elapsed, best, carry = 0, 0.0, -1.0, None
+    if cfg.resume and ckpt.exists():
+        targets = {"model": policy, "optimizer": opt, "scheduler": sched}
+        if ema is not None:
+            targets["ema"] = ema
+        meta = load_checkpoint(ckpt, **targets)
+        sampler.load_state_dict(meta["sampler"])
+        start, elapsed, best, carry = meta["step"], meta["seconds"], meta["best"], meta["carry"]
+    if cfg.compile:
+        policy.encoder.compile()
+        policy.expert.compile()
+    logger = _logger(cfg, out)
+    final_policy = ema.module if ema is not None else policy
+
+    def save(step: int, seconds: float) -> None:
+        targets = {"model": policy, "optimizer": opt, "scheduler": sched}
+        if ema is not None:
+            targets["ema"] = ema
+        save_checkpoint(
+            ckpt, **targets, sampler=sampler.state_dict(), step=step, seconds=seconds, best=best, carry=carry
+        )
+
+    bar = tqdm(
+        range(start, cfg.steps), initial=start, total=cfg.steps, desc=cfg.policy, disable=not cfg.progress
+    )
+    t0 = time.perf_counter()
+    step = start
+    policy.train()
+    for step in bar:
+        idx, is_init = sampler.sample()
+        batch = build(idx, is_init).to(device)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16 and device.type == "cuda"):
+            loss, final = policy.loss(batch, carry if cfg.sampler == "stream" else None)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        opt.step()
+        sched.step()
+        if ema is not None:
+            ema.update_parameters(policy)
+        if cfg.sampler == "stream" and final is not None:
+            carry = final.detach()
+        seconds = elapsed + time.perf_counter() - t0
+        if step % 10 == 0:
+            logger.log_scalar("loss", loss.item(), step=step)
+            logger.log_scalar("grad_norm", float(grad_norm), step=step)
+            logger.log_scalar("lr", sched.get_last_lr()[0], step=step)
+            bar.set_postfix(
+                loss=f"{loss.item():.4f}", steps_s=f"{(step + 1 - start) / (time.perf_counter() - t0):.2f}"
+            )
+        done = step + 1 == cfg.steps or (cfg.max_minutes and seconds >= cfg.max_minutes * 60)
+        if cfg.eval_every and cfg.eval_episodes and ((step + 1) % cfg.eval_every == 0 or done):
+            rate = validate(final_policy, table.tasks, cfg, table.demo_seeds)
+            logger.log_scalar("val_success", rate, step=step)
+            if rate > best:
+                best = rate
+                final_policy.save_pretrained(out / "best")
+        if (step + 1) % cfg.checkpoint_every == 0 or done:
+            save(step + 1, seconds)
+        if done:
+            break
+    bar.close()
+    seconds = elapsed + time.perf_counter() - t0
+    final_policy.eval().save_pretrained(out / "final")
+    summary = {
+        "policy": cfg.policy,
+        "steps": step + 1,
+        "train_minutes": seconds / 60,
+        "best_val_success": best if best >= 0 else None,
+        "tasks": table.tasks,
+        "datasets": list(cfg.datasets),
+        "frames": len(table),
+        "parameters": sum(p.numel() for p in policy.parameters()),
+    }
+    write_json(out / "summary.json", summary)
+    return summary

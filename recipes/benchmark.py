@@ -1,0 +1,130 @@
+"""The temporal benchmark: train every method on the same demos with the same budget,
+evaluate on held-out seeds, write results JSON, a markdown table and a bar chart.
+
+    python recipes/benchmark.py                       # CPU preset, main table
+    python recipes/benchmark.py table=ablations       # the memory / imagination ablations
+    python recipes/benchmark.py preset=gpu            # the larger GPU preset
+
+Resumable: a method already in the results file (for this preset and commit) is kept,
+and training inside a method resumes from its checkpoint. Each method is trained
+jointly on all the preset's tasks (one policy per method).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from mvla_rl.data import DemoConfig, DemoDataset, collect_demos
+from mvla_rl.data.atomic import write_json
+from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
+from mvla_rl.training.augment import AugmentConfig
+from mvla_rl.training.imitation import TrainConfig, train
+
+
+def commit() -> str:
+    try:
+        return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True).strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def markdown(results: dict, tasks: list[str]) -> str:
+    head = "| method | " + " | ".join(tasks) + " | average | train min |"
+    lines = [head, "|" + "---|" * (len(tasks) + 3)]
+    for name, m in results["methods"].items():
+        rates = [m["tasks"][t]["success"] for t in tasks]
+        cells = [f"{100 * r:.0f}" for r in rates]
+        lines.append(
+            f"| {name} | "
+            + " | ".join(cells)
+            + f" | {100 * sum(rates) / len(rates):.1f} | {m['train_minutes']:.1f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def bar_chart(results: dict, tasks: list[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    methods = list(results["methods"])
+    x = np.arange(len(tasks))
+    width = 0.8 / max(1, len(methods))
+    fig, ax = plt.subplots(figsize=(2 + 1.6 * len(tasks), 3.6))
+    for i, name in enumerate(methods):
+        rows = [results["methods"][name]["tasks"][t] for t in tasks]
+        rate = np.array([r["success"] for r in rows]) * 100
+        err = np.array([[r["success"] - r["ci95"][0], r["ci95"][1] - r["success"]] for r in rows]).T * 100
+        ax.bar(x + i * width, rate, width, yerr=err, capsize=2, label=name)
+    ax.set_xticks(x + width * (len(methods) - 1) / 2, tasks)
+    ax.set_ylabel("success (%), 95% CI")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=8, ncols=min(4, len(methods)))
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+@hydra.main(config_path="configs", config_name="benchmark", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    p = cfg.presets[cfg.preset]
+    table = p.tables[cfg.table]
+    tasks = list(table.tasks)
+    root = Path(cfg.runs_dir) / cfg.preset
+    data = collect_demos(
+        DemoConfig(
+            tasks=tasks, episodes=p.demo_episodes, seed=0, workers=2, out_dir=str(root / f"demos_{cfg.table}")
+        ),
+        progress=False,
+    )
+    demo_seeds = {e["seed"] for e in DemoDataset(data).card["episodes"]}
+    out_json = Path(cfg.results_dir) / f"benchmark_{cfg.table}.json"
+    results = {"preset": cfg.preset, "commit": commit(), "methods": {}}
+    if out_json.exists():
+        old = json.loads(out_json.read_text())
+        if old.get("preset") == cfg.preset:
+            results["methods"] = old["methods"]
+    base = OmegaConf.to_container(p.train, resolve=True)
+    for name, spec in OmegaConf.to_container(table.methods, resolve=True).items():
+        if name in results["methods"] and set(results["methods"][name]["tasks"]) >= set(tasks):
+            print(f"{name}: kept from {out_json}")
+            continue
+        run = {**base, **{k: v for k, v in spec.items() if k != "overrides"}}
+        run["overrides"] = spec.get("overrides", {})
+        run["augment"] = AugmentConfig(**run.get("augment", {}))
+        tcfg = TrainConfig(
+            datasets=[str(data)], out_dir=str(root / cfg.table / name), progress=cfg.progress, **run
+        )
+        summary = train(tcfg)
+        from mvla_rl import MemoryVLAPolicy
+
+        policy = MemoryVLAPolicy.from_pretrained(Path(tcfg.out_dir) / "final", seed=0)
+        ecfg = EvalConfig(episodes=p.eval_episodes, num_envs=p.eval_envs, video_episodes=0)
+        row = {"train_minutes": summary["train_minutes"], "steps": summary["steps"], "tasks": {}}
+        for task in tasks:
+            r = evaluate_policy(policy, task, ecfg, demo_seeds)
+            row["tasks"][task] = {k: r[k] for k in ("success", "ci95", "episodes", "score")}
+            print(
+                f"{name:14s} {task:18s} success {r['success']:6.1%} [{r['ci95'][0]:.0%}, {r['ci95'][1]:.0%}]",
+                flush=True,
+            )
+        results["methods"][name] = row
+        results["commit"] = commit()
+        write_json(out_json, results)
+    Path(out_json.with_suffix(".md")).write_text(markdown(results, tasks))
+    bar_chart(results, tasks, out_json.with_suffix(".png"))
+    print(markdown(results, tasks))
+    print(f"wrote {out_json}, {out_json.with_suffix('.md')}, {out_json.with_suffix('.png')}")
+
+
+if __name__ == "__main__":
+    main()

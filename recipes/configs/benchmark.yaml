@@ -1,0 +1,69 @@
+# The temporal benchmark: python recipes/benchmark.py [preset=cpu|gpu] [table=main|ablations]
+defaults:
+  - _self_
+  - override hydra/job_logging: disabled
+  - override hydra/hydra_logging: disabled
+
+preset: cpu
+table: main
+runs_dir: runs/benchmark
+results_dir: results
+progress: false
+
+presets:
+  cpu:                       # 2 CPU cores
+    demo_episodes: 100       # per task
+    eval_episodes: 100       # per task, held-out seeds
+    eval_envs: 10
+    train: {steps: 1000, batch: 4, window: 8, lr: 3e-4, warmup: 50, checkpoint_every: 100, max_minutes: 20}
+    tables:
+      main:
+        tasks: [ShellGameTouch, RememberColor3]
+        methods:
+          reactive: {policy: reactive}
+          memoryvla: {policy: memoryvla}
+          framestack4: {policy: framestack4}
+          framestack8: {policy: framestack8}
+      ablations:
+        tasks: [ShellGameTouch, RememberColor3]
+        methods:
+          length4: {policy: memoryvla, overrides: {memory: {length: 4}}}
+          length64: {policy: memoryvla, overrides: {memory: {length: 64}}}
+          fusion_add: {policy: memoryvla, overrides: {memory: {fusion: add}}}
+          consolidation_fifo: {policy: memoryvla, overrides: {memory: {consolidation: fifo}}}
+          no_timestep_encoding: {policy: memoryvla, overrides: {memory: {timestep_encoding: false}}}
+          perceptual_only: {policy: memoryvla, overrides: {memory: {streams: perceptual}}}
+          cognitive_only: {policy: memoryvla, overrides: {memory: {streams: cognitive}}}
+  gpu:                       # one GPU: the whole suite, longer training
+    demo_episodes: 200
+    eval_episodes: 100
+    eval_envs: 20
+    train: {steps: 20000, batch: 32, window: 16, lr: 3e-4, warmup: 500, checkpoint_every: 1000, max_minutes: 0}
+    tables:
+      main:
+        tasks: [ShellGameTouch, RememberColor3, RememberColor5, RememberColor9, PushButtonsInOrder,
+                InterceptSlow, InterceptMedium, InterceptFast, ConveyorPickLow, ConveyorPickMid,
+                ConveyorPickHigh, PickPlace]
+        methods:
+          reactive: {policy: reactive}
+          memoryvla: {policy: memoryvla}
+          memoryvla_pp: {policy: memoryvla_pp}
+          framestack4: {policy: framestack4}
+          framestack8: {policy: framestack8}
+      ablations:
+        tasks: [ShellGameTouch, RememberColor3, InterceptMedium, ConveyorPickMid]
+        methods:
+          length4: {policy: memoryvla, overrides: {memory: {length: 4}}}
+          length64: {policy: memoryvla, overrides: {memory: {length: 64}}}
+          fusion_add: {policy: memoryvla, overrides: {memory: {fusion: add}}}
+          consolidation_fifo: {policy: memoryvla, overrides: {memory: {consolidation: fifo}}}
+          no_timestep_encoding: {policy: memoryvla, overrides: {memory: {timestep_encoding: false}}}
+          perceptual_only: {policy: memoryvla, overrides: {memory: {streams: perceptual}}}
+          cognitive_only: {policy: memoryvla, overrides: {memory: {streams: cognitive}}}
+          integration_add: {policy: memoryvla_pp, overrides: {imagination: {integration: add}}}
+          denoise3: {policy: memoryvla_pp, overrides: {imagination: {denoise_steps: 3}}}
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null

@@ -1,0 +1,70 @@
+"""Evaluate a trained policy on held-out seeds (never demo seeds) through TorchRL collectors.
+
+    python recipes/evaluate.py policy=runs/imitation/memoryvla/final tasks=[ShellGameTouch]
+    python recipes/evaluate.py ... episodes=100 num_envs=10 workers=2   # MultiSyncCollector, 2 processes
+
+Per task: success rate with a 95% Wilson interval and the mean final score, in a JSON
+file; mp4 videos of the first ``video_episodes`` episodes of scene 0; for policies with
+memory, the memory-attention figure of the first episode.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig
+
+from mvla_rl import MemoryVLAPolicy
+from mvla_rl.data.atomic import write_json
+from mvla_rl.evaluation.attention import save_attention_figure
+from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
+from mvla_rl.evaluation.video import write_video
+
+
+def demo_seeds(policy_dir: Path) -> set[int]:
+    """The demo seeds of the datasets the policy was trained on (to refuse them as test seeds)."""
+    summary = policy_dir.parent / "summary.json"
+    seeds: set[int] = set()
+    if summary.exists():
+        for path in json.loads(summary.read_text()).get("datasets", []):
+            card = Path(path) / "card.json"
+            if card.exists():
+                seeds |= {e["seed"] for e in json.loads(card.read_text())["episodes"]}
+    return seeds
+
+
+@hydra.main(config_path="configs", config_name="evaluate", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    policy_dir = Path(cfg.policy)
+    memory = MemoryVLAPolicy.from_pretrained(policy_dir).config.memory.enabled
+    policy = MemoryVLAPolicy.from_pretrained(
+        policy_dir, seed=cfg.seed, record_attention=memory and cfg.figure
+    )
+    out = Path(cfg.out_dir)
+    ecfg = EvalConfig(
+        episodes=cfg.episodes, num_envs=cfg.num_envs, workers=cfg.workers, video_episodes=cfg.video_episodes
+    )
+    report = {"policy": str(policy_dir), "episodes_per_task": cfg.episodes, "tasks": {}}
+    exclude = demo_seeds(policy_dir)
+    for task in cfg.tasks:
+        r = evaluate_policy(policy, task, ecfg, exclude)
+        report["tasks"][task] = {k: r[k] for k in ("success", "ci95", "episodes", "score", "seconds")}
+        for i, ep in enumerate(e for e in r["results"] if e.frames is not None):
+            write_video(ep.frames, out / f"{task}_ep{i}_{'success' if ep.success else 'fail'}.mp4")
+            if ep.extra.get("attention"):
+                save_attention_figure(
+                    ep.extra["attention"], out / f"{task}_memory_attention.png", policy.memory.streams
+                )
+        lo, hi = r["ci95"]
+        print(
+            f"{task:20s} success {r['success']:6.1%} [{lo:.1%}, {hi:.1%}]  score {r['score']:5.1f}  "
+            f"({r['episodes']} episodes, {r['seconds']:.0f} s)"
+        )
+    write_json(out / "eval.json", report)
+    print(f"wrote {out / 'eval.json'}")
+
+
+if __name__ == "__main__":
+    main()
