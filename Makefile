@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 TORCH_SPEC ?= torch==2.13.0
 export MUJOCO_GL ?= egl
 
-.PHONY: setup demo test lint strips bench clean
+.PHONY: setup demo test lint strips bench benchmark clean
 
 setup: $(VENV)/.installed
 
@@ -18,11 +18,13 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/python -m envs.check_gl
 	touch $@
 
-# The main job on the embedded default: expert demonstrations of a memory task and an
-# imagination task, collected with 2 workers into a TorchRL dataset, and a video.
+# The main job on the embedded default, end to end in minutes: expert demos of a memory
+# task, a short imitation run of MemoryVLA, evaluation on held-out seeds (success rate,
+# a video and the memory-attention figure).
 demo: setup
-	$(BIN)/python recipes/collect_demos.py tasks=[ShellGameTouch,InterceptMedium] episodes=10 out_dir=data/demo
-	$(BIN)/python recipes/render_episode.py task=ShellGameTouch seed=1 out=videos/demo_ShellGameTouch.mp4
+	$(BIN)/python recipes/collect_demos.py tasks=[ShellGameTouch] episodes=40 out_dir=data/demo
+	$(BIN)/python recipes/train_imitation.py datasets=[data/demo] policy=memoryvla steps=300 warmup=30 window=8 out_dir=runs/demo
+	$(BIN)/python recipes/evaluate.py policy=runs/demo/final tasks=[ShellGameTouch] episodes=20 out_dir=videos/demo
 
 test: setup
 	$(BIN)/python -m pytest -q
@@ -39,6 +41,12 @@ strips: setup
 bench: setup
 	$(BIN)/python recipes/bench_experts.py
 	$(BIN)/python recipes/bench_env_speed.py
+	$(BIN)/python recipes/bench_policy_speed.py
+
+# The temporal benchmark (CPU preset): results/benchmark_main.{json,md,png}, then the ablations
+benchmark: setup
+	$(BIN)/python recipes/benchmark.py table=main
+	$(BIN)/python recipes/benchmark.py table=ablations
 
 clean:
-	rm -rf $(VENV) data videos outputs
+	rm -rf $(VENV) data videos outputs runs

@@ -255,8 +255,13 @@ class TaskEnv(gym.Env):
         return {"success": self.sim.outcome.success, "score": self.sim.outcome.score}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """``options={"episode_seed": s}`` plays the layout ``s`` (as the TorchRL env's
+        ``episode_seed``); otherwise the layout seed is drawn from ``seed`` / the env's RNG."""
         super().reset(seed=seed)
-        self.sim.reset(int(self.np_random.integers(2**31 - 1)))
+        layout = int(self.np_random.integers(2**31 - 1))
+        if options and options.get("episode_seed") is not None:
+            layout = int(options["episode_seed"])
+        self.sim.reset(layout)
         return self._obs(), self._info()
 
     def step(self, action):

@@ -68,6 +68,16 @@ class MemoryConfig:
 
 
 @dataclass
+class RecurrentConfig:
+    """The LSTM baseline: a TorchRL ``LSTMModule`` over [mean perceptual token; cognitive
+    token] whose output is added to the cognitive token (the memory bank off)."""
+
+    enabled: bool = False
+    hidden: int = 128
+    layers: int = 1
+
+
+@dataclass
 class ImaginationConfig:
     """MemoryVLA++ latent imagination (paper Sec. III-D) and its Table VIII switches."""
 
@@ -121,6 +131,7 @@ class PolicyConfig:
     cognition: CognitionConfig = field(default_factory=CognitionConfig)
     memory: MemoryConfig = field(default_factory=MemoryConfig)
     imagination: ImaginationConfig = field(default_factory=ImaginationConfig)
+    recurrent: RecurrentConfig = field(default_factory=RecurrentConfig)
     action: ActionConfig = field(default_factory=ActionConfig)
     execution: ExecutionConfig = field(default_factory=ExecutionConfig)
 
@@ -142,6 +153,14 @@ class PolicyConfig:
         the perceptual tokens of every frame, the cognitive token of the newest."""
         cfg = cls.reactive(**overrides)
         cfg.vision.history = frames
+        return cfg
+
+    @classmethod
+    def lstm(cls, **overrides: Any) -> PolicyConfig:
+        """The reactive network with an LSTM carried across steps (behaviour-cloned, BPTT
+        within each training window), the recurrent baseline."""
+        cfg = cls.reactive(**overrides)
+        cfg.recurrent.enabled = True
         return cfg
 
     @classmethod

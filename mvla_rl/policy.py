@@ -24,12 +24,14 @@ from safetensors.torch import load_model, save_model
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
-from torchrl.data import Composite
+from torchrl.data import Composite, Unbounded
 from torchrl.envs import CatFrames, InitTracker, TensorDictPrimer, Transform
+from torchrl.modules import LSTMModule, set_recurrent_mode
 
 from mvla_rl.action import ActionNormalizer, ChunkExecutor, DiffusionActionExpert
 from mvla_rl.config import PolicyConfig
 from mvla_rl.encoders import VisionLanguageCognition
+from mvla_rl.imagination.cache import FEATURES_KEY
 from mvla_rl.imagination.module import LatentImagination
 from mvla_rl.memory import PerceptualCognitiveMemory
 
@@ -86,12 +88,29 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             if config.imagination.enabled
             else None
         )
+        rc = config.recurrent
+        self.lstm = (
+            LSTMModule(
+                input_size=pw + cw,
+                hidden_size=rc.hidden,
+                num_layers=rc.layers,
+                in_keys=["lstm_in", ("lstm", "h"), ("lstm", "c")],
+                out_keys=["lstm_out", ("next", "lstm", "h"), ("next", "lstm", "c")],
+            )
+            if rc.enabled
+            else None
+        )
+        self.lstm_proj = nn.Linear(rc.hidden, cw) if rc.enabled else None
+        if self.lstm_proj is not None:  # starts as the reactive network
+            nn.init.zeros_(self.lstm_proj.weight)
+            nn.init.zeros_(self.lstm_proj.bias)
         self.expert = DiffusionActionExpert(config.action, cw, pw)
         self.normalizer = ActionNormalizer(config.action.action_dim)
         self.executor = ChunkExecutor(config.execution, config.action.chunk, config.action.action_dim)
         self.image_keys = [("observation", cam) for cam in config.vision.cameras]
         state = (self.memory.state_keys if self.memory else []) + self.executor.state_keys
         state += self.imagination.state_keys if self.imagination else []
+        state += [("lstm", "h"), ("lstm", "c")] if self.lstm else []
         self.in_keys = [*self.image_keys, "language_instruction", "is_init", *state]
         self.out_keys = ["action", CHUNK_KEY, *[("next", *k) for k in state]]
         if record_attention:
@@ -184,6 +203,11 @@ class MemoryVLAPolicy(TensorDictModuleBase):
                 p, self._newest(images[0]), texts, state.reshape(flat), is_init
             )
             tensordict.set(("next", "imagination"), new_imagination.reshape(batch))
+        if self.lstm is not None:
+            state = tensordict.get("lstm", None)
+            state = self._lstm_empty(batch, device) if state is None else state
+            c, new_lstm = self._recurrent(p, c, is_init[:, None], state.reshape(flat))
+            tensordict.set(("next", "lstm"), new_lstm.reshape(batch))
         chunk = self.normalizer.unnormalize(self.expert.sample(p, c, self._generator(p.device)))
         action, new_exec = self.executor.step(exec_state, chunk, is_init, need)
         if not torch.isfinite(action).all():
@@ -193,40 +217,79 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         tensordict.set(("next", "execution"), new_exec.reshape(batch))
         return tensordict
 
+    def _lstm_empty(self, batch: tuple[int, ...], device: torch.device) -> TensorDict:
+        return self.state_spec()["lstm"].zero().expand(*batch).clone().to(device)
+
+    def _recurrent(
+        self, p: Tensor, c: Tensor, is_init: Tensor, state: TensorDictBase
+    ) -> tuple[Tensor, TensorDict]:
+        """c + proj(LSTM([mean(p); c])): step mode on [B] or, under recurrent mode, [B, T]."""
+        x = torch.cat([p.mean(-2), c], -1)
+        td = TensorDict({"lstm_in": x, "is_init": is_init, "lstm": state}, batch_size=x.shape[:-1])
+        out = self.lstm(td)
+        return c + self.lstm_proj(out["lstm_out"]), out["next", "lstm"]
+
     # ---- training ----------------------------------------------------------------------
     def loss(
-        self, batch: TensorDictBase, memory: TensorDictBase | None = None
+        self, batch: TensorDictBase, state: TensorDictBase | None = None
     ) -> tuple[Tensor, TensorDict | None]:
         """Diffusion BC loss on a [B, T] batch in time order (memory in sequence mode).
 
         Reads images, instructions, ``is_init``, ``("vla_action", "chunk")`` [B, T, chunk, A]
         (raw actions) and optionally ``action_is_pad`` [B, T, chunk], ``step`` [B, T] (the
-        frames' episode steps, the memory entries' timesteps; else one per frame).
-        ``memory [B]``: the bank before the first step (stream sampling carries it
-        between optimiser steps); empty if None. Returns the loss and the final memory
-        state (detached), or None without memory.
+        frames' episode steps, the memory entries' timesteps; else one per frame) and
+        ``imagination_features`` (``{"f0": [B, T, K, C, H, W], ...}``, precomputed by
+        ``imagination.cache``: the world model is then not run), ``("vla_action", "noise")``
+        [B, T, repeat, chunk, A] with ``("vla_action", "tau")`` [B, T, repeat] (fixed
+        diffusion draws).
+        ``state [B]``: the recurrent state (``memory`` and/or ``lstm``) before the first
+        step (stream sampling carries it between optimiser steps); empty if None. Returns
+        the loss and the final state (detached), or None for a stateless policy.
         """
         if batch.ndim != 2:
             raise ValueError(f"loss expects a [B, T] TensorDict, got batch {tuple(batch.batch_size)}")
         b, t = batch.batch_size
         images, texts = self.inputs(batch)
         p, c = self._encode(images, texts)
-        final = None
+        final = {}
+        is_init = batch.get("is_init", torch.zeros(b, t, 1, dtype=torch.bool)).reshape(b, t)
         if self.memory is not None:
-            is_init = batch.get("is_init", torch.zeros(b, t, 1, dtype=torch.bool)).reshape(b, t)
-            start = self.memory.empty((b,), p.device) if memory is None else memory
+            start = self.memory.empty((b,), p.device) if state is None else state["memory"]
             self.memory._check(start)
-            p, c, final = self.memory.sequence(
+            p, c, final["memory"] = self.memory.sequence(
                 p.view(b, t, *p.shape[1:]), c.view(b, t, -1), is_init, start, batch.get("step", None)
             )
             p, c = p.flatten(0, 1), c.flatten(0, 1)
+        if self.lstm is not None:  # BPTT within the window
+            # in sequence mode LSTMModule starts each segment (t = 0 and every is_init) from
+            # the state stored there: the carried state at t = 0 unless the episode starts, else 0
+            start = self._lstm_empty((b, t), p.device)
+            if state is not None:
+                keep = (~is_init[:, 0]).view(b, 1, 1)
+                start[:, 0] = state["lstm"].apply(lambda x: torch.where(keep, x, torch.zeros_like(x)))
+            with set_recurrent_mode(True):
+                c_seq, nxt = self._recurrent(
+                    p.view(b, t, *p.shape[1:]), c.view(b, t, -1), is_init[..., None], start
+                )
+            c = c_seq.flatten(0, 1)
+            final["lstm"] = nxt[:, -1].detach()
         if self.imagination is not None:  # every frame imagines (refresh 1) in training
-            z = self.imagination.imagine(self._newest(images[0]), texts)
+            cached = batch.get(FEATURES_KEY, None)
+            if cached is not None and self.config.imagination.trainable_world_model:
+                raise ValueError("cached imagination features need a frozen world model")
+            feats = (
+                None if cached is None else [cached[f"f{i}"].flatten(0, 1) for i in range(len(cached.keys()))]
+            )
+            z = self.imagination.imagine(self._newest(images[0]), texts, feats)
             p = self.imagination.integration(p, z)
         target = self.normalizer.normalize(batch.get(CHUNK_KEY)).flatten(0, 1)
         pad = batch.get("action_is_pad", None)
         pad = pad.flatten(0, 1) if pad is not None else None
-        return self.expert.loss(p, c, target, pad), final
+        noise, tau = batch.get(("vla_action", "noise"), None), batch.get(("vla_action", "tau"), None)
+        if noise is not None:
+            noise, tau = noise.flatten(0, 1), tau.flatten(0, 1)
+        carry = TensorDict(final, batch_size=[b]) if final else None
+        return self.expert.loss(p, c, target, pad, noise, tau), carry
 
     # ---- TorchRL plumbing --------------------------------------------------------------
     def state_spec(self) -> Composite:
@@ -235,6 +298,13 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             spec.update(self.memory.primer())
         if self.imagination is not None:
             spec.update(self.imagination.primer())
+        if self.lstm is not None:
+            rc = self.config.recurrent
+            spec.update(
+                Composite(
+                    lstm=Composite(h=Unbounded((rc.layers, rc.hidden)), c=Unbounded((rc.layers, rc.hidden)))
+                )
+            )
         return spec
 
     def env_transforms(self) -> list[Transform]:
@@ -303,6 +373,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         }
         if self.memory is not None:
             parts["memory (retrieval + gates)"] = self.memory
+        if self.lstm is not None:
+            parts["LSTM baseline"] = nn.ModuleList([self.lstm, self.lstm_proj])
         if self.imagination is not None:
             parts["world model (frozen)"] = self.imagination.world_model
             parts["imagination FPN + former + integration"] = nn.ModuleList(

@@ -33,6 +33,25 @@ def commit() -> str:
         return "unknown"
 
 
+def sb3_row(spec: dict, tasks: list[str], out: Path, episodes: int, demo_seeds: set[int]) -> dict:
+    """The SB3 PPO reference: one pixel policy per task, ``spec["minutes"]`` of training each."""
+    from mvla_rl.baselines.sb3_ppo import evaluate_ppo, train_ppo
+    from mvla_rl.evaluation.rollout import held_out_seeds
+
+    row = {"train_minutes": 0.0, "timesteps": {}, "tasks": {}}
+    for task in tasks:
+        done = train_ppo(task, spec["minutes"], out / task, frames=spec.get("frames", 4))
+        row["train_minutes"] += done["train_minutes"]
+        row["timesteps"][task] = done["timesteps"]
+        r = evaluate_ppo(out / task / "ppo.zip", task, held_out_seeds(task, episodes, exclude=demo_seeds))
+        row["tasks"][task] = r
+        print(
+            f"sb3_ppo        {task:18s} success {r['success']:6.1%} ({done['timesteps']} env steps)",
+            flush=True,
+        )
+    return row
+
+
 def markdown(results: dict, tasks: list[str]) -> str:
     head = "| method | " + " | ".join(tasks) + " | average | train min |"
     lines = [head, "|" + "---|" * (len(tasks) + 3)]
@@ -97,6 +116,13 @@ def main(cfg: DictConfig) -> None:
     for name, spec in OmegaConf.to_container(table.methods, resolve=True).items():
         if name in results["methods"] and set(results["methods"][name]["tasks"]) >= set(tasks):
             print(f"{name}: kept from {out_json}")
+            continue
+        if spec.get("kind") == "sb3_ppo":
+            results["methods"][name] = sb3_row(
+                spec, tasks, root / cfg.table / name, p.eval_episodes, demo_seeds
+            )
+            results["commit"] = commit()
+            write_json(out_json, results)
             continue
         run = {**base, **{k: v for k, v in spec.items() if k != "overrides"}}
         run["overrides"] = spec.get("overrides", {})

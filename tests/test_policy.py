@@ -186,3 +186,29 @@ def test_non_finite_memory_is_a_clear_error():
     td["memory", "cognitive"][1, 0, 0] = float("nan")
     with pytest.raises(ValueError, match="memory state 'cognitive' has non-finite values"):
         policy(td)
+
+
+def test_lstm_baseline_sequence_mode_equals_step_mode_with_resets_and_carried_state():
+    from torchrl.modules import set_recurrent_mode
+
+    policy = tiny_policy(False, recurrent={"enabled": True, "hidden": 8})
+    b, t = 2, 6
+    torch.manual_seed(1)
+    p, c = torch.randn(b, t, 3, 16), torch.randn(b, t, 32)
+    is_init = torch.zeros(b, t, 1, dtype=torch.bool)
+    is_init[:, 0] = True
+    is_init[1, 3] = True  # env 1 resets mid-sequence
+    with torch.no_grad():
+        state, steps = policy._lstm_empty((b,), "cpu"), []
+        for i in range(t):
+            ci, state = policy._recurrent(p[:, i], c[:, i], is_init[:, i], state)
+            steps.append(ci)
+        steps = torch.stack(steps, 1)
+        with set_recurrent_mode(True):
+            seq, _ = policy._recurrent(p, c, is_init, policy._lstm_empty((b, t), "cpu"))
+    torch.testing.assert_close(seq, steps)
+    with torch.no_grad():  # the reset forgets: env 1 at t = 3 acts as from an empty state
+        fresh, _ = policy._recurrent(p[1:, 3], c[1:, 3], is_init[1:, 3], policy._lstm_empty((1,), "cpu"))
+        carried, _ = policy._recurrent(p[1:, 3], c[1:, 3], torch.zeros(1, 1, dtype=torch.bool), state[1:])
+    torch.testing.assert_close(steps[1:, 3], fresh)
+    assert not torch.allclose(carried, fresh)  # and without the reset the state matters

@@ -36,10 +36,19 @@ class DiffusionActionExpert(nn.Module):
         self.sampler.set_timesteps(cfg.inference_steps)
 
     def loss(
-        self, perceptual: Tensor, cognitive: Tensor, actions: Tensor, pad: Tensor | None = None
+        self,
+        perceptual: Tensor,
+        cognitive: Tensor,
+        actions: Tensor,
+        pad: Tensor | None = None,
+        noise: Tensor | None = None,
+        tau: Tensor | None = None,
     ) -> Tensor:
         """Masked MSE on the noise; each sample repeated ``repeat`` times with fresh noise
-        and timesteps; the cognitive token is dropped to the null token w.p. ``cfg_dropout``."""
+        and timesteps; the cognitive token is dropped to the null token w.p. ``cfg_dropout``.
+
+        ``noise [B, repeat, T, A]`` and ``tau [B, repeat]`` fix the draws (a reproducible
+        validation loss, or data-parallel runs compared with one process)."""
         r = self.cfg.repeat
         p, c, a = (
             perceptual.repeat_interleave(r, 0),
@@ -48,8 +57,12 @@ class DiffusionActionExpert(nn.Module):
         )
         drop = torch.rand(c.shape[0], 1, device=c.device) < self.cfg.cfg_dropout
         c = torch.where(drop, self.null_cognitive.expand_as(c), c)
-        noise = torch.randn_like(a)
-        tau = torch.randint(0, self.cfg.train_steps, (a.shape[0],), device=a.device)
+        noise = torch.randn_like(a) if noise is None else noise.reshape(a.shape)
+        tau = (
+            torch.randint(0, self.cfg.train_steps, (a.shape[0],), device=a.device)
+            if tau is None
+            else tau.reshape(-1)
+        )
         eps = self.model(self.train_scheduler.add_noise(a, noise, tau), tau, c, p)
         err = F.mse_loss(eps, noise, reduction="none").mean(-1)
         if pad is None:

@@ -63,19 +63,28 @@ def held_out_seeds(task: str, episodes: int, seed: int = HELD_OUT_SEED, exclude:
     return seeds
 
 
-def make_eval_env(task: str, policy_config, num_scenes: int, seeds: list[int], image_size: int):
-    """One process's env: ``num_scenes`` scenes of ``task`` with the policy's transforms."""
+def policy_transforms(policy_config) -> list:
+    """The env transforms a policy of ``policy_config`` needs (picklable, for worker processes)."""
+    return MemoryVLAPolicy(policy_config).env_transforms()
+
+
+def make_eval_env(task: str, num_scenes: int, seeds: list[int], image_size: int, transforms=None):
+    """One process's env: ``num_scenes`` scenes of ``task`` playing ``seeds``, with
+    ``transforms()`` appended (a picklable factory, or None)."""
     import envs
 
     env = envs.MvlaEnv(task, num_scenes=num_scenes, image_size=image_size, episode_seeds=seeds)
-    transforms = MemoryVLAPolicy(policy_config).env_transforms()
-    return TransformedEnv(env, Compose(*transforms))
+    return TransformedEnv(env, Compose(*transforms())) if transforms is not None else env
 
 
 def evaluate_policy(
-    policy: MemoryVLAPolicy, task: str, cfg: EvalConfig, exclude_seeds: set[int] | None = None
+    policy, task: str, cfg: EvalConfig, exclude_seeds: set[int] | None = None, image_size: int | None = None
 ) -> dict:
-    """Success rate (with a 95% CI), mean final score and per-episode results of ``policy``."""
+    """Success rate (with a 95% CI), mean final score and per-episode results of ``policy``.
+
+    ``policy``: a ``MemoryVLAPolicy`` (its env transforms are added) or any TensorDict
+    policy that needs none (a scripted expert, with ``image_size``).
+    """
     import envs
 
     if cfg.episodes % cfg.num_envs:
@@ -83,9 +92,16 @@ def evaluate_policy(
     per_scene = cfg.episodes // cfg.num_envs
     seeds = held_out_seeds(task, cfg.episodes, cfg.seed, exclude_seeds)
     max_steps = envs.task_class(task).max_steps
-    size = policy.config.vision.image_size
+    transforms = None
+    if isinstance(policy, MemoryVLAPolicy):
+        size, transforms = (
+            policy.config.vision.image_size,
+            functools.partial(policy_transforms, policy.config),
+        )
+    else:
+        size = image_size or 64
     frames_per_batch = cfg.frames_per_batch or cfg.num_envs * 16
-    total = cfg.num_envs * (per_scene * max_steps + 1)
+    total = -(-cfg.num_envs * (per_scene * max_steps + 1) // frames_per_batch) * frames_per_batch
     policy.eval()
     start = time.perf_counter()
     if cfg.workers >= 2:
@@ -98,10 +114,10 @@ def evaluate_policy(
             functools.partial(
                 make_eval_env,
                 task,
-                policy.config,
                 each,
                 [s for group in zip(*scene_seeds[w * each : (w + 1) * each], strict=True) for s in group],
                 size,
+                transforms,
             )
             for w in range(cfg.workers)
         ]
@@ -109,7 +125,7 @@ def evaluate_policy(
             factories, policy, frames_per_batch=frames_per_batch, total_frames=total, cat_results=0
         )
     else:
-        env = make_eval_env(task, policy.config, cfg.num_envs, seeds, size)
+        env = make_eval_env(task, cfg.num_envs, seeds, size, transforms)
         collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=total)
     results: list[list[EpisodeResult]] = [[] for _ in range(cfg.num_envs)]
     lengths = np.zeros(cfg.num_envs, int)

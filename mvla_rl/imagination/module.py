@@ -54,12 +54,17 @@ class LatentImagination(nn.Module):
     def empty(self, batch: tuple[int, ...], device: torch.device | str = "cpu") -> TensorDict:
         return self._spec["imagination"].zero().expand(*batch).clone().to(device)
 
-    def imagine(self, image: Tensor, instructions: list[str]) -> Tensor:
-        """z_img [B, K, N_q, d] from the current frame (uint8 [B, 3, H, W]) and instructions."""
+    def features(self, image: Tensor, instructions: list[str]) -> list[Tensor]:
+        """The world model's multi-scale features of the current frames (uint8 [B, 3, H, W]),
+        from the seeded noise sample: fixed per frame while the world model is frozen."""
         generator = torch.Generator(device=image.device).manual_seed(self.cfg.noise_seed)
         with torch.set_grad_enabled(self.cfg.trainable_world_model and torch.is_grad_enabled()):
-            feats = self.world_model.features(image, instructions, self.cfg.denoise_steps, generator)
-        return self.former(self.fpn(feats))
+            return self.world_model.features(image, instructions, self.cfg.denoise_steps, generator)
+
+    def imagine(self, image: Tensor, instructions: list[str], features: list[Tensor] | None = None) -> Tensor:
+        """z_img [B, K, N_q, d] from the current frame and instructions, or from their
+        precomputed ``features`` (see ``imagination.cache``)."""
+        return self.former(self.fpn(features if features is not None else self.features(image, instructions)))
 
     def step(
         self, p: Tensor, image: Tensor, instructions: list[str], state: TensorDictBase, is_init: Tensor

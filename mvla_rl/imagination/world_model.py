@@ -126,11 +126,19 @@ class LatentVideoWorldModel(nn.Module):
 
     # ---- imagination ----------------------------------------------------------------------
     def _denoise(
-        self, current: Tensor, instructions: list[str], steps: int, generator: torch.Generator | None
+        self,
+        current: Tensor,
+        instructions: list[str],
+        steps: int,
+        generator: torch.Generator | None,
+        shared_noise: bool = False,
     ) -> Tensor:
+        """``shared_noise``: one noise sample for every row, so that a frame's result does not
+        depend on the batch it is in (what makes imagination features cacheable)."""
         zc, ctx = self.encode(current), self.context(instructions)
         b = zc.shape[0]
-        x = torch.randn((b, self.cfg.horizon, *zc.shape[1:]), generator=generator, device=zc.device)
+        shape = (1 if shared_noise else b, self.cfg.horizon, *zc.shape[1:])
+        x = torch.randn(shape, generator=generator, device=zc.device).expand(b, *shape[1:])
         self.sampler.set_timesteps(steps)
         x0 = x
         for tau in self.sampler.timesteps:
@@ -157,7 +165,7 @@ class LatentVideoWorldModel(nn.Module):
         generator: torch.Generator | None = None,
     ) -> list[Tensor]:
         """Multi-scale UNet features of the last of ``steps`` denoising steps, coarse to fine,
-        each [B, K, C_s, H_s, W_s]."""
+        each [B, K, C_s, H_s, W_s]. The noise sample is shared by the rows (see ``_denoise``)."""
         captured: list[Tensor] = []
 
         def grab(module, args, out):
@@ -166,7 +174,7 @@ class LatentVideoWorldModel(nn.Module):
         blocks = [self.unet.mid_block, *self.unet.up_blocks]
         hooks = [blk.register_forward_hook(grab) for blk in blocks]
         try:
-            self._denoise(current, instructions, steps, generator)
+            self._denoise(current, instructions, steps, generator, shared_noise=True)
         finally:
             for h in hooks:
                 h.remove()

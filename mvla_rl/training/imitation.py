@@ -17,6 +17,7 @@ nor test seeds); the best EMA policy so far is kept in ``best/``, the last in ``
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,20 +32,23 @@ from mvla_rl.config import PolicyConfig
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.demos import DemoDataset
 from mvla_rl.data.sampling import SAMPLERS, chunk_indices, history_indices
+from mvla_rl.imagination.cache import FEATURES_KEY
 from mvla_rl.policy import CHUNK_KEY, MemoryVLAPolicy
+from mvla_rl.training import distributed
 from mvla_rl.training.augment import AugmentConfig, FrameAugmentation
 from mvla_rl.training.checkpoint import load_checkpoint, save_checkpoint
+from mvla_rl.training.distributed import ImitationLoss
 
 VALIDATION_SEED = 2_000_003  # periodic evaluation during training; the final test uses another seed
-PRESETS = ("reactive", "memoryvla", "memoryvla_pp", "framestack4", "framestack8")
+PRESETS = ("reactive", "memoryvla", "memoryvla_pp", "lstm", "framestack4", "framestack8")
 
 
 def policy_config(preset: str, overrides: dict[str, Any] | None = None) -> PolicyConfig:
-    """A named method's config: ``reactive``, ``memoryvla``, ``memoryvla_pp``, ``framestackK``."""
+    """A named method's config: ``reactive``, ``memoryvla``, ``memoryvla_pp``, ``lstm``, ``framestackK``."""
     overrides = dict(overrides or {})
     if preset.startswith("framestack") and preset[len("framestack") :].isdigit():
         return PolicyConfig.framestack(int(preset[len("framestack") :]), **overrides)
-    if preset not in ("reactive", "memoryvla", "memoryvla_pp"):
+    if preset not in ("reactive", "memoryvla", "memoryvla_pp", "lstm"):
         raise ValueError(f"unknown policy preset {preset!r}: use one of {PRESETS} (or framestackK)")
     return getattr(PolicyConfig, preset)(**overrides)
 
@@ -55,6 +59,7 @@ class TrainConfig:
     policy: str = "memoryvla"
     overrides: dict = field(default_factory=dict)  # nested PolicyConfig fields
     world_model: str | None = None  # MemoryVLA++: checkpoint.pt of train_world_model.py
+    feature_cache: bool = True  # MemoryVLA++ with a frozen world model: precompute its features once
     sampler: str = "group"  # group | stream
     batch: int = 4  # rows (groups / streams)
     window: int = 16  # frames per row
@@ -112,6 +117,17 @@ class FrameTable:
         self.step = torch.cat([p["step"] for p in parts])
         self.text = [t for p in parts for t in p["text"]]
         self.image_size = int(self.image.shape[-1])
+        self.paths = list(paths)
+        self.features: list[torch.Tensor] | None = None  # imagination feature levels [N, K, C, H, W]
+
+    def attach_features(self, imagination, progress: bool = True) -> None:
+        """Precompute (or find) each dataset's imagination features and hold them here."""
+        from mvla_rl.imagination.cache import load_features, precompute_features
+
+        per_dataset = [
+            load_features(precompute_features(p, imagination, progress=progress)) for p in self.paths
+        ]
+        self.features = [torch.cat([levels[i] for levels in per_dataset]) for i in range(len(per_dataset[0]))]
 
     def __len__(self) -> int:
         return self.image.shape[0]
@@ -146,6 +162,8 @@ class BatchBuilder:
             },
             batch_size=[b, t],
         )
+        if t_.features is not None:
+            td.set(FEATURES_KEY, TensorDict({f"f{i}": f[idx] for i, f in enumerate(t_.features)}, [b, t]))
         texts = [[t_.text[j] for j in row] for row in idx.tolist()]
         td.set("language_instruction", NonTensorStack.from_list(texts))
         return td
@@ -200,7 +218,10 @@ def train(cfg: TrainConfig) -> dict:
     device = torch.device(
         ("cuda" if torch.cuda.is_available() else "cpu") if cfg.device == "auto" else cfg.device
     )
-    torch.manual_seed(cfg.seed)
+    rank, size = distributed.setup(device)
+    if size > 1 and device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    torch.manual_seed(cfg.seed)  # the same initial weights on every rank
     table = FrameTable(list(cfg.datasets))
     overrides = {k: dict(v) for k, v in dict(cfg.overrides).items()}
     overrides.setdefault("vision", {}).setdefault("image_size", table.image_size)
@@ -214,9 +235,12 @@ def train(cfg: TrainConfig) -> dict:
     if policy.imagination is not None and cfg.world_model:
         wm_state = torch.load(cfg.world_model, map_location="cpu", weights_only=False)["model"]
         policy.imagination.world_model.load_state_dict(wm_state)
+    if policy.imagination is not None and not pcfg.imagination.trainable_world_model and cfg.feature_cache:
+        table.attach_features(policy.imagination, cfg.progress)  # the frozen world model runs once per frame
     augment = FrameAugmentation(cfg.augment, table.image_size) if cfg.augment.enabled else None
     build = BatchBuilder(table, pcfg, augment)
-    sampler = SAMPLERS[cfg.sampler](table.episode, cfg.batch, cfg.window, cfg.seed)
+    frames = distributed.shard(table.episode, rank, size)  # this rank's episodes (all of them alone)
+    sampler = SAMPLERS[cfg.sampler](table.episode[frames], cfg.batch, cfg.window, cfg.seed + rank)
     params = [p for p in policy.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
@@ -225,7 +249,7 @@ def train(cfg: TrainConfig) -> dict:
         if cfg.ema
         else None
     )
-    ckpt = out / "checkpoint.pt"
+    ckpt = out / ("checkpoint.pt" if rank == 0 else f"checkpoint.rank{rank}.pt")
     start, elapsed, best, carry = 0, 0.0, -1.0, None
     if cfg.resume and ckpt.exists():
         targets = {"model": policy, "optimizer": opt, "scheduler": sched}
@@ -234,10 +258,14 @@ def train(cfg: TrainConfig) -> dict:
         meta = load_checkpoint(ckpt, **targets)
         sampler.load_state_dict(meta["sampler"])
         start, elapsed, best, carry = meta["step"], meta["seconds"], meta["best"], meta["carry"]
+        carry = TensorDict(carry, batch_size=[cfg.batch]).to(device) if carry is not None else None
+    if size > 1 and start == 0:
+        torch.manual_seed(cfg.seed + rank)  # each rank its own augmentation and diffusion draws
     if cfg.compile:
         policy.encoder.compile()
         policy.expert.compile()
-    logger = _logger(cfg, out)
+    loss_fn = distributed.wrap(ImitationLoss(policy), device)
+    logger = _logger(cfg, out) if rank == 0 else None
     final_policy = ema.module if ema is not None else policy
 
     def save(step: int, seconds: float) -> None:
@@ -245,7 +273,13 @@ def train(cfg: TrainConfig) -> dict:
         if ema is not None:
             targets["ema"] = ema
         save_checkpoint(
-            ckpt, **targets, sampler=sampler.state_dict(), step=step, seconds=seconds, best=best, carry=carry
+            ckpt,
+            **targets,
+            sampler=sampler.state_dict(),
+            step=step,
+            seconds=seconds,
+            best=best,
+            carry=carry.cpu().to_dict() if carry is not None else None,
         )
 
     bar = tqdm(
@@ -256,9 +290,10 @@ def train(cfg: TrainConfig) -> dict:
     policy.train()
     for step in bar:
         idx, is_init = sampler.sample()
-        batch = build(idx, is_init).to(device)
+        batch = build(frames[idx], is_init).to(device)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16 and device.type == "cuda"):
-            loss, final = policy.loss(batch, carry if cfg.sampler == "stream" else None)
+            loss, extra = loss_fn(batch, carry if cfg.sampler == "stream" else None)
+        final = extra["state"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
@@ -269,15 +304,19 @@ def train(cfg: TrainConfig) -> dict:
         if cfg.sampler == "stream" and final is not None:
             carry = final.detach()
         seconds = elapsed + time.perf_counter() - t0
-        if step % 10 == 0:
+        if step % 10 == 0 and logger is not None:
             logger.log_scalar("loss", loss.item(), step=step)
             logger.log_scalar("grad_norm", float(grad_norm), step=step)
             logger.log_scalar("lr", sched.get_last_lr()[0], step=step)
             bar.set_postfix(
                 loss=f"{loss.item():.4f}", steps_s=f"{(step + 1 - start) / (time.perf_counter() - t0):.2f}"
             )
-        done = step + 1 == cfg.steps or (cfg.max_minutes and seconds >= cfg.max_minutes * 60)
-        if cfg.eval_every and cfg.eval_episodes and ((step + 1) % cfg.eval_every == 0 or done):
+        done = step + 1 == cfg.steps or bool(cfg.max_minutes and seconds >= cfg.max_minutes * 60)
+        if size > 1 and cfg.max_minutes:  # every rank stops at the same step
+            flag = torch.tensor([float(done)], device=device)
+            torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+            done = bool(flag.item())
+        if rank == 0 and cfg.eval_every and cfg.eval_episodes and ((step + 1) % cfg.eval_every == 0 or done):
             rate = validate(final_policy, table.tasks, cfg, table.demo_seeds)
             logger.log_scalar("val_success", rate, step=step)
             if rate > best:
@@ -289,6 +328,9 @@ def train(cfg: TrainConfig) -> dict:
             break
     bar.close()
     seconds = elapsed + time.perf_counter() - t0
+    distributed.cleanup()
+    if rank > 0:
+        return {"policy": cfg.policy, "steps": step + 1, "rank": rank}
     final_policy.eval().save_pretrained(out / "final")
     summary = {
         "policy": cfg.policy,

@@ -24,9 +24,12 @@ presets:
           memoryvla: {policy: memoryvla}
           framestack4: {policy: framestack4}
           framestack8: {policy: framestack8}
+          lstm: {policy: lstm, sampler: stream}
+          sb3_ppo: {kind: sb3_ppo, minutes: 10}   # per task, reward-trained, no demos
       ablations:
         tasks: [ShellGameTouch, RememberColor3]
         methods:
+          memoryvla: {policy: memoryvla}   # the defaults: L 16, gate, merge, timestep encoding, both streams
           length4: {policy: memoryvla, overrides: {memory: {length: 4}}}
           length64: {policy: memoryvla, overrides: {memory: {length: 64}}}
           fusion_add: {policy: memoryvla, overrides: {memory: {fusion: add}}}
@@ -50,9 +53,12 @@ presets:
           memoryvla_pp: {policy: memoryvla_pp}
           framestack4: {policy: framestack4}
           framestack8: {policy: framestack8}
+          lstm: {policy: lstm, sampler: stream}
+          sb3_ppo: {kind: sb3_ppo, minutes: 60}
       ablations:
         tasks: [ShellGameTouch, RememberColor3, InterceptMedium, ConveyorPickMid]
         methods:
+          memoryvla: {policy: memoryvla}   # the defaults: L 16, gate, merge, timestep encoding, both streams
           length4: {policy: memoryvla, overrides: {memory: {length: 4}}}
           length64: {policy: memoryvla, overrides: {memory: {length: 64}}}
           fusion_add: {policy: memoryvla, overrides: {memory: {fusion: add}}}

@@ -9,6 +9,7 @@ datasets: [data/demo]
 policy: memoryvla          # reactive | memoryvla | memoryvla_pp | framestack4 | framestack8
 overrides: {}              # nested PolicyConfig fields, e.g. {memory: {length: 4}}
 world_model: null          # MemoryVLA++: runs/world_model/checkpoint.pt
+feature_cache: true        # MemoryVLA++ (frozen world model): precompute its features beside the dataset
 sampler: group             # group (time-sorted frames of one episode) | stream (episodes in order)
 batch: 4                   # rows: groups or streams
 window: 16                 # frames per row

@@ -1,0 +1,1 @@
+"""Baselines outside the VLA family: the stable-baselines3 PPO reference from pixels."""

@@ -1,0 +1,72 @@
+"""Evaluation through collectors: fixed held-out episodes, correct counting, CIs, figure data."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import envs
+from mvla_rl.data import episode_seed
+from mvla_rl.evaluation.attention import attention_maps
+from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy, held_out_seeds, wilson_interval
+from tests.policy_utils import tiny_policy
+
+
+def test_wilson_interval_values():
+    lo, hi = wilson_interval(5, 10)
+    assert abs(lo - 0.2366) < 1e-3 and abs(hi - 0.7634) < 1e-3
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and abs(hi - 0.2775) < 1e-3
+    assert (
+        abs(wilson_interval(100, 100)[1] - 1.0) < 1e-12 and abs(wilson_interval(100, 100)[0] - 0.963) < 1e-3
+    )
+
+
+def test_expert_scores_full_marks_on_the_held_out_seeds_and_memoryless_does_not():
+    cfg = EvalConfig(episodes=12, num_envs=4, video_episodes=1)
+    r = evaluate_policy(envs.make_expert("RememberColor3"), "RememberColor3", cfg, image_size=32)
+    assert r["episodes"] == 12 and r["success"] == 1.0 and r["score"] == 100.0
+    assert sorted(e.seed for e in r["results"]) == sorted(held_out_seeds("RememberColor3", 12))
+    video = [e for e in r["results"] if e.frames is not None]
+    assert len(video) == 1 and video[0].frames.shape[1:] == (32, 32, 3)
+    assert len(video[0].frames) == video[0].length
+    forgetful = evaluate_policy(
+        envs.make_expert("RememberColor3", memoryless=True), "RememberColor3", cfg, image_size=32
+    )
+    assert forgetful["success"] < 1.0  # the same episodes, guessed after the cue is gone
+
+
+def test_two_worker_processes_play_the_same_episodes():
+    expert = envs.make_expert("ShellGameTouch")
+    one = evaluate_policy(expert, "ShellGameTouch", EvalConfig(episodes=8, num_envs=4), image_size=32)
+    two = evaluate_policy(
+        expert, "ShellGameTouch", EvalConfig(episodes=8, num_envs=4, workers=2), image_size=32
+    )
+    key = lambda r: sorted((e.seed, e.success, e.length) for e in r["results"])  # noqa: E731
+    assert key(one) == key(two)
+
+
+def test_demo_seeds_are_refused_as_test_seeds():
+    clash = {episode_seed(7, "ShellGameTouch", 3)}
+    with pytest.raises(ValueError, match="demo seeds"):
+        evaluate_policy(
+            envs.make_expert("ShellGameTouch"),
+            "ShellGameTouch",
+            EvalConfig(episodes=4, num_envs=2, seed=7),
+            clash,
+        )
+
+
+def test_memory_attention_is_recorded_in_the_tensordict_and_mapped_to_episode_steps():
+    policy = tiny_policy(True, vision={"image_size": 32})
+    policy.record_attention = True
+    policy.out_keys.append(("vla_features", "memory_attention"))
+    r = evaluate_policy(policy, "ShellGameTouch", EvalConfig(episodes=2, num_envs=2, video_episodes=1))
+    records = next(e for e in r["results"] if e.frames is not None).extra["attention"]
+    att, slots = attention_maps(records, "perceptual")
+    assert att[0].sum() == 0  # the first step has an empty bank
+    torch.testing.assert_close(torch.tensor(att[1:].sum(1)), torch.ones(len(att) - 1, dtype=torch.float64))
+    assert (
+        att[1:, :][torch.triu(torch.ones_like(torch.tensor(att[1:])), diagonal=1).bool()] == 0
+    ).all()  # only the past
+    assert slots[1, 0] == 0 and (slots[5, :4] == [0, 1, 2, 3]).all()  # L = 4, then consolidation keeps 4

@@ -1,0 +1,112 @@
+"""The imitation trainer: exact resume, frame stacks consistent between training and
+rollouts, augmentation on uint8 frames."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from safetensors.torch import load_file
+from torchrl.envs import Compose, TransformedEnv
+
+import envs
+from mvla_rl import MemoryVLAPolicy
+from mvla_rl.action import ActionNormalizer
+from mvla_rl.data import DemoConfig, DemoDataset, collect_demos
+from mvla_rl.data.sampling import history_indices
+from mvla_rl.training.augment import AugmentConfig, FrameAugmentation
+from mvla_rl.training.imitation import TrainConfig, policy_config, train
+from tests.policy_utils import tiny_config
+
+TINY = {
+    k: v
+    for k, v in tiny_config(True).to_dict().items()
+    if k in ("vision", "perception", "cognition", "action")
+}
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos") / "shell"
+    return str(
+        collect_demos(
+            DemoConfig(tasks=["ShellGameTouch"], episodes=4, image_size=32, out_dir=str(out)), False
+        )
+    )
+
+
+def _cfg(demos, out, **kw) -> TrainConfig:
+    base = dict(
+        datasets=[demos],
+        policy="memoryvla",
+        overrides={**TINY, "memory": {"length": 4, "heads": 2}},
+        sampler="stream",
+        batch=2,
+        window=3,
+        steps=4,
+        warmup=2,
+        checkpoint_every=100,
+        out_dir=str(out),
+        progress=False,
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_resume_continues_exactly(demos, tmp_path):
+    straight = train(_cfg(demos, tmp_path / "a"))
+    assert straight["steps"] == 4
+    first = train(_cfg(demos, tmp_path / "b", max_minutes=1e-9))  # "crashes" after one step
+    assert first["steps"] == 1
+    resumed = train(_cfg(demos, tmp_path / "b"))
+    assert resumed["steps"] == 4
+    a, b = (
+        load_file(tmp_path / "a/final/model.safetensors"),
+        load_file(tmp_path / "b/final/model.safetensors"),
+    )
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    # the trained policy loads and differs from a fresh one (training did something)
+    policy = MemoryVLAPolicy.from_pretrained(tmp_path / "a/final")
+    fresh = MemoryVLAPolicy(policy.config)
+    assert not torch.equal(policy.expert.model.out.weight, fresh.expert.model.out.weight)  # zero at init
+    fitted = ActionNormalizer(7).fit(DemoDataset(demos).frames["action"])  # saved with the weights
+    torch.testing.assert_close(policy.normalizer.low, fitted.low)
+    torch.testing.assert_close(policy.normalizer.high, fitted.high)
+
+
+def test_unknown_sampler_and_preset_are_errors(demos, tmp_path):
+    with pytest.raises(ValueError, match="sampler"):
+        train(_cfg(demos, tmp_path, sampler="random"))
+    with pytest.raises(ValueError, match="preset"):
+        policy_config("transformer_xl")
+
+
+def test_frame_stacks_in_training_match_catframes_in_rollouts():
+    cfg = policy_config("framestack4", {**TINY, "vision": {**TINY["vision"], "image_size": 32}})
+    policy = MemoryVLAPolicy(cfg)
+    env = TransformedEnv(
+        envs.make("ShellGameTouch", image_size=32, seed=3), Compose(*policy.env_transforms())
+    )
+    traj = env.rollout(8, envs.make_expert("ShellGameTouch"), break_when_any_done=False, auto_reset=True)
+    stacks = traj["observation", "image"]  # [T, 12, H, W], oldest frame first
+    newest = stacks[:, -3:]
+    episode = torch.cumsum(traj["is_init"].squeeze(-1).long(), 0)
+    rebuilt = newest[history_indices(episode, 4)].flatten(1, 2)  # what the trainer builds from a dataset
+    assert torch.equal(rebuilt, stacks)
+    assert not torch.equal(stacks[5, :3], stacks[5, -3:])  # the stack really holds older frames
+
+
+def test_augmentation_keeps_uint8_frames_and_is_off_when_disabled():
+    images = torch.randint(0, 256, (2, 5, 6, 32, 32), dtype=torch.uint8)  # [B, T, 3k=6, H, W]
+    assert FrameAugmentation(AugmentConfig(enabled=False), 32)(images) is images
+    torch.manual_seed(0)
+    out = FrameAugmentation(AugmentConfig(), 32)(images)
+    assert out.dtype == torch.uint8 and out.shape == images.shape
+    assert not torch.equal(out, images)
+    grey = torch.full((4, 3, 32, 32), 128, dtype=torch.uint8)  # crop and colour ops keep a grey frame uniform
+    g = FrameAugmentation(AugmentConfig(hue=0.0, saturation=0.0), 32)(grey).float()
+    assert (g.amax((1, 2, 3)) - g.amin((1, 2, 3))).max() <= 1
+    assert (g.mean((1, 2, 3)) - 128).abs().max() <= 0.2 * 255 + 1
+    with pytest.raises(ValueError, match="uint8"):
+        FrameAugmentation(AugmentConfig(), 32)(images.float())

@@ -1,0 +1,73 @@
+"""Episodic samplers and index maps: values on hand-built episode layouts."""
+
+from __future__ import annotations
+
+import torch
+
+from mvla_rl.data.sampling import GroupSampler, StreamSampler, chunk_indices, history_indices
+
+# three episodes of lengths 3, 5, 2 (frames 0-2, 3-7, 8-9)
+EPISODE = torch.tensor([0, 0, 0, 1, 1, 1, 1, 1, 2, 2])
+
+
+def test_chunk_indices_stop_at_the_episode_end_and_mask_the_padding():
+    idx, pad = chunk_indices(EPISODE, 3)
+    assert idx[1].tolist() == [1, 2, 2] and pad[1].tolist() == [False, False, True]
+    assert idx[3].tolist() == [3, 4, 5] and not pad[3].any()
+    assert idx[9].tolist() == [9, 9, 9] and pad[9].tolist() == [False, True, True]
+
+
+def test_history_indices_repeat_the_first_frame_like_catframes():
+    h = history_indices(EPISODE, 3)
+    assert h[0].tolist() == [0, 0, 0]
+    assert h[4].tolist() == [3, 3, 4]
+    assert h[7].tolist() == [5, 6, 7]
+    assert h[8].tolist() == [8, 8, 8]
+
+
+def test_group_sampler_draws_sorted_frames_of_one_episode():
+    sampler = GroupSampler(EPISODE, batch=64, group=2, seed=0)
+    idx, is_init = sampler.sample()
+    assert idx.shape == (64, 2)
+    assert (EPISODE[idx[:, 0]] == EPISODE[idx[:, 1]]).all()  # one episode per group
+    assert (idx[:, 1] > idx[:, 0]).all()  # sorted in time, without replacement
+    assert is_init[:, 0].all() and not is_init[:, 1].any()
+    assert set(EPISODE[idx[:, 0]].tolist()) == {0, 1, 2}
+    # a group longer than an episode samples it with replacement, still sorted and in the episode
+    idx, _ = GroupSampler(EPISODE, batch=32, group=4, seed=1).sample()
+    assert (EPISODE[idx] == EPISODE[idx[:, :1]]).all() and (idx.diff(dim=1) >= 0).all()
+    torch.testing.assert_close(
+        GroupSampler(EPISODE, 8, 2, seed=3).sample(), GroupSampler(EPISODE, 8, 2, seed=3).sample()
+    )
+
+
+def test_stream_sampler_walks_whole_episodes_in_order_across_calls():
+    sampler = StreamSampler(EPISODE, batch=2, window=4, seed=0)
+    calls = [sampler.sample() for _ in range(5)]
+    idx = torch.cat([c[0] for c in calls], 1)
+    init = torch.cat([c[1] for c in calls], 1)
+    for row, flags in zip(idx, init, strict=True):
+        starts = torch.nonzero(flags).squeeze(-1).tolist()
+        assert starts[0] == 0
+        for a, b in zip(starts, starts[1:] + [len(row)], strict=True):
+            seg = row[a:b]
+            ep = EPISODE[seg[0]]
+            length = int((EPISODE == ep).sum())
+            assert (EPISODE[seg] == ep).all() and (seg.diff() == 1).all()  # consecutive frames of one episode
+            assert seg[0] == int(torch.nonzero(EPISODE == ep)[0])  # from its first frame
+            if b < len(row):
+                assert len(seg) == length  # the whole episode before moving on
+    # the first three episodes started (in time order) are the three episodes: a shuffled queue
+    firsts = [int(EPISODE[i]) for i in idx.T[init.T].tolist()]
+    assert sorted(firsts[:3]) == [0, 1, 2]
+
+
+def test_stream_sampler_resumes_exactly_from_its_state():
+    a = StreamSampler(EPISODE, batch=3, window=3, seed=5)
+    a.sample()
+    state = a.state_dict()
+    expected = [a.sample() for _ in range(3)]
+    b = StreamSampler(EPISODE, batch=3, window=3, seed=99)
+    b.load_state_dict(state)
+    for (i1, f1), (i2, f2) in zip(expected, [b.sample() for _ in range(3)], strict=True):
+        assert torch.equal(i1, i2) and torch.equal(f1, f2)
