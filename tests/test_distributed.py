@@ -77,9 +77,8 @@ def _ddp_worker(rank: int, world: int, port: int, out: str) -> None:
 def _train_worker(rank: int, world: int, port: int, data: str, out: str) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world))
     torch.set_num_threads(1)
-    from tests.test_imitation import _cfg
-
     from mvla_rl.training.imitation import train
+    from tests.test_imitation import _cfg
 
     train(_cfg(data, out, steps=STEPS, sampler="group", checkpoint_every=STEPS))
 

@@ -77,6 +77,60 @@ def make_eval_env(task: str, num_scenes: int, seeds: list[int], image_size: int,
     return TransformedEnv(env, Compose(*transforms())) if transforms is not None else env
 
 
+def make_collector(
+    policy,
+    task: str,
+    num_envs: int,
+    workers: int,
+    seeds: list[int],
+    image_size: int,
+    frames_per_batch: int,
+    total_frames: int,
+    threads: int | None = None,
+):
+    """A ``Collector`` over ``num_envs`` scenes in this process (``workers`` < 2), or a
+    ``MultiSyncCollector`` over ``workers`` processes of ``num_envs / workers`` scenes
+    each (``threads`` torch threads per worker). Scene ``i`` plays ``seeds[i::num_envs]``;
+    a ``MemoryVLAPolicy``'s env transforms are added to every env."""
+    transforms = None
+    if isinstance(policy, MemoryVLAPolicy):
+        transforms = functools.partial(policy_transforms, policy.config)
+    if workers < 2:
+        env = make_eval_env(task, num_envs, seeds, image_size, transforms)
+        return Collector(
+            env,
+            policy,
+            frames_per_batch=frames_per_batch,
+            total_frames=total_frames,
+            auto_register_policy_transforms=False,  # the env already carries the policy's transforms
+        )
+    if num_envs % workers:
+        raise ValueError(f"num_envs={num_envs} must be a multiple of workers={workers}")
+    each = num_envs // workers
+    # worker w holds scenes w*each .. (w+1)*each-1; interleave their seed queues for its env
+    scene_seeds = [seeds[i::num_envs] for i in range(num_envs)]
+    factories = [
+        functools.partial(
+            make_eval_env,
+            task,
+            each,
+            [s for group in zip(*scene_seeds[w * each : (w + 1) * each], strict=True) for s in group],
+            image_size,
+            transforms,
+        )
+        for w in range(workers)
+    ]
+    return MultiSyncCollector(
+        factories,
+        policy,
+        frames_per_batch=frames_per_batch,
+        total_frames=total_frames,
+        cat_results=0,
+        num_sub_threads=threads or 1,
+        auto_register_policy_transforms=False,
+    )
+
+
 def evaluate_policy(
     policy, task: str, cfg: EvalConfig, exclude_seeds: set[int] | None = None, image_size: int | None = None
 ) -> dict:
@@ -92,41 +146,12 @@ def evaluate_policy(
     per_scene = cfg.episodes // cfg.num_envs
     seeds = held_out_seeds(task, cfg.episodes, cfg.seed, exclude_seeds)
     max_steps = envs.task_class(task).max_steps
-    transforms = None
-    if isinstance(policy, MemoryVLAPolicy):
-        size, transforms = (
-            policy.config.vision.image_size,
-            functools.partial(policy_transforms, policy.config),
-        )
-    else:
-        size = image_size or 64
+    size = policy.config.vision.image_size if isinstance(policy, MemoryVLAPolicy) else image_size or 64
     frames_per_batch = cfg.frames_per_batch or cfg.num_envs * 16
     total = -(-cfg.num_envs * (per_scene * max_steps + 1) // frames_per_batch) * frames_per_batch
     policy.eval()
     start = time.perf_counter()
-    if cfg.workers >= 2:
-        if cfg.num_envs % cfg.workers:
-            raise ValueError(f"num_envs={cfg.num_envs} must be a multiple of workers={cfg.workers}")
-        each = cfg.num_envs // cfg.workers
-        # worker w holds scenes w*each .. (w+1)*each-1; give each scene its own seed queue
-        scene_seeds = [seeds[i :: cfg.num_envs] for i in range(cfg.num_envs)]
-        factories = [
-            functools.partial(
-                make_eval_env,
-                task,
-                each,
-                [s for group in zip(*scene_seeds[w * each : (w + 1) * each], strict=True) for s in group],
-                size,
-                transforms,
-            )
-            for w in range(cfg.workers)
-        ]
-        collector = MultiSyncCollector(
-            factories, policy, frames_per_batch=frames_per_batch, total_frames=total, cat_results=0
-        )
-    else:
-        env = make_eval_env(task, cfg.num_envs, seeds, size, transforms)
-        collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=total)
+    collector = make_collector(policy, task, cfg.num_envs, cfg.workers, seeds, size, frames_per_batch, total)
     results: list[list[EpisodeResult]] = [[] for _ in range(cfg.num_envs)]
     lengths = np.zeros(cfg.num_envs, int)
     video: list[np.ndarray] = []

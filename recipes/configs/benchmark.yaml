@@ -15,7 +15,7 @@ presets:
     demo_episodes: 100       # per task
     eval_episodes: 100       # per task, held-out seeds
     eval_envs: 10
-    train: {steps: 1000, batch: 4, window: 8, lr: 3e-4, warmup: 50, checkpoint_every: 100, max_minutes: 20}
+    train: {steps: 1000, batch: 4, window: 8, lr: 3e-4, warmup: 50, checkpoint_every: 100, max_minutes: 0}
     tables:
       main:
         tasks: [ShellGameTouch, RememberColor3]
@@ -23,9 +23,9 @@ presets:
           reactive: {policy: reactive}
           memoryvla: {policy: memoryvla}
           framestack4: {policy: framestack4}
-          framestack8: {policy: framestack8}
           lstm: {policy: lstm, sampler: stream}
           sb3_ppo: {kind: sb3_ppo, minutes: 10}   # per task, reward-trained, no demos
+          framestack8: {policy: framestack8}
       ablations:
         tasks: [ShellGameTouch, RememberColor3]
         methods:

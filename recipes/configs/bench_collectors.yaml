@@ -1,0 +1,17 @@
+# Collector throughput, 1 vs 2 worker processes: python recipes/bench_collectors.py
+defaults:
+  - _self_
+  - override hydra/job_logging: disabled
+  - override hydra/hydra_logging: disabled
+
+task: ShellGameTouch
+num_envs: 8
+workers: [1, 2]
+expert_frames: 8000
+policy_frames: 1600
+out: results/bench_collectors.json
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
