@@ -34,6 +34,7 @@ from mvla_rl.encoders import VisionLanguageCognition
 from mvla_rl.imagination.cache import FEATURES_KEY
 from mvla_rl.imagination.module import LatentImagination
 from mvla_rl.memory import PerceptualCognitiveMemory
+from mvla_rl.rl.dppo import CHAIN_KEY, sample_chain
 
 CHUNK_KEY = ("vla_action", "chunk")
 ATTENTION_KEY = ("vla_features", "memory_attention")  # {stream: [*B, L], stream_time, stream_valid}
@@ -119,6 +120,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             self.out_keys.append(ATTENTION_KEY)
         self.seed = seed
         self.record_attention = record_attention
+        self.exploration = None  # a DPPOConfig during RL fine-tuning (see ``explore``)
 
     # ---- the policy call -------------------------------------------------------------
     def _images(self, td: TensorDictBase, batch: tuple[int, ...]) -> list[Tensor]:
@@ -167,6 +169,63 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             return None
         return torch.Generator(device=device).manual_seed(self.seed)
 
+    def _temporal(
+        self, tensordict: TensorDictBase, is_init: Tensor, need: Tensor, write: bool
+    ) -> tuple[Tensor, Tensor]:
+        """Encoder, memory, imagination and LSTM on a flat view of ``tensordict``: the tokens
+        that condition the expert (p_bar, c~). ``write``: also set the recurrent states'
+        ``("next", ...)`` entries (the bank only where ``need``: open loop writes per chunk)."""
+        batch = tuple(tensordict.batch_size)
+        flat = int(torch.Size(batch).numel())
+        device = is_init.device
+        images, texts = self.inputs(tensordict)
+        p, c = self._encode(images, texts)
+        if self.memory is not None:
+            memory = tensordict.get("memory", None)
+            memory = self.memory.empty(batch, p.device) if memory is None else memory
+            self.memory._check(memory)
+            memory = memory.reshape(flat)
+            p_mem, c_mem, new_memory, attention = self.memory.step(
+                p, c, memory, is_init, need_weights=self.record_attention and write
+            )
+            if write:
+                if not need.all():
+                    new_memory = torch.where(need, new_memory, memory)
+                tensordict.set(("next", "memory"), new_memory.reshape(batch))
+                if attention is not None:
+                    tensordict.set(ATTENTION_KEY, attention.reshape(batch))
+            p, c = p_mem, c_mem
+        if self.imagination is not None:
+            state = tensordict.get("imagination", None)
+            state = self.imagination.empty(batch, device) if state is None else state
+            if write:
+                p, new_imagination, _ = self.imagination.step(
+                    p, self._newest(images[0]), texts, state.reshape(flat), is_init
+                )
+                tensordict.set(("next", "imagination"), new_imagination.reshape(batch))
+            else:  # the stored latents the action was computed with
+                p = self.imagination.integration(p, state.reshape(flat)["latents"])
+        if self.lstm is not None:
+            state = tensordict.get("lstm", None)
+            state = self._lstm_empty(batch, device) if state is None else state
+            c, new_lstm = self._recurrent(p, c, is_init[:, None], state.reshape(flat))
+            if write:
+                tensordict.set(("next", "lstm"), new_lstm.reshape(batch))
+        return p, c
+
+    def temporal_tokens(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
+        """p_bar [B*, N, d_p], c~ [B*, d_c] of a batch from its stored recurrent state
+        (as the action was computed; nothing written). For RL losses and critics."""
+        flat = int(torch.Size(tensordict.batch_size).numel())
+        device = tensordict.device or next(self.parameters()).device
+        is_init = tensordict.get("is_init", None)
+        is_init = (
+            torch.zeros(flat, dtype=torch.bool, device=device) if is_init is None else is_init.reshape(flat)
+        )
+        if self.imagination is not None and tensordict.get("imagination", None) is None:
+            raise KeyError("temporal_tokens needs the stored 'imagination' state of MemoryVLA++")
+        return self._temporal(tensordict, is_init, torch.ones_like(is_init), write=False)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tuple(tensordict.batch_size)
         flat = int(torch.Size(batch).numel())
@@ -179,36 +238,13 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         exec_state = self.executor.empty(batch, device) if exec_state is None else exec_state
         exec_state = exec_state.reshape(flat)
         need = self.executor.needs_chunk(exec_state, is_init)
-
-        images, texts = self.inputs(tensordict)
-        p, c = self._encode(images, texts)
-        if self.memory is not None:
-            memory = tensordict.get("memory", None)
-            memory = self.memory.empty(batch, p.device) if memory is None else memory
-            self.memory._check(memory)
-            memory = memory.reshape(flat)
-            p_mem, c_mem, new_memory, attention = self.memory.step(
-                p, c, memory, is_init, need_weights=self.record_attention
-            )
-            if not need.all():  # open loop: the bank is written only when a chunk is made
-                new_memory = torch.where(need, new_memory, memory)
-            tensordict.set(("next", "memory"), new_memory.reshape(batch))
-            if attention is not None:
-                tensordict.set(ATTENTION_KEY, attention.reshape(batch))
-            p, c = p_mem, c_mem
-        if self.imagination is not None:
-            state = tensordict.get("imagination", None)
-            state = self.imagination.empty(batch, device) if state is None else state
-            p, new_imagination, _ = self.imagination.step(
-                p, self._newest(images[0]), texts, state.reshape(flat), is_init
-            )
-            tensordict.set(("next", "imagination"), new_imagination.reshape(batch))
-        if self.lstm is not None:
-            state = tensordict.get("lstm", None)
-            state = self._lstm_empty(batch, device) if state is None else state
-            c, new_lstm = self._recurrent(p, c, is_init[:, None], state.reshape(flat))
-            tensordict.set(("next", "lstm"), new_lstm.reshape(batch))
-        chunk = self.normalizer.unnormalize(self.expert.sample(p, c, self._generator(p.device)))
+        p, c = self._temporal(tensordict, is_init, need, write=True)
+        if self.exploration is not None:  # RL: the last denoising steps are a Gaussian policy
+            normalised, chain = sample_chain(self.expert, p, c, self.exploration, self._generator(p.device))
+            tensordict.set(CHAIN_KEY, chain.reshape(batch))
+        else:
+            normalised = self.expert.sample(p, c, self._generator(p.device))
+        chunk = self.normalizer.unnormalize(normalised)
         action, new_exec = self.executor.step(exec_state, chunk, is_init, need)
         if not torch.isfinite(action).all():
             raise FloatingPointError("the policy produced non-finite actions (are the weights corrupt?)")
@@ -216,6 +252,17 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         tensordict.set("action", action.reshape(*batch, -1))
         tensordict.set(("next", "execution"), new_exec.reshape(batch))
         return tensordict
+
+    def explore(self, cfg) -> MemoryVLAPolicy:
+        """RL rollouts: sample the last ``cfg.finetune_steps`` denoising steps as a Gaussian
+        policy and write the chain to ``"dppo"`` (``None``: deterministic DDIM again)."""
+        self.exploration = cfg
+        key = CHAIN_KEY
+        if cfg is not None and key not in self.out_keys:
+            self.out_keys.append(key)
+        elif cfg is None and key in self.out_keys:
+            self.out_keys.remove(key)
+        return self
 
     def _lstm_empty(self, batch: tuple[int, ...], device: torch.device) -> TensorDict:
         return self.state_spec()["lstm"].zero().expand(*batch).clone().to(device)

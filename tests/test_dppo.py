@@ -1,0 +1,81 @@
+"""DPPO pieces: exact chain log-probabilities, PPO direction, stored-state recomputation."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torchrl.envs import Compose, TransformedEnv
+
+import envs
+from mvla_rl.rl import CHAIN_KEY, DPPOConfig, DPPOLoss, ValueHead, chain_log_prob, sample_chain
+from tests.policy_utils import tiny_policy
+
+CFG = DPPOConfig(finetune_steps=2, min_std=0.2, act_steps=2)
+
+
+def _tokens(b: int = 3):
+    g = torch.Generator().manual_seed(0)
+    return torch.randn(b, 5, 16, generator=g), torch.randn(b, 32, generator=g)
+
+
+def test_chain_log_prob_is_exact_and_recomputes_to_the_sampled_value():
+    policy = tiny_policy(True)
+    p, c = _tokens()
+    chunk, chain = sample_chain(policy.expert, p, c, CFG, torch.Generator().manual_seed(1))
+    assert chunk.shape == (3, 4, 7) and chunk.abs().max() <= 1
+    assert chain["x"].shape == (3, 2, 4, 7) and chain["log_prob"].shape == (3, 2)
+    torch.testing.assert_close(chain["x_next"][:, -1].clamp(-1, 1), chunk)
+    again = chain_log_prob(policy.expert, p, c, chain, CFG)
+    torch.testing.assert_close(again, chain["log_prob"], rtol=1e-5, atol=1e-4)  # ratio 1 before an update
+    # the Gaussian density by hand, for the first fine-tuned step
+    from mvla_rl.rl.dppo import _mean, _timesteps
+
+    mean = _mean(policy.expert, chain["x"][:, 0], _timesteps(policy.expert)[-2], p, c)
+    z = ((chain["x_next"][:, 0] - mean) / CFG.min_std)[:, :2]  # act_steps = 2 executed actions
+    by_hand = (-0.5 * z**2 - math.log(CFG.min_std) - 0.5 * math.log(2 * math.pi)).sum((-1, -2))
+    torch.testing.assert_close(again[:, 0], by_hand, rtol=1e-5, atol=1e-4)
+
+
+def test_ppo_step_raises_the_log_prob_of_advantaged_chains():
+    policy = tiny_policy(False).train()
+    critic = ValueHead(16, 32)
+    loss_fn = DPPOLoss(policy, critic, CFG)
+    images = torch.randint(0, 256, (4, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    from tests.policy_utils import obs
+
+    td = obs(images, ["touch the cup"] * 4, [True] * 4)
+    with torch.no_grad():
+        p, c = policy.temporal_tokens(td)
+        _, chain = sample_chain(policy.expert, p, c, CFG, torch.Generator().manual_seed(2))
+    td.set(CHAIN_KEY, chain)
+    td.set("advantage", torch.tensor([[1.0], [1.0], [-1.0], [-1.0]]))
+    td.set("value_target", torch.ones(4, 1))
+    out = loss_fn(td)
+    assert out["clip_fraction"] == 0 and abs(float(out["approx_kl"])) < 1e-5
+    opt = torch.optim.SGD(list(policy.parameters()) + list(critic.parameters()), lr=1e-3)
+    before_v = critic(p, c).detach()
+    opt.zero_grad()
+    (out["loss_objective"] + out["loss_critic"]).backward()
+    opt.step()
+    with torch.no_grad():
+        p2, c2 = policy.temporal_tokens(td)
+        delta = chain_log_prob(policy.expert, p2, c2, chain, CFG) - chain["log_prob"]
+    assert delta[:2].sum() > 0 and delta[2:].sum() < 0  # up for positive advantage, down for negative
+    assert ((critic(p2, c2) - 1).abs() < (before_v - 1).abs()).float().mean() >= 0.75  # critic moves to target
+
+
+def test_exploring_rollout_stores_the_chain_and_the_memory_it_was_taken_with():
+    policy = tiny_policy(True, vision={"image_size": 32}).explore(CFG)
+    env = TransformedEnv(envs.make("ShellGameTouch", num_envs=2, num_workers=0, image_size=32), Compose(*policy.env_transforms()))
+    with torch.no_grad():
+        traj = env.rollout(4, policy)
+    assert traj[CHAIN_KEY, "log_prob"].shape == (2, 4, 2)
+    flat = traj[:, 2].clone()  # step 2: its stored bank holds steps 0 and 1
+    assert flat["memory", "perceptual_valid"].sum(-1).tolist() == [2, 2]
+    with torch.no_grad():
+        p, c = policy.temporal_tokens(flat)
+        again = chain_log_prob(policy.expert, p, c, flat[CHAIN_KEY], CFG)
+    torch.testing.assert_close(again, flat[CHAIN_KEY, "log_prob"], rtol=1e-4, atol=1e-3)
+    policy.explore(None)
+    assert CHAIN_KEY not in policy.out_keys
