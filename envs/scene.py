@@ -106,8 +106,8 @@ def make_renderer(model: mujoco.MjModel, image_size: int) -> mujoco.Renderer:
         return mujoco.Renderer(model, image_size, image_size)
     except mujoco.FatalError as e:
         raise RuntimeError(
-            "MuJoCo cannot render offscreen: it was imported with the "
-            f"MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} backend before `envs` could choose EGL "
-            "(`import torchrl.envs` imports mujoco). Set MUJOCO_GL=egl in the environment, or "
-            "import `envs` (or `mvla_rl`) before torchrl.envs."
+            "MuJoCo cannot render offscreen: mujoco was probably imported before MUJOCO_GL was "
+            f"set (it is now {os.environ.get('MUJOCO_GL')!r}; `import torchrl.envs` imports "
+            "mujoco). Set MUJOCO_GL=egl in the environment, or import `envs` (or `mvla_rl`) "
+            "before torchrl."
         ) from e

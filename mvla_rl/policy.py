@@ -385,7 +385,11 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         return directory
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path, **kwargs: Any) -> MemoryVLAPolicy:
+    def from_pretrained(
+        cls, directory: str | Path, config_overrides: dict[str, dict] | None = None, **kwargs: Any
+    ) -> MemoryVLAPolicy:
+        """Load a checkpoint; ``config_overrides`` changes config fields that do not change
+        the weights (e.g. ``{"execution": {"mode": "open_loop"}}``)."""
         directory = Path(directory)
         for name in (CONFIG_FILE, WEIGHTS_FILE):
             if not (directory / name).exists():
@@ -396,7 +400,10 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             raise ValueError(f"{directory / CONFIG_FILE} is corrupt: {e}") from e
         if meta.get("format") != FORMAT:
             raise ValueError(f"{directory}: unknown checkpoint format {meta.get('format')!r}")
-        policy = cls(PolicyConfig.from_dict(meta["config"]), **kwargs)
+        config = meta["config"]
+        for section, values in (config_overrides or {}).items():
+            config = {**config, section: {**config.get(section, {}), **values}}
+        policy = cls(PolicyConfig.from_dict(config), **kwargs)
         try:
             missing, unexpected = load_model(policy, str(directory / WEIGHTS_FILE), strict=False)
         except (SafetensorError, OSError, RuntimeError) as e:

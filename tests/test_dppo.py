@@ -41,7 +41,9 @@ def test_ppo_step_raises_the_log_prob_of_advantaged_chains():
     policy = tiny_policy(False).train()
     critic = ValueHead(16, 32)
     loss_fn = DPPOLoss(policy, critic, CFG)
-    images = torch.randint(0, 256, (4, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    images = torch.randint(
+        0, 256, (4, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(0)
+    )
     from tests.policy_utils import obs
 
     td = obs(images, ["touch the cup"] * 4, [True] * 4)
@@ -62,12 +64,17 @@ def test_ppo_step_raises_the_log_prob_of_advantaged_chains():
         p2, c2 = policy.temporal_tokens(td)
         delta = chain_log_prob(policy.expert, p2, c2, chain, CFG) - chain["log_prob"]
     assert delta[:2].sum() > 0 and delta[2:].sum() < 0  # up for positive advantage, down for negative
-    assert ((critic(p2, c2) - 1).abs() < (before_v - 1).abs()).float().mean() >= 0.75  # critic moves to target
+    assert (
+        (critic(p2, c2) - 1).abs() < (before_v - 1).abs()
+    ).float().mean() >= 0.75  # critic moves to target
 
 
 def test_exploring_rollout_stores_the_chain_and_the_memory_it_was_taken_with():
     policy = tiny_policy(True, vision={"image_size": 32}).explore(CFG)
-    env = TransformedEnv(envs.make("ShellGameTouch", num_envs=2, num_workers=0, image_size=32), Compose(*policy.env_transforms()))
+    env = TransformedEnv(
+        envs.make("ShellGameTouch", num_envs=2, num_workers=0, image_size=32),
+        Compose(*policy.env_transforms()),
+    )
     with torch.no_grad():
         traj = env.rollout(4, policy)
     assert traj[CHAIN_KEY, "log_prob"].shape == (2, 4, 2)

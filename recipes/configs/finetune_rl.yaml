@@ -1,0 +1,39 @@
+# RL fine-tuning (DPPO-style PPO): python recipes/finetune_rl.py policy=runs/imitation/memoryvla/final task=ShellGameTouch
+defaults:
+  - _self_
+  - override hydra/job_logging: disabled
+  - override hydra/hydra_logging: disabled
+
+policy: runs/imitation/memoryvla/final
+task: ShellGameTouch
+reward: success            # success (sparse, the env's) | score (step-wise score gain / 100) | shaped (both)
+num_envs: 8
+steps_per_env: 32          # frames per iteration = num_envs * steps_per_env
+iterations: 100
+max_minutes: 30
+epochs: 4
+minibatch: 64
+lr_actor: 1e-5
+lr_critic: 1e-3
+train_expert_only: true    # update the action expert (and the critic); the encoder and memory stay frozen
+dppo:
+  finetune_steps: 2        # the last K of the DDIM steps are the Gaussian policy
+  min_std: 0.1
+  act_steps: 1
+  clip_epsilon: 0.1
+  critic_coef: 0.5
+  bc_coef: 0.0
+  gamma: 0.99
+  lmbda: 0.95
+eval_every: 5
+eval_episodes: 50          # held-out seeds, before / during / after
+eval_envs: 10
+seed: 0
+resume: true
+out_dir: runs/rl/${task}
+results: results/rl_finetune.json
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null

@@ -1,0 +1,185 @@
+"""RL fine-tuning of an imitation checkpoint with DPPO-style PPO (TorchRL collector + GAE).
+
+    python recipes/finetune_rl.py policy=runs/imitation/memoryvla/final task=ShellGameTouch
+
+Per iteration: a ``Collector`` rolls the policy out with its last denoising steps as a
+Gaussian policy (the chain is stored with the batch, beside the memory the action was
+taken with); the critic (a head on the policy's temporal tokens) gives V(s) and V(s')
+from the stored states; TorchRL's GAE gives advantages at the environment level; a few
+epochs of clipped PPO update the action expert (and, optionally, the whole policy).
+Success on held-out seeds before, during and after; a checkpoint each iteration
+(``resume`` continues); a success curve. Execution is open loop, one action per chunk,
+so one env step is one MDP step (the same execution for the before/after evaluation).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import mvla_rl  # noqa: F401  (first: it sets MUJOCO_GL before torchrl imports mujoco)
+
+# isort: split
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torchrl.objectives.value.functional import generalized_advantage_estimate
+from torchrl.record.loggers import CSVLogger
+from tqdm import tqdm
+
+from mvla_rl import MemoryVLAPolicy
+from mvla_rl.data.atomic import write_json
+from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy, make_collector
+from mvla_rl.rl import DPPOConfig, DPPOLoss, ValueHead
+from mvla_rl.training.checkpoint import load_checkpoint, save_checkpoint
+
+REWARDS = ("success", "score", "shaped")
+
+
+def reward_of(batch, kind: str) -> torch.Tensor:
+    """success: the env's sparse reward (1 on success); score: the step-wise score's gain /
+    100; shaped: both."""
+    sparse = batch["next", "reward"]
+    gain = (batch["next", "score"] - batch["score"]) / 100.0 if "score" in batch.keys() else None
+    if kind == "success":
+        return sparse
+    if gain is None:
+        raise KeyError("the score reward needs 'score' in the observation")
+    return gain if kind == "score" else sparse + gain
+
+
+def success(policy, cfg, exclude: set[int]) -> float:
+    policy.explore(None)
+    r = evaluate_policy(
+        policy,
+        cfg.task,
+        EvalConfig(episodes=cfg.eval_episodes, num_envs=cfg.eval_envs, video_episodes=0),
+        exclude,
+    )
+    return r["success"]
+
+
+@hydra.main(config_path="configs", config_name="finetune_rl", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    if cfg.reward not in REWARDS:
+        raise ValueError(f"unknown reward {cfg.reward!r}: use one of {REWARDS}")
+    dppo = DPPOConfig(**OmegaConf.to_container(cfg.dppo, resolve=True))
+    if dppo.act_steps != 1:
+        raise ValueError(
+            "finetune_rl runs one action per chunk (dppo.act_steps=1): one env step, one MDP step"
+        )
+    torch.manual_seed(cfg.seed)
+    out = Path(cfg.out_dir)
+    execution = {"mode": "open_loop", "open_loop_steps": 1}
+    policy = MemoryVLAPolicy.from_pretrained(cfg.policy, config_overrides={"execution": execution}, seed=None)
+    critic = ValueHead(policy.encoder.perceptual_width, policy.encoder.cognitive_width)
+    loss_fn = DPPOLoss(policy, critic, dppo)
+    actor_params = list(policy.expert.parameters()) if cfg.train_expert_only else list(policy.parameters())
+    opt = torch.optim.AdamW(
+        [{"params": actor_params, "lr": cfg.lr_actor}, {"params": critic.parameters(), "lr": cfg.lr_critic}]
+    )
+    ckpt = out / "checkpoint.pt"
+    state = {"iteration": 0, "seconds": 0.0, "curve": []}
+    exclude: set[int] = set()
+    if cfg.resume and ckpt.exists():
+        state = load_checkpoint(ckpt, policy=policy, critic=critic, optimizer=opt)
+    if not state["curve"]:
+        state["curve"].append((0, 0.0, success(policy, cfg, exclude)))
+        print(f"before: success {state['curve'][0][2]:.1%} on {cfg.eval_episodes} held-out episodes")
+    logger = CSVLogger(exp_name="finetune_rl", log_dir=str(out))
+    size = policy.config.vision.image_size
+    fpb = cfg.num_envs * cfg.steps_per_env
+    t0 = time.perf_counter() - state["seconds"]
+    bar = tqdm(range(state["iteration"], cfg.iterations), initial=state["iteration"], total=cfg.iterations)
+    policy.explore(dppo)
+    # one in-process collector for the whole run: it steps the same policy object, so every
+    # update is used at once; episodes continue across iterations (GAE bootstraps the cut)
+    collector = make_collector(policy, cfg.task, cfg.num_envs, 0, [], size, fpb, -1)
+    collector.set_seed(cfg.seed + state["iteration"])
+    batches = iter(collector)
+    for it in bar:
+        policy.explore(dppo).eval()
+        batch = next(batches)
+        with torch.no_grad():
+            flat, nxt = batch.reshape(-1), batch["next"].reshape(-1)
+            value = loss_fn.value(flat).view(*batch.shape, 1)
+            next_value = loss_fn.value(nxt).view(*batch.shape, 1)
+            adv, target = generalized_advantage_estimate(
+                dppo.gamma,
+                dppo.lmbda,
+                value,
+                next_value,
+                reward_of(batch, cfg.reward),
+                batch["next", "done"],
+                batch["next", "terminated"],
+            )
+        batch.set("advantage", (adv - adv.mean()) / (adv.std() + 1e-8))
+        batch.set("value_target", target)
+        data = batch.reshape(-1)
+        policy.train()
+        stats = []
+        for _ in range(cfg.epochs):
+            for idx in torch.randperm(data.shape[0]).split(cfg.minibatch):
+                losses = loss_fn(data[idx])
+                opt.zero_grad()
+                (losses["loss_objective"] + losses["loss_critic"]).backward()
+                torch.nn.utils.clip_grad_norm_(actor_params + list(critic.parameters()), 1.0)
+                opt.step()
+                stats.append({k: float(v.detach()) for k, v in losses.items()})
+        mean = {k: float(np.mean([s[k] for s in stats])) for k in stats[0]}
+        for k, v in mean.items():
+            logger.log_scalar(k, v, step=it)
+        episodes = int(batch["next", "done"].sum())
+        wins = int((batch["next", "done"] & batch["next", "success"]).sum())
+        logger.log_scalar("train_success", wins / max(1, episodes), step=it)
+        bar.set_postfix(
+            kl=f"{mean['approx_kl']:.4f}",
+            clip=f"{mean['clip_fraction']:.2f}",
+            train_succ=f"{wins}/{episodes}",
+        )
+        minutes = (time.perf_counter() - t0) / 60
+        if (it + 1) % cfg.eval_every == 0 or it + 1 == cfg.iterations or minutes >= cfg.max_minutes:
+            state["curve"].append((it + 1, minutes, success(policy, cfg, exclude)))
+            logger.log_scalar("eval_success", state["curve"][-1][2], step=it)
+        state.update(iteration=it + 1, seconds=time.perf_counter() - t0)
+        save_checkpoint(ckpt, policy=policy, critic=critic, optimizer=opt, **state)
+        if minutes >= cfg.max_minutes:
+            break
+    collector.shutdown()
+    policy.explore(None).eval().save_pretrained(out / "final")
+    curve = np.array(state["curve"])
+    _plot(curve, out / "success_curve.png", cfg.task)
+    report = {
+        cfg.task: {
+            "before": float(curve[0, 2]),
+            "after": float(curve[-1, 2]),
+            "episodes": cfg.eval_episodes,
+            "minutes": float(curve[-1, 1]),
+        }
+    }
+    results = Path(cfg.results)
+    merged = json.loads(results.read_text()) if results.exists() else {}
+    merged.update(report)
+    write_json(results, merged)
+    r = report[cfg.task]
+    print(f"{cfg.task}: success {r['before']:.1%} -> {r['after']:.1%} in {r['minutes']:.1f} min ({results})")
+
+
+def _plot(curve: np.ndarray, path: Path, task: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4.5, 3))
+    ax.plot(curve[:, 1], curve[:, 2] * 100, marker="o")
+    ax.set(xlabel="minutes of RL fine-tuning", ylabel="held-out success (%)", title=task, ylim=(0, 100))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
