@@ -1,0 +1,112 @@
+"""dm-control suite tasks in the VLA schema, through TorchRL's dm-control wrapper.
+
+``make_dmc("reacher-easy")`` gives a TorchRL env with the keys of the MuJoCo suite:
+``("observation", "image")`` uint8 [3, H, W] (rendered fast: no shadow map, no
+multisampling), ``("observation", "state")`` and ``privileged`` (the simulator state,
+for oracles and critics), ``language_instruction``, ``success`` and ``score``. An
+episode succeeds, and ends, when the task's reward reaches 1 (the tip / mass inside
+the target); it is truncated after ``max_steps`` control steps; ``score`` is 100 on
+success. The reward stays dm-control's own.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import NonTensorData, TensorDictBase
+from torchrl.data import Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs import (
+    CatTensors,
+    Compose,
+    DMControlWrapper,
+    DoubleToFloat,
+    PermuteTransform,
+    RenameTransform,
+    StepCounter,
+    Transform,
+    TransformedEnv,
+)
+
+DMC_TASKS = {
+    "reacher-easy": (
+        "reacher",
+        "easy",
+        ("position", "to_target", "velocity"),
+        "reach the red target with the arm's tip",
+    ),
+    "point_mass-easy": (
+        "point_mass",
+        "easy",
+        ("position", "velocity"),
+        "move the point mass into the target",
+    ),
+}
+
+
+class TaskOutcome(Transform):
+    """Instruction, success (reward >= 1 ends the episode) and score (100 on success)."""
+
+    def __init__(self, instruction: str):
+        super().__init__(in_keys=["reward"], out_keys=["success", "score", "language_instruction"])
+        self.instruction = instruction
+
+    def _stamp(self, td: TensorDictBase, success: torch.Tensor) -> TensorDictBase:
+        td.set("success", success)
+        td.set("score", success.float() * 100.0)
+        td.set("language_instruction", NonTensorData(self.instruction, batch_size=td.batch_size))
+        return td
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        shape = (*tensordict_reset.batch_size, 1)
+        return self._stamp(
+            tensordict_reset, torch.zeros(shape, dtype=torch.bool, device=tensordict_reset.device)
+        )
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        success = next_tensordict.get("reward") >= 1.0
+        next_tensordict.set("terminated", next_tensordict.get("terminated") | success)
+        next_tensordict.set("done", next_tensordict.get("done") | success)
+        return self._stamp(next_tensordict, success)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        b, dev = observation_spec.shape, observation_spec.device
+        observation_spec["success"] = Categorical(2, (*b, 1), dtype=torch.bool, device=dev)
+        observation_spec["score"] = Unbounded((*b, 1), device=dev)
+        observation_spec["language_instruction"] = NonTensor(
+            shape=b, example_data=self.instruction, device=dev
+        )
+        return observation_spec
+
+
+def make_dmc(
+    task: str, image_size: int = 64, max_steps: int = 100, frame_skip: int = 2, seed: int | None = None
+):
+    """A dm-control task (``DMC_TASKS``) from pixels with a language instruction."""
+    if task not in DMC_TASKS:
+        raise KeyError(f"unknown dm-control task {task!r}: choose from {sorted(DMC_TASKS)}")
+    domain, name, state_keys, instruction = DMC_TASKS[task]
+    from dm_control import suite
+
+    # DMControlEnv would hand render_kwargs to the task constructor (TorchRL 0.15), so the
+    # suite env is loaded here and wrapped by DMControlWrapper, DMControlEnv's base class
+    raw = suite.load(domain, name, task_kwargs={"random": seed})
+    base = DMControlWrapper(
+        raw,
+        from_pixels=True,
+        pixels_only=False,
+        frame_skip=frame_skip,
+        render_kwargs={"width": image_size, "height": image_size},
+    )
+    quality = base._env.physics.model.vis.quality  # the suite's defaults cost ~28 ms a frame
+    quality.shadowsize, quality.offsamples = 0, 0
+    env = TransformedEnv(
+        base,
+        Compose(
+            DoubleToFloat(),
+            CatTensors(list(state_keys), "privileged", del_keys=True, sort=False),
+            PermuteTransform((-1, -3, -2), in_keys=["pixels"]),
+            RenameTransform(["pixels"], [("observation", "image")]),
+            TaskOutcome(instruction),
+            StepCounter(max_steps),
+        ),
+    )
+    return env
