@@ -21,11 +21,23 @@ from torchrl.envs import EnvBase, ParallelEnv  # noqa: E402
 
 from envs.base import Task, TaskEnv  # noqa: E402
 from envs.experts import expert_module  # noqa: E402
-from envs.registry import TASKS, task_class  # noqa: E402
+from envs.registry import TASKS, is_dmc, max_steps, task_class  # noqa: E402
 from envs.scene import check_image_size  # noqa: E402
 from envs.torchrl_env import SEED_KEY, MvlaEnv  # noqa: E402
 
-__all__ = ["TASKS", "make", "make_expert", "make_gym", "task_class", "MvlaEnv", "TaskEnv", "Task", "SEED_KEY"]
+__all__ = [
+    "TASKS",
+    "make",
+    "make_expert",
+    "make_gym",
+    "task_class",
+    "max_steps",
+    "is_dmc",
+    "MvlaEnv",
+    "TaskEnv",
+    "Task",
+    "SEED_KEY",
+]
 
 
 def make(

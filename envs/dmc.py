@@ -11,6 +11,7 @@ success. The reward stays dm-control's own.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from tensordict import NonTensorData, TensorDictBase
 from torchrl.data import Categorical, Composite, NonTensor, Unbounded
@@ -26,6 +27,8 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
+from envs.torchrl_env import SEED_KEY
+
 DMC_TASKS = {
     "reacher-easy": (
         "reacher",
@@ -40,6 +43,34 @@ DMC_TASKS = {
         "move the point mass into the target",
     ),
 }
+
+
+DMC_MAX_STEPS = 100  # control steps per episode (frame skip 2)
+
+
+class EpisodeSeed(Transform):
+    """Episode seeds for dm-control: the next of ``episode_seeds`` (one per reset) reseeds
+    the task before the base env resets, so an episode's layout is a function of its
+    seed, as in the MuJoCo suite (``TransformedEnv`` passes only state keys to a reset,
+    so a reset TensorDict's ``episode_seed`` does not reach here: use the queue)."""
+
+    def __init__(self, episode_seeds: list[int] | None = None):
+        super().__init__()
+        self.queue = list(episode_seeds or [])
+
+    def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase | None:
+        seed = tensordict.get(SEED_KEY, None) if tensordict is not None else None
+        if seed is None and self.queue:
+            seed = self.queue.pop(0)
+        if seed is not None:  # the task draws the layout from its RandomState at reset
+            suite_env = self.parent.base_env._env
+            while not hasattr(suite_env, "task"):
+                suite_env = suite_env._env
+            suite_env.task._random = np.random.RandomState(int(seed) % 2**32)
+        return tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset
 
 
 class TaskOutcome(Transform):
@@ -78,9 +109,14 @@ class TaskOutcome(Transform):
 
 
 def make_dmc(
-    task: str, image_size: int = 64, max_steps: int = 100, frame_skip: int = 2, seed: int | None = None
+    task: str,
+    image_size: int = 64,
+    max_steps: int = DMC_MAX_STEPS,
+    frame_skip: int = 2,
+    seed: int | None = None,
+    episode_seeds: list[int] | None = None,
 ):
-    """A dm-control task (``DMC_TASKS``) from pixels with a language instruction."""
+    """A dm-control task (``DMC_TASKS``) from pixels with a language instruction, batch []."""
     if task not in DMC_TASKS:
         raise KeyError(f"unknown dm-control task {task!r}: choose from {sorted(DMC_TASKS)}")
     domain, name, state_keys, instruction = DMC_TASKS[task]
@@ -105,6 +141,7 @@ def make_dmc(
             CatTensors(list(state_keys), "privileged", del_keys=True, sort=False),
             PermuteTransform((-1, -3, -2), in_keys=["pixels"]),
             RenameTransform(["pixels"], [("observation", "image")]),
+            EpisodeSeed(episode_seeds),
             TaskOutcome(instruction),
             StepCounter(max_steps),
         ),

@@ -31,3 +31,16 @@ def task_class(name: str) -> type[Task]:
     if name not in REGISTRY:
         raise KeyError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}")
     return REGISTRY[name]
+
+
+def max_steps(name: str) -> int:
+    """Control steps per episode of a suite task or a dm-control task (``envs.dmc``)."""
+    from envs.dmc import DMC_MAX_STEPS, DMC_TASKS
+
+    return DMC_MAX_STEPS if name in DMC_TASKS else task_class(name).max_steps
+
+
+def is_dmc(name: str) -> bool:
+    from envs.dmc import DMC_TASKS
+
+    return name in DMC_TASKS

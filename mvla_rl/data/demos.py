@@ -49,6 +49,7 @@ class DemoConfig:
     wrist_camera: bool = False
     out_dir: str = "data/demos"
     memoryless: bool = False
+    oracle_dir: str | None = None  # dm-control tasks: <oracle_dir>/<task>.zip (recipes/dmc_oracle_demos.py)
 
     def __post_init__(self) -> None:
         if isinstance(self.tasks, str):
@@ -60,6 +61,8 @@ class DemoConfig:
         d = asdict(self)
         d.pop("workers")
         d.pop("out_dir")
+        if d["oracle_dir"] is None:  # datasets of the MuJoCo suite keep their identity
+            d.pop("oracle_dir")
         return d
 
 
@@ -92,11 +95,22 @@ def _collect_one(job: tuple) -> dict:
     import envs
 
     task, task_id, index, seed, path, cfg = job
-    if task not in _ENVS:
-        env = envs.make(task, image_size=cfg["image_size"], wrist_camera=cfg["wrist_camera"])
-        _ENVS[task] = (env, envs.make_expert(task, memoryless=cfg["memoryless"]))
-    env, expert = _ENVS[task]
-    frames = record_episode(env, expert, seed, envs.task_class(task).max_steps)
+    if envs.is_dmc(task):  # a dm-control env per episode: it takes the seed from its queue
+        from envs.dmc import make_dmc
+        from mvla_rl.baselines.sb3_oracle import OracleExpert
+
+        if not cfg.get("oracle_dir"):
+            raise ValueError(f"{task} is a dm-control task: its demos need oracle_dir (a trained SB3 oracle)")
+        if task not in _ENVS:
+            _ENVS[task] = (None, OracleExpert(Path(cfg["oracle_dir"]) / f"{task}.zip"))
+        env = make_dmc(task, image_size=cfg["image_size"], episode_seeds=[seed])
+        expert = _ENVS[task][1]
+    else:
+        if task not in _ENVS:
+            env = envs.make(task, image_size=cfg["image_size"], wrist_camera=cfg["wrist_camera"])
+            _ENVS[task] = (env, envs.make_expert(task, memoryless=cfg["memoryless"]))
+        env, expert = _ENVS[task]
+    frames = record_episode(env, expert, seed, envs.max_steps(task))
     n = frames.shape[0]
     frames.set("task_id", torch.full((n,), task_id, dtype=torch.int64))
     write_memmap(frames, Path(path))
@@ -127,7 +141,7 @@ def collect_demos(cfg: DemoConfig, progress: bool = True, limit: int | None = No
     import envs
 
     for task in cfg.tasks:
-        envs.task_class(task)
+        envs.max_steps(task)  # an unknown task is an error here, before any work
     root = Path(cfg.out_dir)
     root.mkdir(parents=True, exist_ok=True)
     config_path = root / "config.json"
@@ -175,14 +189,16 @@ def collect_demos(cfg: DemoConfig, progress: bool = True, limit: int | None = No
 
 def _consolidate(root: Path, cfg: DemoConfig) -> None:
     """Join the episode shards into ``frames/`` and write the card (both atomically)."""
-    import envs
 
-    sizes = {t: envs.task_class(t).layout().size for t in cfg.tasks}
+    shards = {
+        (t, i): TensorDict.load_memmap(_shard(root, t, i)) for t in cfg.tasks for i in range(cfg.episodes)
+    }
+    sizes = {t: int(shards[(t, 0)]["privileged"].shape[-1]) for t in cfg.tasks}
     width = max(sizes.values())
     parts, episodes = [], []
     for task in cfg.tasks:
         for i in range(cfg.episodes):
-            td = TensorDict.load_memmap(_shard(root, task, i))
+            td = shards[(task, i)]
             episodes.append(_summary(task, i, episode_seed(cfg.seed, task, i), td))
             td = td.clone()
             priv = td.get("privileged")

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs import Compose, SerialEnv, TransformedEnv
 
 from mvla_rl.data.demos import episode_seed
 from mvla_rl.policy import ATTENTION_KEY, MemoryVLAPolicy
@@ -73,7 +73,16 @@ def make_eval_env(task: str, num_scenes: int, seeds: list[int], image_size: int,
     ``transforms()`` appended (a picklable factory, or None)."""
     import envs
 
-    env = envs.MvlaEnv(task, num_scenes=num_scenes, image_size=image_size, episode_seeds=seeds)
+    if envs.is_dmc(task):  # one dm-control env per scene, stepped together by a SerialEnv
+        from envs.dmc import make_dmc
+
+        factories = [
+            functools.partial(make_dmc, task, image_size, episode_seeds=seeds[i::num_scenes])
+            for i in range(num_scenes)
+        ]
+        env = SerialEnv(num_scenes, factories) if num_scenes > 1 else factories[0]()
+    else:
+        env = envs.MvlaEnv(task, num_scenes=num_scenes, image_size=image_size, episode_seeds=seeds)
     return TransformedEnv(env, Compose(*transforms())) if transforms is not None else env
 
 
@@ -145,7 +154,7 @@ def evaluate_policy(
         raise ValueError(f"episodes={cfg.episodes} must be a multiple of num_envs={cfg.num_envs}")
     per_scene = cfg.episodes // cfg.num_envs
     seeds = held_out_seeds(task, cfg.episodes, cfg.seed, exclude_seeds)
-    max_steps = envs.task_class(task).max_steps
+    max_steps = envs.max_steps(task)
     size = policy.config.vision.image_size if isinstance(policy, MemoryVLAPolicy) else image_size or 64
     frames_per_batch = cfg.frames_per_batch or cfg.num_envs * 16
     total = -(-cfg.num_envs * (per_scene * max_steps + 1) // frames_per_batch) * frames_per_batch

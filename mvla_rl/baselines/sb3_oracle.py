@@ -1,0 +1,90 @@
+"""A stable-baselines3 oracle for dm-control tasks: SAC on the simulator state.
+
+``StateEnv`` is a gymnasium view of the same task, frame skip and episode rules as
+``envs.dmc.make_dmc`` (success at reward 1 ends the episode), observing the state
+vector in the order of that env's ``privileged`` key, so the trained oracle acts in
+the pixel env from ``privileged`` (``OracleExpert``) while demos record the pixels.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+
+class StateEnv(gym.Env):
+    def __init__(self, task: str, frame_skip: int = 2, max_steps: int | None = None, seed: int | None = None):
+        from dm_control import suite
+
+        from envs.dmc import DMC_MAX_STEPS, DMC_TASKS
+
+        domain, name, self.keys, _ = DMC_TASKS[task]
+        self.env = suite.load(domain, name, task_kwargs={"random": seed})
+        self.frame_skip, self.max_steps = frame_skip, max_steps or DMC_MAX_STEPS
+        spec = self.env.action_spec()
+        self.action_space = gym.spaces.Box(spec.minimum.astype(np.float32), spec.maximum.astype(np.float32))
+        size = sum(int(np.prod(self.env.observation_spec()[k].shape)) or 1 for k in self.keys)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (size,), np.float32)
+
+    def _obs(self, ts) -> np.ndarray:
+        return np.concatenate([np.asarray(ts.observation[k], np.float32).ravel() for k in self.keys])
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.env.task._random = np.random.RandomState(seed % 2**32)
+        self.t = 0
+        return self._obs(self.env.reset()), {}
+
+    def step(self, action):
+        reward = 0.0
+        for _ in range(self.frame_skip):
+            ts = self.env.step(action)
+            reward += float(ts.reward or 0.0)
+        self.t += 1
+        success = float(ts.reward or 0.0) >= 1.0
+        return self._obs(ts), reward, success, self.t >= self.max_steps and not success, {"success": success}
+
+
+class _Deadline(BaseCallback):
+    def __init__(self, seconds: float):
+        super().__init__()
+        self.deadline = time.perf_counter() + seconds
+
+    def _on_step(self) -> bool:
+        return time.perf_counter() < self.deadline
+
+
+def train_oracle(task: str, steps: int, path: Path, minutes: float = 0.0, seed: int = 0) -> Path:
+    """SAC on the state for ``steps`` env steps (or ``minutes``); saved to ``path`` (.zip)."""
+    model = SAC("MlpPolicy", StateEnv(task, seed=seed), learning_starts=500, seed=seed, verbose=0)
+    callback = _Deadline(minutes * 60) if minutes else None
+    model.learn(total_timesteps=steps, callback=callback)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model.save(path)
+    return path
+
+
+class _SACActor(nn.Module):
+    def __init__(self, model: SAC):
+        super().__init__()
+        self.model = model
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        action, _ = self.model.predict(state.detach().cpu().numpy(), deterministic=True)
+        return torch.as_tensor(action, dtype=torch.float32, device=state.device)
+
+
+def OracleExpert(path: str | Path) -> TensorDictModule:
+    """The saved oracle as a TensorDict policy: ``privileged`` -> ``action``."""
+    return TensorDictModule(
+        _SACActor(SAC.load(path, device="cpu")), in_keys=["privileged"], out_keys=["action"]
+    )

@@ -1,0 +1,22 @@
+# dm-control demos from an SB3 oracle: python recipes/dmc_oracle_demos.py tasks=[reacher-easy]
+defaults:
+  - _self_
+  - override hydra/job_logging: disabled
+  - override hydra/hydra_logging: disabled
+
+tasks: [reacher-easy, point_mass-easy]
+oracle_steps: 30000        # SAC env steps on the state
+oracle_minutes: 0          # or a wall-clock budget per oracle (0: none)
+oracle_dir: data/oracles
+eval_episodes: 20          # held-out seeds, in the pixel env
+eval_envs: 4
+episodes: 50               # demos per task
+workers: 1
+image_size: 64
+seed: 0
+out_dir: data/demos/dmc_${join:${tasks}}_s${seed}_n${episodes}
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
