@@ -33,17 +33,30 @@ def commit() -> str:
         return "unknown"
 
 
-def sb3_row(spec: dict, tasks: list[str], out: Path, episodes: int, demo_seeds: set[int]) -> dict:
+def merge(a: dict, b: dict) -> dict:
+    """Nested dict ``a`` updated by ``b`` (per config section)."""
+    out = {k: dict(v) for k, v in a.items()}
+    for k, v in b.items():
+        out[k] = {**out.get(k, {}), **v}
+    return out
+
+
+def sb3_row(
+    spec: dict, tasks: list[str], out: Path, episodes: int, demo_seeds: set[int], image_size: int
+) -> dict:
     """The SB3 PPO reference: one pixel policy per task, ``spec["minutes"]`` of training each."""
     from mvla_rl.baselines.sb3_ppo import evaluate_ppo, train_ppo
     from mvla_rl.evaluation.rollout import held_out_seeds
 
     row = {"train_minutes": 0.0, "timesteps": {}, "tasks": {}}
     for task in tasks:
-        done = train_ppo(task, spec["minutes"], out / task, frames=spec.get("frames", 4))
+        done = train_ppo(
+            task, spec["minutes"], out / task, image_size=image_size, frames=spec.get("frames", 4)
+        )
         row["train_minutes"] += done["train_minutes"]
         row["timesteps"][task] = done["timesteps"]
-        r = evaluate_ppo(out / task / "ppo.zip", task, held_out_seeds(task, episodes, exclude=demo_seeds))
+        seeds = held_out_seeds(task, episodes, exclude=demo_seeds)
+        r = evaluate_ppo(out / task / "ppo.zip", task, seeds, image_size=image_size)
         row["tasks"][task] = r
         print(
             f"sb3_ppo        {task:18s} success {r['success']:6.1%} ({done['timesteps']} env steps)",
@@ -101,7 +114,12 @@ def main(cfg: DictConfig) -> None:
     root = Path(cfg.runs_dir) / cfg.preset
     data = collect_demos(
         DemoConfig(
-            tasks=tasks, episodes=p.demo_episodes, seed=0, workers=2, out_dir=str(root / f"demos_{cfg.table}")
+            tasks=tasks,
+            episodes=p.demo_episodes,
+            seed=0,
+            workers=2,
+            image_size=p.image_size,
+            out_dir=str(root / f"demos_{cfg.table}"),
         ),
         progress=False,
     )
@@ -125,7 +143,7 @@ def main(cfg: DictConfig) -> None:
             write_json(out_json, results)
             continue
         run = {**base, **{k: v for k, v in spec.items() if k != "overrides"}}
-        run["overrides"] = spec.get("overrides", {})
+        run["overrides"] = merge(base.get("overrides", {}), spec.get("overrides", {}))
         run["augment"] = AugmentConfig(**run.get("augment", {}))
         tcfg = TrainConfig(
             datasets=[str(data)], out_dir=str(root / cfg.table / name), progress=cfg.progress, **run
@@ -133,7 +151,8 @@ def main(cfg: DictConfig) -> None:
         summary = train(tcfg)
         from mvla_rl import MemoryVLAPolicy
 
-        policy = MemoryVLAPolicy.from_pretrained(Path(tcfg.out_dir) / "final", seed=0)
+        chosen = Path(tcfg.out_dir) / ("best" if (Path(tcfg.out_dir) / "best").exists() else "final")
+        policy = MemoryVLAPolicy.from_pretrained(chosen, seed=0)  # best on validation seeds, if evaluated
         ecfg = EvalConfig(episodes=p.eval_episodes, num_envs=p.eval_envs, video_episodes=0)
         row = {"train_minutes": summary["train_minutes"], "steps": summary["steps"], "tasks": {}}
         for task in tasks:

@@ -13,9 +13,19 @@ progress: false
 presets:
   cpu:                       # 2 CPU cores
     demo_episodes: 100       # per task
+    image_size: 32           # the cue and the cups stay visible at 32 px; training runs ~2x faster than at 64
     eval_episodes: 100       # per task, held-out seeds
     eval_envs: 10
-    train: {steps: 1000, batch: 4, window: 8, lr: 3e-4, warmup: 50, checkpoint_every: 100, max_minutes: 0}
+    train:
+      steps: 3000
+      batch: 4
+      window: 8
+      lr: 5e-4
+      warmup: 100
+      checkpoint_every: 250
+      eval_every: 1000       # validation seeds (not the test seeds); the best checkpoint is tested
+      eval_episodes: 20
+      overrides: {action: {chunk: 8}}   # the memory tasks' episodes are 6-16 steps long
     tables:
       main:
         tasks: [ShellGameTouch, RememberColor3]
@@ -39,9 +49,11 @@ presets:
           cognitive_only: {policy: memoryvla, overrides: {memory: {streams: cognitive}}}
   gpu:                       # one GPU: the whole suite, longer training
     demo_episodes: 200
+    image_size: 64
     eval_episodes: 100
     eval_envs: 20
-    train: {steps: 20000, batch: 32, window: 16, lr: 3e-4, warmup: 500, checkpoint_every: 1000, max_minutes: 0}
+    train: {steps: 20000, batch: 32, window: 16, lr: 3e-4, warmup: 500, checkpoint_every: 1000,
+            eval_every: 5000, eval_episodes: 20}
     tables:
       main:
         tasks: [ShellGameTouch, RememberColor3, RememberColor5, RememberColor9, PushButtonsInOrder,
