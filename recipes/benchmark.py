@@ -119,7 +119,7 @@ def main(cfg: DictConfig) -> None:
             seed=0,
             workers=2,
             image_size=p.image_size,
-            out_dir=str(root / f"demos_{cfg.table}"),
+            out_dir=str(root / f"demos_{cfg.table}_{p.image_size}px"),
         ),
         progress=False,
     )
