@@ -80,3 +80,14 @@ def test_changed_settings_and_corruption_are_clear_errors(tmp_path):
         DemoDataset(tmp_path / "missing")
     with pytest.raises(KeyError, match="unknown task"):
         collect_demos(_cfg(tmp_path, "b", tasks=["Nope"]), progress=False)
+
+
+def test_datasets_with_other_settings_in_one_process_get_their_own_env(tmp_path):
+    from mvla_rl.data import DemoConfig, DemoDataset, collect_demos
+
+    for size in (32, 48):
+        cfg = DemoConfig(
+            tasks=["InterceptSlow"], episodes=1, image_size=size, out_dir=str(tmp_path / f"d{size}")
+        )
+        frames = DemoDataset(collect_demos(cfg, progress=False)).frames
+        assert frames["observation", "image"].shape[-1] == size

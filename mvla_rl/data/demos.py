@@ -95,21 +95,22 @@ def _collect_one(job: tuple) -> dict:
     import envs
 
     task, task_id, index, seed, path, cfg = job
+    key = (task, cfg["image_size"], cfg["wrist_camera"], cfg["memoryless"], cfg.get("oracle_dir"))
     if envs.is_dmc(task):  # a dm-control env per episode: it takes the seed from its queue
         from envs.dmc import make_dmc
         from mvla_rl.baselines.sb3_oracle import OracleExpert
 
         if not cfg.get("oracle_dir"):
             raise ValueError(f"{task} is a dm-control task: its demos need oracle_dir (a trained SB3 oracle)")
-        if task not in _ENVS:
-            _ENVS[task] = (None, OracleExpert(Path(cfg["oracle_dir"]) / f"{task}.zip"))
+        if key not in _ENVS:
+            _ENVS[key] = (None, OracleExpert(Path(cfg["oracle_dir"]) / f"{task}.zip"))
         env = make_dmc(task, image_size=cfg["image_size"], episode_seeds=[seed])
-        expert = _ENVS[task][1]
+        expert = _ENVS[key][1]
     else:
-        if task not in _ENVS:
+        if key not in _ENVS:  # one env per settings in a process (tests collect several datasets)
             env = envs.make(task, image_size=cfg["image_size"], wrist_camera=cfg["wrist_camera"])
-            _ENVS[task] = (env, envs.make_expert(task, memoryless=cfg["memoryless"]))
-        env, expert = _ENVS[task]
+            _ENVS[key] = (env, envs.make_expert(task, memoryless=cfg["memoryless"]))
+        env, expert = _ENVS[key]
     frames = record_episode(env, expert, seed, envs.max_steps(task))
     n = frames.shape[0]
     frames.set("task_id", torch.full((n,), task_id, dtype=torch.int64))

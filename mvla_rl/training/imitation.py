@@ -205,7 +205,11 @@ def validate(policy: MemoryVLAPolicy, tasks: list[str], cfg: TrainConfig, demo_s
         seed=VALIDATION_SEED,
         video_episodes=0,
     )
-    rates = [evaluate_policy(policy, task, ecfg, demo_seeds)["success"] for task in tasks]
+    seed, policy.seed = policy.seed, 0  # sample as evaluate.py does: DDIM from a fixed noise seed
+    try:
+        rates = [evaluate_policy(policy, task, ecfg, demo_seeds)["success"] for task in tasks]
+    finally:
+        policy.seed = seed
     return float(sum(rates) / len(rates))
 
 
