@@ -6,7 +6,7 @@ with pixels and the instruction as a demo dataset.
 
 The oracle of a task is kept in ``oracle_dir/<task>.zip`` (delete it to retrain); the
 dataset is written like ``collect_demos.py``'s (resumable), ready for
-``train_imitation.py`` (use ``overrides={action: {action_dim: 2}}``).
+``train_imitation.py`` (use ``+overrides.action.action_dim=2``).
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ defaults:
 
 datasets: [data/demo]
 policy: memoryvla          # reactive | memoryvla | memoryvla_pp | framestack4 | framestack8
-overrides: {}              # nested PolicyConfig fields, e.g. {memory: {length: 4}}
+overrides: {}              # nested PolicyConfig fields, from the command line: +overrides.memory.length=4
 world_model: null          # MemoryVLA++: runs/world_model/checkpoint.pt
 feature_cache: true        # MemoryVLA++ (frozen world model): precompute its features beside the dataset
 sampler: group             # group (time-sorted frames of one episode) | stream (episodes in order)
