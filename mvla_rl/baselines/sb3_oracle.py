@@ -8,16 +8,16 @@ the pixel env from ``privileged`` (``OracleExpert``) while demos record the pixe
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3 import SAC
-from stable_baselines3.common.callbacks import BaseCallback
 from tensordict.nn import TensorDictModule
 from torch import nn
+
+from mvla_rl.baselines.sb3_ppo import WallClock
 
 
 class StateEnv(gym.Env):
@@ -54,19 +54,10 @@ class StateEnv(gym.Env):
         return self._obs(ts), reward, success, self.t >= self.max_steps and not success, {"success": success}
 
 
-class _Deadline(BaseCallback):
-    def __init__(self, seconds: float):
-        super().__init__()
-        self.deadline = time.perf_counter() + seconds
-
-    def _on_step(self) -> bool:
-        return time.perf_counter() < self.deadline
-
-
 def train_oracle(task: str, steps: int, path: Path, minutes: float = 0.0, seed: int = 0) -> Path:
     """SAC on the state for ``steps`` env steps (or ``minutes``); saved to ``path`` (.zip)."""
     model = SAC("MlpPolicy", StateEnv(task, seed=seed), learning_starts=500, seed=seed, verbose=0)
-    callback = _Deadline(minutes * 60) if minutes else None
+    callback = WallClock(minutes * 60) if minutes else None
     model.learn(total_timesteps=steps, callback=callback)
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save(path)
