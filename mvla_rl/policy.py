@@ -114,12 +114,9 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         state += [("lstm", "h"), ("lstm", "c")] if self.lstm else []
         self.in_keys = [*self.image_keys, "language_instruction", "is_init", *state]
         self.out_keys = ["action", CHUNK_KEY, *[("next", *k) for k in state]]
-        if record_attention:
-            if self.memory is None:
-                raise ValueError("record_attention needs the memory bank (memory.enabled=True)")
-            self.out_keys.append(ATTENTION_KEY)
         self.seed = seed
-        self.record_attention = record_attention
+        self.record_attention = False
+        self.record_memory_attention(record_attention)
         self.exploration = None  # a DPPOConfig during RL fine-tuning (see ``explore``)
 
     # ---- the policy call -------------------------------------------------------------
@@ -252,6 +249,18 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         tensordict.set("action", action.reshape(*batch, -1))
         tensordict.set(("next", "execution"), new_exec.reshape(batch))
         return tensordict
+
+    def record_memory_attention(self, on: bool = True) -> MemoryVLAPolicy:
+        """Write each call's retrieval attention to ``("vla_features", "memory_attention")``
+        (for the memory-attention figure); off by default, it costs the attention weights."""
+        if on and self.memory is None:
+            raise ValueError("record_attention needs the memory bank (memory.enabled=True)")
+        self.record_attention = on
+        if on and ATTENTION_KEY not in self.out_keys:
+            self.out_keys.append(ATTENTION_KEY)
+        elif not on and ATTENTION_KEY in self.out_keys:
+            self.out_keys.remove(ATTENTION_KEY)
+        return self
 
     def explore(self, cfg) -> MemoryVLAPolicy:
         """RL rollouts: sample the last ``cfg.finetune_steps`` denoising steps as a Gaussian

@@ -38,10 +38,8 @@ def demo_seeds(policy_dir: Path) -> set[int]:
 @hydra.main(config_path="configs", config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     policy_dir = Path(cfg.policy)
-    memory = MemoryVLAPolicy.from_pretrained(policy_dir).config.memory.enabled
-    policy = MemoryVLAPolicy.from_pretrained(
-        policy_dir, seed=cfg.seed, record_attention=memory and cfg.figure
-    )
+    policy = MemoryVLAPolicy.from_pretrained(policy_dir, seed=cfg.seed)
+    policy.record_memory_attention(cfg.figure and policy.memory is not None)
     out = Path(cfg.out_dir)
     ecfg = EvalConfig(
         episodes=cfg.episodes, num_envs=cfg.num_envs, workers=cfg.workers, video_episodes=cfg.video_episodes

@@ -58,9 +58,7 @@ def test_demo_seeds_are_refused_as_test_seeds():
 
 
 def test_memory_attention_is_recorded_in_the_tensordict_and_mapped_to_episode_steps():
-    policy = tiny_policy(True, vision={"image_size": 32})
-    policy.record_attention = True
-    policy.out_keys.append(("vla_features", "memory_attention"))
+    policy = tiny_policy(True, vision={"image_size": 32}).record_memory_attention()
     r = evaluate_policy(policy, "ShellGameTouch", EvalConfig(episodes=2, num_envs=2, video_episodes=1))
     records = next(e for e in r["results"] if e.frames is not None).extra["attention"]
     att, slots = attention_maps(records, "perceptual")

@@ -171,9 +171,8 @@ def evaluate_policy(
             done = batch["next", "done"].reshape(cfg.num_envs, -1).numpy()
             success = batch["next", "success"].reshape(cfg.num_envs, -1).numpy()
             score = batch["next", "score"].reshape(cfg.num_envs, -1).numpy()
-            keep_video = len(results[0]) < cfg.video_episodes
             for t in range(done.shape[1]):
-                if len(results[0]) < cfg.video_episodes and keep_video:
+                if len(results[0]) < cfg.video_episodes:
                     video.append(batch["observation", "image"][0, t, -3:].permute(1, 2, 0).numpy())
                     if ATTENTION_KEY in batch.keys(True):
                         attention.append(batch[0, t][ATTENTION_KEY].to_dict())

@@ -255,10 +255,10 @@ def train(cfg: TrainConfig) -> dict:
     )
     ckpt = out / ("checkpoint.pt" if rank == 0 else f"checkpoint.rank{rank}.pt")
     start, elapsed, best, carry = 0, 0.0, -1.0, None
+    targets = {"model": policy, "optimizer": opt, "scheduler": sched}  # what a checkpoint restores
+    if ema is not None:
+        targets["ema"] = ema
     if cfg.resume and ckpt.exists():
-        targets = {"model": policy, "optimizer": opt, "scheduler": sched}
-        if ema is not None:
-            targets["ema"] = ema
         meta = load_checkpoint(ckpt, **targets)
         sampler.load_state_dict(meta["sampler"])
         start, elapsed, best, carry = meta["step"], meta["seconds"], meta["best"], meta["carry"]
@@ -273,9 +273,6 @@ def train(cfg: TrainConfig) -> dict:
     final_policy = ema.module if ema is not None else policy
 
     def save(step: int, seconds: float) -> None:
-        targets = {"model": policy, "optimizer": opt, "scheduler": sched}
-        if ema is not None:
-            targets["ema"] = ema
         save_checkpoint(
             ckpt,
             **targets,
