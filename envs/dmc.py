@@ -2,11 +2,12 @@
 
 ``make_dmc("reacher-easy")`` gives a TorchRL env with the keys of the MuJoCo suite:
 ``("observation", "image")`` uint8 [3, H, W] (rendered fast: no shadow map, no
-multisampling), ``("observation", "state")`` and ``privileged`` (the simulator state,
-for oracles and critics), ``language_instruction``, ``success`` and ``score``. An
-episode succeeds, and ends, when the task's reward reaches 1 (the tip / mass inside
-the target); it is truncated after ``max_steps`` control steps; ``score`` is 100 on
-success. The reward stays dm-control's own.
+multisampling), ``("observation", "state")`` (the body's own positions and velocities,
+not the target), ``privileged`` (the simulator state, for oracles and critics),
+``language_instruction``, ``success`` and ``score``. An episode succeeds, and ends, when
+the task's reward reaches 1 (the tip / mass inside the target); it is truncated after
+``max_steps`` control steps; ``score`` is 100 on success. The reward stays dm-control's
+own.
 """
 
 from __future__ import annotations
@@ -29,16 +30,18 @@ from torchrl.envs import (
 
 from envs.torchrl_env import SEED_KEY
 
-DMC_TASKS = {
+DMC_TASKS = {  # name: (domain, task, privileged keys, robot-state keys, instruction)
     "reacher-easy": (
         "reacher",
         "easy",
         ("position", "to_target", "velocity"),
+        ("position", "velocity"),
         "reach the red target with the arm's tip",
     ),
     "point_mass-easy": (
         "point_mass",
         "easy",
+        ("position", "velocity"),
         ("position", "velocity"),
         "move the point mass into the target",
     ),
@@ -119,7 +122,7 @@ def make_dmc(
     """A dm-control task (``DMC_TASKS``) from pixels with a language instruction, batch []."""
     if task not in DMC_TASKS:
         raise KeyError(f"unknown dm-control task {task!r}: choose from {sorted(DMC_TASKS)}")
-    domain, name, state_keys, instruction = DMC_TASKS[task]
+    domain, name, state_keys, robot_keys, instruction = DMC_TASKS[task]
     from dm_control import suite
 
     # DMControlEnv would hand render_kwargs to the task constructor (TorchRL 0.15), so the
@@ -138,6 +141,7 @@ def make_dmc(
         base,
         Compose(
             DoubleToFloat(),
+            CatTensors(list(robot_keys), ("observation", "state"), del_keys=False, sort=False),
             CatTensors(list(state_keys), "privileged", del_keys=True, sort=False),
             PermuteTransform((-1, -3, -2), in_keys=["pixels"]),
             RenameTransform(["pixels"], [("observation", "image")]),

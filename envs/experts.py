@@ -22,6 +22,7 @@ from envs.tasks.pick import HALF, HELD_GAP, ConveyorPick, PickPlace
 from envs.tasks.touch import RememberColor, ShellGameTouch
 
 OPEN, CLOSE = -1.0, 1.0
+EXPERT_VERSION = 2  # bumped when an expert's behaviour changes: part of a demo dataset's identity
 
 
 def reach(layout: Layout, priv: Tensor, goal: Tensor, gripper: Tensor | float) -> Tensor:
@@ -39,10 +40,14 @@ def hold(layout: Layout, priv: Tensor, gripper: Tensor | float) -> Tensor:
 
 
 def touch(layout: Layout, priv: Tensor, top: Tensor) -> Tensor:
-    """Hover above ``top`` (an object's top centre), then come down onto it."""
+    """Come down onto ``top`` (an object's top centre) along a cone: 6 cm above it while
+    more than 3 cm away, lower the closer, 5 mm above it when over the centre. The height
+    is a smooth function of the offset (a policy that imitates it from pixels, a little
+    off, still lands on the top; an align-then-descend switch would need the offset to
+    the millimetre) and the tool never drops below the top, so it never meets the rim."""
     tool = layout.get(priv, "tool")
-    aligned = (tool[..., :2] - top[..., :2]).norm(dim=-1, keepdim=True) < 0.01
-    z = torch.where(aligned, top[..., 2:] + 0.005, top[..., 2:] + 0.06)
+    off = (tool[..., :2] - top[..., :2]).norm(dim=-1, keepdim=True)
+    z = top[..., 2:] + 0.005 + (2.0 * off - 0.005).clamp(0.0, 0.055)
     return reach(layout, priv, torch.cat([top[..., :2], z], -1), OPEN)
 
 

@@ -98,6 +98,21 @@ class ImaginationConfig:
 
 
 @dataclass
+class ProprioConfig:
+    """The robot's own state (``("observation", key)``, e.g. the suite's ``[x, y, z, roll,
+    pitch, yaw, gap]``) as an input, as in LeRobot's and Octo's policies: normalised to
+    [-1, 1] from dataset statistics and added, through an MLP, to the cognitive token
+    after memory and imagination (the bank keeps image and language only). The paper's
+    policies see images alone; off gives that. On by default: the suite's fixed front
+    camera at 32-64 px barely separates depth from height, and without the state the
+    small from-scratch policies descend before they reach the object."""
+
+    enabled: bool = True
+    key: str = "state"
+    dim: int = 7
+
+
+@dataclass
 class ActionConfig:
     """DiT diffusion action expert with classifier-free guidance."""
 
@@ -132,6 +147,7 @@ class PolicyConfig:
     memory: MemoryConfig = field(default_factory=MemoryConfig)
     imagination: ImaginationConfig = field(default_factory=ImaginationConfig)
     recurrent: RecurrentConfig = field(default_factory=RecurrentConfig)
+    proprio: ProprioConfig = field(default_factory=ProprioConfig)
     action: ActionConfig = field(default_factory=ActionConfig)
     execution: ExecutionConfig = field(default_factory=ExecutionConfig)
 

@@ -105,6 +105,12 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         if self.lstm_proj is not None:  # starts as the reactive network
             nn.init.zeros_(self.lstm_proj.weight)
             nn.init.zeros_(self.lstm_proj.bias)
+        pc = config.proprio
+        self.state_key = ("observation", pc.key) if pc.enabled else None
+        self.proprio = (
+            nn.Sequential(nn.Linear(pc.dim, cw), nn.GELU(), nn.Linear(cw, cw)) if pc.enabled else None
+        )
+        self.state_normalizer = ActionNormalizer(pc.dim) if pc.enabled else None
         self.expert = DiffusionActionExpert(config.action, cw, pw)
         self.normalizer = ActionNormalizer(config.action.action_dim)
         self.executor = ChunkExecutor(config.execution, config.action.chunk, config.action.action_dim)
@@ -112,7 +118,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         state = (self.memory.state_keys if self.memory else []) + self.executor.state_keys
         state += self.imagination.state_keys if self.imagination else []
         state += [("lstm", "h"), ("lstm", "c")] if self.lstm else []
-        self.in_keys = [*self.image_keys, "language_instruction", "is_init", *state]
+        inputs = [*self.image_keys] + ([self.state_key] if self.state_key else [])
+        self.in_keys = [*inputs, "language_instruction", "is_init", *state]
         self.out_keys = ["action", CHUNK_KEY, *[("next", *k) for k in state]]
         self.seed = seed
         self.record_attention = False
@@ -156,6 +163,24 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         p = (p.view(b, k, *p.shape[1:]) + self.frame_embedding).flatten(1, 2)
         return p, c.view(b, k, -1)[:, -1]  # every frame's perceptual tokens, the newest's cognition
 
+    def _with_state(self, td: TensorDictBase, c: Tensor) -> Tensor:
+        """c [B*, d_c] plus the MLP of the normalised robot state (proprio on), else c."""
+        if self.proprio is None:
+            return c
+        dim = self.config.proprio.dim
+        state = td.get(self.state_key, None)
+        if state is None:
+            raise KeyError(
+                f"the input has no robot state at {self.state_key!r}: this policy reads it "
+                "(proprio.enabled; train with proprio.enabled=false for images only)"
+            )
+        if tuple(state.shape) != (*td.batch_size, dim):
+            raise ValueError(
+                f"robot state {self.state_key!r} must have shape {(*td.batch_size, dim)}, "
+                f"got {tuple(state.shape)}"
+            )
+        return c + self.proprio(self.state_normalizer.normalize(state.reshape(-1, dim).float()))
+
     def _newest(self, image: Tensor) -> Tensor:
         """The newest frame of each row of a flat [B* k, 3, H, W] camera batch (for imagination)."""
         k = self.config.vision.history
@@ -169,9 +194,10 @@ class MemoryVLAPolicy(TensorDictModuleBase):
     def _temporal(
         self, tensordict: TensorDictBase, is_init: Tensor, need: Tensor, write: bool
     ) -> tuple[Tensor, Tensor]:
-        """Encoder, memory, imagination and LSTM on a flat view of ``tensordict``: the tokens
-        that condition the expert (p_bar, c~). ``write``: also set the recurrent states'
-        ``("next", ...)`` entries (the bank only where ``need``: open loop writes per chunk)."""
+        """Encoder, memory, imagination, LSTM and robot state on a flat view of
+        ``tensordict``: the tokens that condition the expert (p_bar, c~). ``write``: also set
+        the recurrent states' ``("next", ...)`` entries (the bank only where ``need``: open
+        loop writes per chunk)."""
         batch = tuple(tensordict.batch_size)
         flat = int(torch.Size(batch).numel())
         device = is_init.device
@@ -208,11 +234,12 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             c, new_lstm = self._recurrent(p, c, is_init[:, None], state.reshape(flat))
             if write:
                 tensordict.set(("next", "lstm"), new_lstm.reshape(batch))
-        return p, c
+        return p, self._with_state(tensordict, c)
 
     def temporal_tokens(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
-        """p_bar [B*, N, d_p], c~ [B*, d_c] of a batch from its stored recurrent state
-        (as the action was computed; nothing written). For RL losses and critics."""
+        """p_bar [B*, N, d_p], c~ [B*, d_c] (with the robot state, proprio on) of a batch
+        from its stored recurrent state (as the action was computed; nothing written). For
+        RL losses and critics."""
         flat = int(torch.Size(tensordict.batch_size).numel())
         device = tensordict.device or next(self.parameters()).device
         is_init = tensordict.get("is_init", None)
@@ -338,6 +365,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             )
             z = self.imagination.imagine(self._newest(images[0]), texts, feats)
             p = self.imagination.integration(p, z)
+        c = self._with_state(batch, c)
         target = self.normalizer.normalize(batch.get(CHUNK_KEY)).flatten(0, 1)
         pad = batch.get("action_is_pad", None)
         pad = pad.flatten(0, 1) if pad is not None else None
@@ -436,6 +464,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         }
         if self.memory is not None:
             parts["memory (retrieval + gates)"] = self.memory
+        if self.proprio is not None:
+            parts["robot-state MLP"] = self.proprio
         if self.lstm is not None:
             parts["LSTM baseline"] = nn.ModuleList([self.lstm, self.lstm_proj])
         if self.imagination is not None:

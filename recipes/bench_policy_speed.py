@@ -30,7 +30,10 @@ def inputs(policy: MemoryVLAPolicy, batch: int, step: int) -> TensorDict:
     n = policy.config.vision.image_size
     td = TensorDict(
         {
-            "observation": {"image": torch.randint(0, 256, (batch, 3, n, n), dtype=torch.uint8)},
+            "observation": {
+                "image": torch.randint(0, 256, (batch, 3, n, n), dtype=torch.uint8),
+                "state": torch.rand(batch, policy.config.proprio.dim),
+            },
             "is_init": torch.zeros(batch, 1, dtype=torch.bool),
         },
         batch_size=[batch],

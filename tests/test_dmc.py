@@ -19,7 +19,7 @@ def test_dmc_tasks_pass_the_spec_checks_and_give_vla_keys(task):
     assert traj.shape[0] == 5 and traj["next", "truncated"][-1].item()  # max_steps
     img = traj["observation", "image"]
     assert img.dtype == torch.uint8 and img.shape[1:] == (3, 32, 32) and img.float().std() > 1
-    assert traj["language_instruction"][0] == DMC_TASKS[task][3]
+    assert traj["language_instruction"][0] == DMC_TASKS[task][-1]
 
 
 def test_reaching_the_target_is_success_and_ends_the_episode():
@@ -64,4 +64,4 @@ def test_oracle_state_env_sees_what_the_pixel_env_calls_privileged_and_demos_rec
     )
     frames = DemoDataset(data).frames
     assert frames["observation", "image"].shape[1:] == (3, 32, 32) and frames["action"].shape[-1] == 2
-    assert frames["language_instruction"][0] == DMC_TASKS["reacher-easy"][3]
+    assert frames["language_instruction"][0] == DMC_TASKS["reacher-easy"][-1]

@@ -73,6 +73,9 @@ def test_resume_continues_exactly(demos, tmp_path):
     fitted = ActionNormalizer(7).fit(DemoDataset(demos).frames["action"])  # saved with the weights
     torch.testing.assert_close(policy.normalizer.low, fitted.low)
     torch.testing.assert_close(policy.normalizer.high, fitted.high)
+    states = ActionNormalizer(7).fit(DemoDataset(demos).frames["observation", "state"])  # proprio on
+    torch.testing.assert_close(policy.state_normalizer.low, states.low)
+    torch.testing.assert_close(policy.state_normalizer.high, states.high)
 
 
 def test_unknown_sampler_and_preset_are_errors(demos, tmp_path):

@@ -165,6 +165,26 @@ def test_bad_inputs_are_clear_errors():
         policy(wrong)
 
 
+def test_robot_state_conditions_the_action_and_is_checked():
+    policy = tiny_policy(proprio={"enabled": True})
+    policy.state_normalizer.low.fill_(-1.0)
+    policy.state_normalizer.high.fill_(1.0)
+    td = obs(_images(0), ["a", "a"], [True, True])
+    td.set(("observation", "state"), torch.zeros(2, 7))
+    base = policy(td.clone())["vla_action", "chunk"]
+    moved = td.clone()
+    moved["observation", "state"][1] = 0.5  # only env 1's state changes
+    out = policy(moved)["vla_action", "chunk"]
+    torch.testing.assert_close(out[0], base[0])
+    assert (out[1] - base[1]).abs().max() > 1e-3
+    with pytest.raises(KeyError, match=r"no robot state at \('observation', 'state'\)"):
+        policy(td.exclude(("observation", "state")))
+    td.set(("observation", "state"), torch.zeros(2, 4))
+    with pytest.raises(ValueError, match=r"must have shape \(2, 7\), got \(2, 4\)"):
+        policy(td)
+    assert "robot-state MLP" in policy.num_parameters()
+
+
 def test_two_cameras_give_twice_the_perceptual_tokens_and_run_in_the_env():
     policy = tiny_policy(vision={"cameras": ("image", "wrist_image")})
     single = tiny_policy()
@@ -212,3 +232,14 @@ def test_lstm_baseline_sequence_mode_equals_step_mode_with_resets_and_carried_st
         carried, _ = policy._recurrent(p[1:, 3], c[1:, 3], torch.zeros(1, 1, dtype=torch.bool), state[1:])
     torch.testing.assert_close(steps[1:, 3], fresh)
     assert not torch.allclose(carried, fresh)  # and without the reset the state matters
+
+
+def test_cognitive_token_does_not_depend_on_the_other_prompts_in_the_batch():
+    """Rows are padded to the longest prompt of the batch; the causal LM's EOS state of a
+    short prompt is the same alone and beside a long one."""
+    policy = tiny_policy()
+    images = _images(0)
+    short = "touch it"
+    _, alone = policy.encode(obs(images[:1], [short], [True]))
+    _, mixed = policy.encode(obs(images, [short, "touch the cup that hides the ball, then wait"], [True] * 2))
+    torch.testing.assert_close(mixed[:1], alone, rtol=1e-5, atol=1e-5)

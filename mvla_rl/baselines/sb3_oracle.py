@@ -26,7 +26,7 @@ class StateEnv(gym.Env):
 
         from envs.dmc import DMC_MAX_STEPS, DMC_TASKS
 
-        domain, name, self.keys, _ = DMC_TASKS[task]
+        domain, name, self.keys, _, _ = DMC_TASKS[task]
         self.env = suite.load(domain, name, task_kwargs={"random": seed})
         self.frame_skip, self.max_steps = frame_skip, max_steps or DMC_MAX_STEPS
         spec = self.env.action_spec()

@@ -61,8 +61,11 @@ class DemoConfig:
         d = asdict(self)
         d.pop("workers")
         d.pop("out_dir")
-        if d["oracle_dir"] is None:  # datasets of the MuJoCo suite keep their identity
+        if d["oracle_dir"] is None:  # the suite's scripted experts made the actions
+            from envs.experts import EXPERT_VERSION
+
             d.pop("oracle_dir")
+            d["expert_version"] = EXPERT_VERSION
         return d
 
 

@@ -10,7 +10,8 @@ VOCAB = 259
 
 
 class ByteTokenizer:
-    """``encode(texts, max_len) -> (ids [B, S], eos_index [B])``; S = max_len + 2.
+    """``encode(texts) -> (ids [B, S], eos_index [B])``; S = the longest row (at most
+    max_len + 2), so a causal LM spends nothing on padding.
 
     Each row is ``BOS bytes... EOS PAD...``; texts longer than ``max_len`` bytes are
     cut at the end (the instruction's tail matters least in our prompts).
@@ -32,7 +33,7 @@ class ByteTokenizer:
 
     def encode(self, texts: list[str]) -> tuple[Tensor, Tensor]:
         rows = [self._ids(t) for t in texts]
-        ids = torch.full((len(rows), self.max_len + 2), PAD, dtype=torch.long)
+        ids = torch.full((len(rows), max(len(r) for r in rows)), PAD, dtype=torch.long)
         for i, r in enumerate(rows):
             ids[i, : len(r)] = torch.tensor(r)
         eos = torch.tensor([len(r) - 1 for r in rows])

@@ -100,6 +100,7 @@ class FrameTable:
             part = {
                 "image": f["observation", "image"].contiguous().clone(),
                 "action": f["action"].contiguous().clone().float(),
+                "state": f.get(("observation", "state"), None),
                 "episode": f["episode"].contiguous().clone() + offset,
                 "step": f["step"].contiguous().clone(),
             }
@@ -115,6 +116,10 @@ class FrameTable:
         self.action = torch.cat([p["action"] for p in parts])
         self.episode = torch.cat([p["episode"] for p in parts])
         self.step = torch.cat([p["step"] for p in parts])
+        states = [p["state"] for p in parts]
+        self.state = (  # robot state [N, S], or None where a dataset has none
+            torch.cat([x.float() for x in states]) if all(x is not None for x in states) else None
+        )
         self.text = [t for p in parts for t in p["text"]]
         self.image_size = int(self.image.shape[-1])
         self.paths = list(paths)
@@ -154,7 +159,7 @@ class BatchBuilder:
             images = self.augment(images)
         td = TensorDict(
             {
-                "observation": {"image": images},
+                "observation": {"image": images} | ({"state": t_.state[idx]} if t_.state is not None else {}),
                 "is_init": is_init[..., None],
                 "step": t_.step[idx],
                 CHUNK_KEY: t_.action[self.chunk[idx]],
@@ -229,6 +234,13 @@ def train(cfg: TrainConfig) -> dict:
     table = FrameTable(list(cfg.datasets))
     overrides = {k: dict(v) for k, v in dict(cfg.overrides).items()}
     overrides.setdefault("vision", {}).setdefault("image_size", table.image_size)
+    if overrides.get("proprio", {}).get("enabled", True):
+        if table.state is None:
+            raise ValueError(
+                "the datasets have no ('observation', 'state'): train with "
+                "+overrides.proprio.enabled=false (images only)"
+            )
+        overrides.setdefault("proprio", {}).setdefault("dim", int(table.state.shape[-1]))
     pcfg = policy_config(cfg.policy, overrides)
     if pcfg.vision.image_size != table.image_size:
         raise ValueError(
@@ -236,6 +248,8 @@ def train(cfg: TrainConfig) -> dict:
         )
     policy = MemoryVLAPolicy(pcfg).to(device)
     policy.normalizer.fit(table.action)
+    if policy.proprio is not None:
+        policy.state_normalizer.fit(table.state)
     if policy.imagination is not None and cfg.world_model:
         wm_state = torch.load(cfg.world_model, map_location="cpu", weights_only=False)["model"]
         policy.imagination.world_model.load_state_dict(wm_state)
