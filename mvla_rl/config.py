@@ -91,6 +91,7 @@ class ImaginationConfig:
     integration: Literal["mem_guided", "add"] = "mem_guided"
     trainable_world_model: bool = False  # the paper freezes it
     noise_seed: int = 0  # fixed noise: a frame's features never change (cacheable)
+    past_frames: int = 1  # frames before the current one the world model reads (motion), carried in the state
     latent_channels: int = 4
     vae_channels: tuple[int, ...] = (16, 32, 32, 32)
     unet_channels: tuple[int, ...] = (32, 64)  # multiples of 32 (the SVD UNet's GroupNorm)

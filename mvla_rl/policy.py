@@ -31,7 +31,7 @@ from torchrl.modules import LSTMModule, set_recurrent_mode
 from mvla_rl.action import ActionNormalizer, ChunkExecutor, DiffusionActionExpert
 from mvla_rl.config import PolicyConfig
 from mvla_rl.encoders import VisionLanguageCognition
-from mvla_rl.imagination.cache import FEATURES_KEY
+from mvla_rl.imagination.cache import FEATURES_KEY, FRAMES_KEY
 from mvla_rl.imagination.module import LatentImagination
 from mvla_rl.memory import PerceptualCognitiveMemory
 from mvla_rl.rl.dppo import CHAIN_KEY, sample_chain
@@ -322,7 +322,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         (raw actions) and optionally ``action_is_pad`` [B, T, chunk], ``step`` [B, T] (the
         frames' episode steps, the memory entries' timesteps; else one per frame) and
         ``imagination_features`` (``{"f0": [B, T, K, C, H, W], ...}``, precomputed by
-        ``imagination.cache``: the world model is then not run), ``("vla_action", "noise")``
+        ``imagination.cache``: the world model is then not run) or else ``imagination_frames``
+        [B, T, P+1, 3, H, W] (each frame's last P+1 frames, for the world model), ``("vla_action", "noise")``
         [B, T, repeat, chunk, A] with ``("vla_action", "tau")`` [B, T, repeat] (fixed
         diffusion draws).
         ``state [B]``: the recurrent state (``memory`` and/or ``lstm``) before the first
@@ -363,7 +364,19 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             feats = (
                 None if cached is None else [cached[f"f{i}"].flatten(0, 1) for i in range(len(cached.keys()))]
             )
-            z = self.imagination.imagine(self._newest(images[0]), texts, feats)
+            frames = None
+            if feats is None:  # the world model runs: it reads each frame's last P+1 frames
+                frames = batch.get(FRAMES_KEY, None)
+                if frames is not None:
+                    frames = frames.flatten(0, 1)
+                elif self.config.imagination.past_frames == 0:
+                    frames = self._newest(images[0])[:, None]
+                else:
+                    raise KeyError(
+                        f"MemoryVLA++ without cached features needs {FRAMES_KEY!r} [B, T, P+1, 3, H, W] "
+                        "(each frame's last P+1 frames; BatchBuilder adds it)"
+                    )
+            z = self.imagination.imagine(frames, texts, feats)
             p = self.imagination.integration(p, z)
         c = self._with_state(batch, c)
         target = self.normalizer.normalize(batch.get(CHUNK_KEY)).flatten(0, 1)

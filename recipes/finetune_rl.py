@@ -31,9 +31,11 @@ from tqdm import tqdm
 
 from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data.atomic import write_json
+from mvla_rl.data.sampling import GroupSampler
 from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy, make_collector
 from mvla_rl.rl import DPPOConfig, DPPOLoss, ValueHead
 from mvla_rl.training.checkpoint import load_checkpoint, save_checkpoint
+from mvla_rl.training.imitation import BatchBuilder, FrameTable
 
 REWARDS = ("success", "score", "shaped")
 
@@ -48,6 +50,22 @@ def reward_of(batch, kind: str) -> torch.Tensor:
     if gain is None:
         raise KeyError("the score reward needs 'score' in the observation")
     return gain if kind == "score" else sparse + gain
+
+
+class DemoBatches:
+    """The behaviour-cloning regulariser's data: [bc_batch, bc_window] groups of demo
+    frames (the imitation trainer's group sampler, no augmentation)."""
+
+    def __init__(self, policy, cfg: DictConfig):
+        if not cfg.bc_dataset:
+            raise ValueError("dppo.bc_coef > 0 needs bc_dataset=<a demo dataset of the task>")
+        table = FrameTable([cfg.bc_dataset])
+        self.build = BatchBuilder(table, policy.config, None)
+        self.sampler = GroupSampler(table.episode, cfg.bc_batch, cfg.bc_window, cfg.seed)
+        self.demo_seeds = table.demo_seeds
+
+    def __call__(self):
+        return self.build(*self.sampler.sample())
 
 
 def success(policy, cfg, exclude: set[int]) -> float:
@@ -82,9 +100,12 @@ def main(cfg: DictConfig) -> None:
     )
     ckpt = out / "checkpoint.pt"
     state = {"iteration": 0, "seconds": 0.0, "curve": []}
-    exclude: set[int] = set()
+    demos = DemoBatches(policy, cfg) if dppo.bc_coef > 0 else None
+    exclude: set[int] = demos.demo_seeds if demos is not None else set()
     if cfg.resume and ckpt.exists():
         state = load_checkpoint(ckpt, policy=policy, critic=critic, optimizer=opt)
+        if demos is not None:
+            demos.sampler.load_state_dict(state.pop("bc_sampler"))
     if not state["curve"]:
         state["curve"].append((0, 0.0, success(policy, cfg, exclude)))
         print(f"before: success {state['curve'][0][2]:.1%} on {cfg.eval_episodes} held-out episodes")
@@ -123,8 +144,13 @@ def main(cfg: DictConfig) -> None:
         for _ in range(cfg.epochs):
             for idx in torch.randperm(data.shape[0]).split(cfg.minibatch):
                 losses = loss_fn(data[idx])
+                total = losses["loss_objective"] + losses["loss_critic"]
+                if demos is not None:  # keep the expert close to the demonstrations
+                    bc, _ = policy.loss(demos())
+                    total = total + dppo.bc_coef * bc
+                    losses["loss_bc"] = bc.detach()
                 opt.zero_grad()
-                (losses["loss_objective"] + losses["loss_critic"]).backward()
+                total.backward()
                 torch.nn.utils.clip_grad_norm_(actor_params + list(critic.parameters()), 1.0)
                 opt.step()
                 stats.append({k: float(v.detach()) for k, v in losses.items()})
@@ -144,7 +170,8 @@ def main(cfg: DictConfig) -> None:
             state["curve"].append((it + 1, minutes, success(policy, cfg, exclude)))
             logger.log_scalar("eval_success", state["curve"][-1][2], step=it)
         state.update(iteration=it + 1, seconds=time.perf_counter() - t0)
-        save_checkpoint(ckpt, policy=policy, critic=critic, optimizer=opt, **state)
+        extra = {"bc_sampler": demos.sampler.state_dict()} if demos is not None else {}
+        save_checkpoint(ckpt, policy=policy, critic=critic, optimizer=opt, **state, **extra)
         if minutes >= cfg.max_minutes:
             break
     collector.shutdown()

@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from mvla_rl.data import DemoDataset
 from mvla_rl.data.atomic import write_json
+from mvla_rl.data.sampling import history_indices
 from mvla_rl.evaluation.video import write_png
 from mvla_rl.imagination.metrics import flow_epe, future_clips, mse, psnr_of_mse, ssim
 from mvla_rl.imagination.world_model import LatentVideoWorldModel, WorldModelConfig
@@ -32,7 +33,7 @@ def hwc(x: torch.Tensor) -> np.ndarray:
     return x.movedim(-3, -1).numpy()
 
 
-def evaluate(wm, images, texts, current, future, cfg) -> tuple[dict, list]:
+def evaluate(wm, images, history, texts, current, future, cfg) -> tuple[dict, list]:
     rows, scores = [], {k: [] for k in ("mse", "ssim", "epe")}
     copy = {k: [] for k in scores}
     full = {k: [] for k in scores}
@@ -40,9 +41,10 @@ def evaluate(wm, images, texts, current, future, cfg) -> tuple[dict, list]:
     wm.eval()
     for i, f in zip(current, future, strict=True):
         cur, true = images[i : i + 1], images[f][None]
+        frames = images[history[i]][None]  # the last P+1 frames, the world model's input
         with torch.no_grad():
-            one = wm.imagine(cur, [texts[i]], steps=1, generator=gen)
-            many = wm.imagine(cur, [texts[i]], steps=cfg.eval_steps_full, generator=gen)
+            one = wm.imagine(frames, [texts[i]], steps=1, generator=gen)
+            many = wm.imagine(frames, [texts[i]], steps=cfg.eval_steps_full, generator=gen)
         t, c = hwc(true[0]), hwc(cur[0])
         for pred, bucket in (
             (hwc(one[0]), scores),
@@ -80,6 +82,7 @@ def main(cfg: DictConfig) -> None:
     images = ds.frames["observation", "image"].contiguous()
     texts = ds.frames["language_instruction"].tolist()
     episode, step = ds.frames["episode"].numpy(), ds.frames["step"].numpy()
+    history = history_indices(ds.frames["episode"], cfg.past_frames + 1)  # [N, P+1], oldest first
     current, future = future_clips(episode, step, cfg.horizon, cfg.stride)
     held = episode[current] % cfg.held_out_every == 0
     train_cur, train_fut = current[~held], future[~held]
@@ -88,7 +91,9 @@ def main(cfg: DictConfig) -> None:
     if len(train_cur) == 0 or len(eval_cur) == 0:
         raise ValueError(f"{cfg.dataset}: too few episodes for a train / held-out split of future clips")
 
-    wm = LatentVideoWorldModel(WorldModelConfig(horizon=cfg.horizon, image_size=images.shape[-1]))
+    wm = LatentVideoWorldModel(
+        WorldModelConfig(horizon=cfg.horizon, image_size=images.shape[-1], past_frames=cfg.past_frames)
+    )
     opt = torch.optim.AdamW(wm.parameters(), lr=cfg.lr)
     out = Path(cfg.out_dir)
     ckpt = out / "checkpoint.pt"
@@ -105,7 +110,8 @@ def main(cfg: DictConfig) -> None:
         cur, fut = images[train_cur[idx]], images[torch.as_tensor(train_fut[idx])]
         loss = wm.vae_loss(torch.cat([cur[:, None], fut], 1))
         if it >= cfg.vae_steps:
-            loss = loss + wm.loss(cur, fut, [texts[i] for i in train_cur[idx]])
+            frames = images[history[torch.as_tensor(train_cur[idx])]]
+            loss = loss + wm.loss(frames, fut, [texts[i] for i in train_cur[idx]])
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(wm.parameters(), 1.0)
@@ -117,11 +123,12 @@ def main(cfg: DictConfig) -> None:
                 ckpt, model=wm, optimizer=opt, step=it + 1, seconds=elapsed + time.perf_counter() - t0
             )
     minutes = (elapsed + time.perf_counter() - t0) / 60
-    metrics, rows = evaluate(wm, images, texts, eval_cur, eval_fut, cfg)
+    metrics, rows = evaluate(wm, images, history, texts, eval_cur, eval_fut, cfg)
     results = {
         "dataset": cfg.dataset,
         "tasks": ds.tasks,
         "steps": cfg.steps,
+        "past_frames": cfg.past_frames,
         "train_minutes": minutes,
         "held_out_clips": int(len(eval_cur)),
         **metrics,

@@ -71,8 +71,11 @@ def test_imagination_is_recurrent_state_refreshed_every_n_calls_and_on_reset():
     from tests.policy_utils import obs
 
     policy = _pp_policy(refresh=2)
-    calls = []
+    calls, inputs = [], []
     policy.imagination.world_model.unet.register_forward_hook(lambda m, a, o: calls.append(a[0].shape[0]))
+    wm = policy.imagination.world_model
+    condition = wm.condition
+    wm.condition = lambda frames: inputs.append(frames) or condition(frames)  # what the world model reads
     frames = torch.randint(
         0, 256, (5, 2, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(0)
     )
@@ -88,6 +91,11 @@ def test_imagination_is_recurrent_state_refreshed_every_n_calls_and_on_reset():
         td.update(out["next"].select("memory", "execution", "imagination"))
     assert ages == [[1, 1], [2, 2], [1, 1], [2, 1], [1, 2]]
     assert calls == [2, 2, 1, 1]  # rows refreshed per call: both, both, env 1 (reset), env 0
+    # it reads [previous, current] frames: the current one twice at a reset, the past carried between
+    torch.testing.assert_close(inputs[0], torch.stack([frames[0], frames[0]], 1))
+    torch.testing.assert_close(inputs[1], torch.stack([frames[1], frames[2]], 1))  # call 2, both
+    torch.testing.assert_close(inputs[2], torch.stack([frames[3][1], frames[3][1]])[None])  # env 1 reset
+    torch.testing.assert_close(inputs[3], torch.stack([frames[3][0], frames[4][0]])[None])  # env 0, call 4
     torch.testing.assert_close(latents[1], latents[0])  # carried between refreshes
     assert not torch.allclose(latents[2][0], latents[1][0])
 
@@ -96,7 +104,12 @@ def test_memoryvla_pp_trains_the_former_not_the_frozen_world_model():
     from tests.test_policy_learning import _episode_batch
 
     policy = _pp_policy(refresh=1).train()
-    loss, _ = policy.loss(_episode_batch(torch.tensor([0, 1])))
+    batch = _episode_batch(torch.tensor([0, 1]))
+    with pytest.raises(KeyError, match="imagination_frames"):
+        policy.loss(batch)
+    images = batch["observation", "image"]  # each frame's [previous, current], the first padded
+    batch["imagination_frames"] = torch.stack([images[:, [0, 0]], images[:, [0, 1]]], 1)
+    loss, _ = policy.loss(batch)
     loss.backward()
     assert all(p.grad is None for p in policy.imagination.world_model.parameters())
     assert policy.imagination.former.queries.grad is not None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from mvla_rl.data import DemoConfig, DemoDataset, collect_demos
+from mvla_rl.data.sampling import history_indices
 from mvla_rl.imagination.cache import cache_path, load_features, precompute_features
 from mvla_rl.training.imitation import BatchBuilder, FrameTable
 from tests.test_imagination import _pp_policy
@@ -21,8 +22,9 @@ def test_cached_features_equal_online_ones_and_give_the_same_loss(tmp_path):
     cached = load_features(path)
     frames = DemoDataset(data).frames
     rows = torch.tensor([0, 5, len(frames) - 1])
+    last_two = history_indices(frames["episode"], 2)[rows]  # the world model reads [previous, current]
     online = policy.imagination.features(
-        frames["observation", "image"][rows], [frames["language_instruction"].tolist()[i] for i in rows]
+        frames["observation", "image"][last_two], [frames["language_instruction"].tolist()[i] for i in rows]
     )
     for c, o in zip(cached, online, strict=True):
         torch.testing.assert_close(c[rows], o, rtol=1e-4, atol=1e-5)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from mvla_rl.imagination.world_model import FeaturePyramid, LatentVideoWorldModel, WorldModelConfig
@@ -19,7 +20,7 @@ def _frames(b: int, k: int | None = None, seed: int = 0) -> torch.Tensor:
 
 def test_losses_train_and_imagination_has_the_right_shape():
     wm = _model()
-    current, future = _frames(2), _frames(2, 3, seed=1)
+    current, future = _frames(2, 2), _frames(2, 3, seed=1)  # [previous, current], then 3 future frames
     opt = torch.optim.Adam(wm.parameters(), lr=3e-3)
     first = None
     for _ in range(15):
@@ -35,17 +36,23 @@ def test_losses_train_and_imagination_has_the_right_shape():
 
 def test_features_are_multiscale_and_fixed_by_the_noise_seed():
     wm = _model().eval()
-    current = _frames(2)
+    current = _frames(2, 2)
+    moved = current.clone()
+    moved[:, 0] = _frames(2, seed=9)  # the same current frame after another previous one
     with torch.no_grad():
         a = wm.features(current, ["a", "b"], steps=1, generator=torch.Generator().manual_seed(5))
         b = wm.features(current, ["a", "b"], steps=1, generator=torch.Generator().manual_seed(5))
         c = wm.features(current, ["a", "b"], steps=3, generator=torch.Generator().manual_seed(5))
+        m = wm.features(moved, ["a", "b"], steps=1, generator=torch.Generator().manual_seed(5))
+        with pytest.raises(ValueError, match=r"last 2 frames as \[B, 2, 3, 32, 32\]"):
+            wm.features(current[:, 1], ["a", "b"])
     assert [f.shape[2] for f in a] == wm.feature_channels
     assert wm.latent_size == 8 and [f.shape[-1] for f in a] == [4, 8, 8]  # mid block, then up blocks
     assert all(f.shape[:2] == (2, 3) for f in a)
     for x, y in zip(a, b, strict=True):
         torch.testing.assert_close(x, y)  # frozen model + seeded noise: cacheable
     assert not torch.allclose(a[-1], c[-1])  # more denoising steps, other features
+    assert not torch.allclose(a[-1], m[-1])  # the previous frame (the motion) is read
 
 
 def test_fpn_tokens_mix_every_scale():

@@ -22,15 +22,17 @@ from tqdm import tqdm
 
 from mvla_rl.data.atomic import write_json, write_memmap
 from mvla_rl.data.demos import DemoDataset
+from mvla_rl.data.sampling import history_indices
 from mvla_rl.imagination.module import LatentImagination
 
 FEATURES_KEY = "imagination_features"
+FRAMES_KEY = "imagination_frames"  # a frame's last P+1 frames, what the world model reads
 
 
 def cache_key(imagination: LatentImagination) -> str:
     h = hashlib.sha256()
     cfg = imagination.cfg
-    h.update(json.dumps([cfg.horizon, cfg.denoise_steps, cfg.noise_seed]).encode())
+    h.update(json.dumps([cfg.horizon, cfg.denoise_steps, cfg.noise_seed, cfg.past_frames]).encode())
     for name, tensor in sorted(imagination.world_model.state_dict().items()):
         h.update(name.encode())
         h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
@@ -51,11 +53,12 @@ def precompute_features(
         return path
     frames = DemoDataset(dataset).frames
     images = frames["observation", "image"]
+    history = history_indices(frames["episode"], imagination.cfg.past_frames + 1)  # [N, P+1]
     texts = frames["language_instruction"].tolist()
     device = next(imagination.parameters()).device
     parts: list[list[torch.Tensor]] = []
     for start in tqdm(range(0, len(texts), batch), desc="imagination features", disable=not progress):
-        img = images[start : start + batch].to(device)
+        img = images[history[start : start + batch]].to(device)
         parts.append([f.cpu() for f in imagination.features(img, texts[start : start + batch])])
     feats = TensorDict(
         {f"f{i}": torch.cat([p[i] for p in parts]) for i in range(len(parts[0]))}, batch_size=[len(texts)]

@@ -1,10 +1,12 @@
-"""The world model: current frame + instruction -> K future frames, by video diffusion.
+"""The world model: recent frames + instruction -> K future frames, by video diffusion.
 
 Stable-Video-Diffusion style, in the latent space of a small KL autoencoder (measured
 on this CPU: the same 1.3M-parameter spatio-temporal UNet takes ~22 ms per forward on
 8x8x4 latents vs ~146 ms on 32x32 pixels, 8 frames, batch 1). The UNet is diffusers'
-``UNetSpatioTemporalConditionModel``, the class real SVD weights load into. The current
-frame's latent is concatenated to every noisy future latent (SVD's image conditioning);
+``UNetSpatioTemporalConditionModel``, the class real SVD weights load into. The latents
+of the current frame and of the ``past_frames`` before it are concatenated on channels
+to every noisy future latent (SVD's image conditioning, widened: one frame does not show
+which way or how fast things move, two do);
 the instruction, embedded byte by byte and averaged, is the cross-attention context.
 It predicts x0 (the paper adapts the world model with an x0-reconstruction loss).
 
@@ -35,6 +37,7 @@ class WorldModelConfig:
     text_width: int = 64
     max_prompt_bytes: int = 96
     train_steps: int = 100
+    past_frames: int = 1  # frames before the current one in the conditioning (0: the current alone)
 
 
 class LatentVideoWorldModel(nn.Module):
@@ -56,7 +59,7 @@ class LatentVideoWorldModel(nn.Module):
         heads = tuple(max(c // 16, 1) for c in cfg.unet_channels)
         self.unet = UNetSpatioTemporalConditionModel(
             sample_size=self.latent_size,
-            in_channels=2 * cfg.latent_channels,
+            in_channels=(2 + cfg.past_frames) * cfg.latent_channels,
             out_channels=cfg.latent_channels,
             down_block_types=("CrossAttnDownBlockSpatioTemporal",)
             + ("DownBlockSpatioTemporal",) * (len(heads) - 1),
@@ -102,8 +105,19 @@ class LatentVideoWorldModel(nn.Module):
         keep = (ids != PAD).float()[..., None]
         return ((self.text(ids) * keep).sum(1) / keep.sum(1)).unsqueeze(1)  # [B, 1, text_width]
 
-    def _unet(self, noisy: Tensor, tau: Tensor, current: Tensor, context: Tensor) -> Tensor:
-        cond = current[:, None].expand(-1, noisy.shape[1], -1, -1, -1)
+    def condition(self, frames: Tensor) -> Tensor:
+        """uint8 [B, P+1, 3, H, W] (oldest first, the current frame last) -> the conditioning
+        latents stacked on channels [B, (P+1) C, h, w]."""
+        n, size = self.cfg.past_frames + 1, self.cfg.image_size
+        if frames.ndim != 5 or tuple(frames.shape[1:]) != (n, 3, size, size):
+            raise ValueError(
+                f"the world model reads the last {n} frames as [B, {n}, 3, {size}, {size}] "
+                f"(past_frames={self.cfg.past_frames}), got {tuple(frames.shape)}"
+            )
+        return self.encode(frames).flatten(1, 2)
+
+    def _unet(self, noisy: Tensor, tau: Tensor, zc: Tensor, context: Tensor) -> Tensor:
+        cond = zc[:, None].expand(-1, noisy.shape[1], -1, -1, -1)
         ids = torch.zeros(noisy.shape[0], 3, device=noisy.device)
         return self.unet(torch.cat([noisy, cond], 2), tau, context, ids).sample
 
@@ -115,10 +129,11 @@ class LatentVideoWorldModel(nn.Module):
         recon = self.vae.decode(post.sample()).sample
         return F.mse_loss(recon, x) + 1e-6 * post.kl().mean()
 
-    def loss(self, current: Tensor, future: Tensor, instructions: list[str]) -> Tensor:
-        """x0-reconstruction loss: current uint8 [B, 3, H, W], future uint8 [B, K, 3, H, W]."""
+    def loss(self, frames: Tensor, future: Tensor, instructions: list[str]) -> Tensor:
+        """x0-reconstruction loss: frames uint8 [B, P+1, 3, H, W] (see ``condition``), future
+        uint8 [B, K, 3, H, W]."""
         with torch.no_grad():
-            z0, zc = self.encode(future), self.encode(current)
+            z0, zc = self.encode(future), self.condition(frames)
         noise = torch.randn_like(z0)
         tau = torch.randint(0, self.cfg.train_steps, (z0.shape[0],), device=z0.device)
         noisy = self.scheduler.add_noise(z0, noise, tau)
@@ -127,7 +142,7 @@ class LatentVideoWorldModel(nn.Module):
     # ---- imagination ----------------------------------------------------------------------
     def _denoise(
         self,
-        current: Tensor,
+        frames: Tensor,
         instructions: list[str],
         steps: int,
         generator: torch.Generator | None,
@@ -135,9 +150,9 @@ class LatentVideoWorldModel(nn.Module):
     ) -> Tensor:
         """``shared_noise``: one noise sample for every row, so that a frame's result does not
         depend on the batch it is in (what makes imagination features cacheable)."""
-        zc, ctx = self.encode(current), self.context(instructions)
+        zc, ctx = self.condition(frames), self.context(instructions)
         b = zc.shape[0]
-        shape = (1 if shared_noise else b, self.cfg.horizon, *zc.shape[1:])
+        shape = (1 if shared_noise else b, self.cfg.horizon, self.cfg.latent_channels, *zc.shape[-2:])
         x = torch.randn(shape, generator=generator, device=zc.device).expand(b, *shape[1:])
         self.sampler.set_timesteps(steps)
         x0 = x
@@ -149,17 +164,18 @@ class LatentVideoWorldModel(nn.Module):
     @torch.no_grad()
     def imagine(
         self,
-        current: Tensor,
+        frames: Tensor,
         instructions: list[str],
         steps: int = 10,
         generator: torch.Generator | None = None,
     ) -> Tensor:
-        """Imagined future frames float [B, K, 3, H, W] in [0, 1] after ``steps`` denoising steps."""
-        return self.decode(self._denoise(current, instructions, steps, generator))
+        """Imagined future frames float [B, K, 3, H, W] in [0, 1] after ``steps`` denoising
+        steps, from the last frames uint8 [B, P+1, 3, H, W]."""
+        return self.decode(self._denoise(frames, instructions, steps, generator))
 
     def features(
         self,
-        current: Tensor,
+        frames: Tensor,
         instructions: list[str],
         steps: int = 1,
         generator: torch.Generator | None = None,
@@ -174,12 +190,12 @@ class LatentVideoWorldModel(nn.Module):
         blocks = [self.unet.mid_block, *self.unet.up_blocks]
         hooks = [blk.register_forward_hook(grab) for blk in blocks]
         try:
-            self._denoise(current, instructions, steps, generator, shared_noise=True)
+            self._denoise(frames, instructions, steps, generator, shared_noise=True)
         finally:
             for h in hooks:
                 h.remove()
         last = captured[-len(blocks) :]
-        b, k = current.shape[0], self.cfg.horizon
+        b, k = frames.shape[0], self.cfg.horizon
         return [f.reshape(b, k, *f.shape[1:]) for f in last]
 
 

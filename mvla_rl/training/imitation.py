@@ -32,7 +32,7 @@ from mvla_rl.config import PolicyConfig
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.demos import DemoDataset
 from mvla_rl.data.sampling import SAMPLERS, chunk_indices, history_indices
-from mvla_rl.imagination.cache import FEATURES_KEY
+from mvla_rl.imagination.cache import FEATURES_KEY, FRAMES_KEY
 from mvla_rl.policy import CHUNK_KEY, MemoryVLAPolicy
 from mvla_rl.training import distributed
 from mvla_rl.training.augment import AugmentConfig, FrameAugmentation
@@ -146,6 +146,8 @@ class BatchBuilder:
         self.chunk, self.pad = chunk_indices(table.episode, config.action.chunk)
         k = config.vision.history
         self.history = history_indices(table.episode, k) if k > 1 else None
+        im = config.imagination
+        self.world_model_history = history_indices(table.episode, im.past_frames + 1) if im.enabled else None
         self.augment = augment
 
     def __call__(self, idx: torch.Tensor, is_init: torch.Tensor) -> TensorDict:
@@ -169,6 +171,8 @@ class BatchBuilder:
         )
         if t_.features is not None:
             td.set(FEATURES_KEY, TensorDict({f"f{i}": f[idx] for i, f in enumerate(t_.features)}, [b, t]))
+        elif self.world_model_history is not None:  # un-augmented, as the feature cache
+            td.set(FRAMES_KEY, t_.image[self.world_model_history[idx]])
         texts = [[t_.text[j] for j in row] for row in idx.tolist()]
         td.set("language_instruction", NonTensorStack.from_list(texts))
         return td

@@ -12,7 +12,7 @@ progress: false
 
 presets:
   cpu:                       # 2 CPU cores
-    demo_episodes: 100       # per task
+    demo_episodes: 500       # per task (100 over-fitted: validation success fell as training went on)
     image_size: 32           # the cue and the cups stay visible at 32 px; training runs ~2x faster than at 64
     eval_episodes: 100       # per task, held-out seeds
     eval_envs: 10
@@ -32,8 +32,8 @@ presets:
         methods:
           reactive: {policy: reactive}
           memoryvla: {policy: memoryvla}
-          framestack4: {policy: framestack4}
           lstm: {policy: lstm, sampler: stream}
+          framestack4: {policy: framestack4}
           sb3_ppo: {kind: sb3_ppo, minutes: 10}   # per task, reward-trained, no demos
           framestack8: {policy: framestack8}
       ablations:

@@ -22,9 +22,12 @@ dppo:
   act_steps: 1
   clip_epsilon: 0.1
   critic_coef: 0.5
-  bc_coef: 0.0
+  bc_coef: 0.0             # > 0: add bc_coef x the diffusion BC loss on demo batches (needs bc_dataset)
   gamma: 0.99
   lmbda: 0.95
+bc_dataset: null           # the demo dataset of the behaviour-cloning regulariser
+bc_batch: 4                # demo groups per PPO minibatch
+bc_window: 8               # frames per group
 eval_every: 5
 eval_episodes: 50          # held-out seeds, before / during / after
 eval_envs: 10

@@ -6,6 +6,7 @@ defaults:
 
 dataset: data/demo
 horizon: 4
+past_frames: 1          # frames before the current one it reads (0: the current frame alone)
 stride: 1
 steps: 600
 vae_steps: 200          # autoencoder first, then the video UNet on its latents (with the VAE loss kept)

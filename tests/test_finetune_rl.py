@@ -1,0 +1,69 @@
+"""recipes/finetune_rl.py end to end on a tiny policy: the report, the BC regulariser, resume."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+from mvla_rl.data import DemoConfig, collect_demos
+from tests.policy_utils import tiny_policy
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(args: list[str]) -> str:
+    out = subprocess.run(
+        [sys.executable, "recipes/finetune_rl.py", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout
+
+
+def test_finetune_reports_before_and_after_regularises_with_demos_and_resumes(tmp_path):
+    policy = tiny_policy(True)
+    policy.normalizer.low.fill_(-1.0)
+    policy.normalizer.high.fill_(1.0)
+    policy.save_pretrained(tmp_path / "policy")
+    demo_cfg = DemoConfig(tasks=["ShellGameTouch"], episodes=2, image_size=32, out_dir=str(tmp_path / "d"))
+    demos = collect_demos(demo_cfg, False)
+    results = tmp_path / "rl.json"
+    common = [
+        f"policy={tmp_path / 'policy'}",
+        "task=ShellGameTouch",
+        "num_envs=2",
+        "steps_per_env=4",
+        "epochs=1",
+        "minibatch=4",
+        "eval_every=1",
+        "eval_episodes=2",
+        "eval_envs=2",
+        "dppo.bc_coef=0.5",
+        f"bc_dataset={demos}",
+        "bc_batch=1",
+        "bc_window=2",
+        f"out_dir={tmp_path / 'run'}",
+        f"results={results}",
+    ]
+    _run([*common, "iterations=2"])
+    report = json.loads(results.read_text())["ShellGameTouch"]
+    assert report["episodes"] == 2 and 0.0 <= report["before"] <= 1.0 and 0.0 <= report["after"] <= 1.0
+    bc = list((tmp_path / "run").rglob("loss_bc.csv"))
+    assert len(bc) == 1
+    values = [float(row[1]) for row in csv.reader(bc[0].open())]
+    assert len(values) == 2 and all(v > 0 for v in values)  # the demo loss entered every iteration
+    first = torch.load(tmp_path / "run/checkpoint.pt", weights_only=False)
+    assert first["iteration"] == 2 and len(first["curve"]) == 3  # before + after each iteration
+    _run([*common, "iterations=3"])  # resumes at iteration 2
+    resumed = torch.load(tmp_path / "run/checkpoint.pt", weights_only=False)
+    assert resumed["iteration"] == 3 and resumed["curve"][:3] == first["curve"]
+    assert (tmp_path / "run/final/model.safetensors").exists()
+    assert (tmp_path / "run/success_curve.png").exists()
