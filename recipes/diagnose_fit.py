@@ -1,0 +1,111 @@
+"""Does a policy fit its demonstrations? Two probes, for when held-out success is low.
+
+    python recipes/diagnose_fit.py dataset=runs/benchmark/cpu/demos_main_32px policy=reactive
+    python recipes/diagnose_fit.py ... checkpoint=runs/benchmark/cpu/main/reactive/best
+
+``fit``: a fresh policy of the preset trained on ``frames`` fixed dataset frames; every
+``eval_every`` steps, the mean absolute error of its first predicted action (position
+dims, normalised units) against the expert's, beside predicting the mean action.
+``checkpoint``: that policy played on the first ``episodes`` *training* layouts of
+``task`` (a policy that fails there has not fitted the data; one that succeeds there
+but not on held-out seeds has over-fitted). Writes ``out`` (JSON).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import mvla_rl  # noqa: F401  (first: it sets MUJOCO_GL before torchrl imports mujoco)
+
+# isort: split
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from mvla_rl import MemoryVLAPolicy
+from mvla_rl.data.atomic import write_json
+from mvla_rl.evaluation.rollout import make_eval_env
+from mvla_rl.policy import CHUNK_KEY
+from mvla_rl.training.imitation import BatchBuilder, FrameTable, policy_config
+
+
+def first_action_error(policy: MemoryVLAPolicy, batch) -> list[float]:
+    """MAE of the first predicted action's position dims on single-frame rows [B, 1]."""
+    policy.eval()
+    with torch.no_grad():
+        out = policy(batch[:, 0].exclude("vla_action", "action_is_pad", "step"))
+    pred, true = out[CHUNK_KEY][:, 0, :3], batch[CHUNK_KEY][:, 0, 0, :3]
+    return (pred - true).abs().mean(0).tolist()
+
+
+def fit_probe(cfg: DictConfig, table: FrameTable) -> dict:
+    torch.manual_seed(cfg.seed)
+    overrides = OmegaConf.to_container(cfg.overrides, resolve=True)
+    overrides.setdefault("vision", {})["image_size"] = table.image_size
+    if table.state is not None:
+        overrides.setdefault("proprio", {}).setdefault("dim", int(table.state.shape[-1]))
+    pcfg = policy_config(cfg.policy, overrides)
+    policy = MemoryVLAPolicy(pcfg, seed=cfg.seed)
+    policy.normalizer.fit(table.action)
+    if policy.proprio is not None:
+        policy.state_normalizer.fit(table.state)
+    build = BatchBuilder(table, pcfg, None)
+    frames = torch.linspace(0, len(table) - 1, cfg.frames).long()
+    rows = build(frames[:, None], torch.ones(len(frames), 1, dtype=torch.bool))
+    true = rows[CHUNK_KEY][:, 0, 0, :3]
+    baseline = (true - true.mean(0)).abs().mean(0).tolist()
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr)
+    curve, t0 = [], time.perf_counter()
+    for step in range(1, cfg.steps + 1):
+        policy.train()
+        pick = frames[torch.randint(0, len(frames), (cfg.batch,))]
+        loss, _ = policy.loss(build(pick[:, None], torch.ones(cfg.batch, 1, dtype=torch.bool)))
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        opt.step()
+        if step % cfg.eval_every == 0:
+            err = first_action_error(policy, rows)
+            curve.append({"step": step, "loss": loss.item(), "mae": err})
+            print(
+                f"fit step {step:5d}  loss {loss.item():.4f}  first-action MAE (x, y, z) "
+                f"{[round(e, 3) for e in err]}  mean-action MAE {[round(b, 3) for b in baseline]}  "
+                f"({time.perf_counter() - t0:.0f} s)"
+            )
+    return {
+        "frames": cfg.frames,
+        "batch": cfg.batch,
+        "lr": cfg.lr,
+        "mean_action_mae": baseline,
+        "curve": curve,
+    }
+
+
+def training_layouts(cfg: DictConfig, table: FrameTable) -> dict:
+    policy = MemoryVLAPolicy.from_pretrained(cfg.checkpoint, seed=cfg.seed)
+    card = json.loads((Path(cfg.dataset) / "card.json").read_text())
+    seeds = [e["seed"] for e in card["episodes"] if e["task"] == cfg.task][: cfg.episodes]
+    env = make_eval_env(cfg.task, len(seeds), seeds, policy.config.vision.image_size, policy.env_transforms)
+    traj = env.rollout(cfg.max_steps, policy, break_when_any_done=False)
+    wins = traj["next", "success"].any(1).reshape(-1)
+    rate = float(wins.float().mean())
+    print(f"{cfg.task}: {int(wins.sum())}/{len(seeds)} of its training layouts solved by {cfg.checkpoint}")
+    return {"task": cfg.task, "episodes": len(seeds), "success": rate, "checkpoint": cfg.checkpoint}
+
+
+@hydra.main(config_path="configs", config_name="diagnose_fit", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    table = FrameTable([cfg.dataset])
+    report = {"dataset": cfg.dataset, "policy": cfg.policy}
+    if cfg.steps > 0:
+        report["fit"] = fit_probe(cfg, table)
+    if cfg.checkpoint:
+        report["training_layouts"] = training_layouts(cfg, table)
+    write_json(Path(cfg.out), report)
+    print(f"wrote {cfg.out}")
+
+
+if __name__ == "__main__":
+    main()
