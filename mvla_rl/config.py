@@ -127,6 +127,9 @@ class ActionConfig:
     cfg_scale: float = 1.5
     cfg_dropout: float = 0.1
     repeat: int = 4  # each batch repeated with fresh noise and timesteps
+    # token: the condition is only the prepended token (the paper); adaln: it also scales
+    # and shifts every block's LayerNorms (DiT's adaLN), a stronger path for the condition
+    conditioning: Literal["token", "adaln"] = "token"
 
 
 @dataclass

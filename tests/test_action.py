@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from tensordict import TensorDict
 
@@ -111,3 +112,25 @@ def test_open_loop_runs_k_actions_then_asks_again():
         a, state = ex.step(state, chunk + 10 * len(got), torch.tensor([False]), need)
         got.append((bool(need), a.item()))
     assert got == [(True, 1.0), (False, 2.0), (True, 21.0), (False, 22.0)]
+
+
+def test_adaln_starts_as_the_token_network_and_then_reads_the_condition():
+    from mvla_rl.action.dit import DiT
+
+    torch.manual_seed(0)
+    token = DiT(7, 4, 32, 2, 2, 16, 8)
+    adaln = DiT(7, 4, 32, 2, 2, 16, 8, conditioning="adaln")
+    missing, unexpected = adaln.load_state_dict(token.state_dict(), strict=False)
+    assert unexpected == [] and all(".ada." in k for k in missing)
+    for net in (token, adaln):
+        torch.nn.init.normal_(net.out.weight, std=0.1)  # the zero output layer would hide everything
+    adaln.out.load_state_dict(token.out.state_dict())
+    x, tau = torch.randn(3, 4, 7), torch.tensor([5, 50, 90])
+    c, p = torch.randn(3, 16), torch.randn(3, 6, 8)
+    torch.testing.assert_close(adaln(x, tau, c, p), token(x, tau, c, p))  # zero-initialised modulation
+    with torch.no_grad():
+        for block in adaln.blocks:
+            block.ada.weight.normal_(std=0.1)
+    assert not torch.allclose(adaln(x, tau, c, p), token(x, tau, c, p))
+    with pytest.raises(ValueError, match="unknown conditioning"):
+        DiT(7, 4, 32, 2, 2, 16, 8, conditioning="film")

@@ -22,7 +22,14 @@ class DiffusionActionExpert(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.model = DiT(
-            cfg.action_dim, cfg.chunk, cfg.width, cfg.depth, cfg.heads, cognitive_width, perceptual_width
+            cfg.action_dim,
+            cfg.chunk,
+            cfg.width,
+            cfg.depth,
+            cfg.heads,
+            cognitive_width,
+            perceptual_width,
+            cfg.conditioning,
         )
         self.null_cognitive = nn.Parameter(torch.randn(cognitive_width) * 0.02)  # CFG's unconditional token
         schedule = {

@@ -6,6 +6,8 @@ over all tokens (cognition attention), pre-LN cross-attention from the action to
 to the perceptual tokens (perception attention), pre-LN MLP. Final LN + Linear -> 7,
 zero-initialised. Only the *output* projection of perception attention starts at zero
 (the reference also zeroes its input projections, so that branch never learns).
+``conditioning="adaln"`` also scales and shifts each LayerNorm's output by a projection
+of the condition (DiT's adaLN, zero-initialised: it starts as the token-only network).
 """
 
 from __future__ import annotations
@@ -17,8 +19,12 @@ from mvla_rl.memory.retrieval import sinusoidal
 
 
 class DiTBlock(nn.Module):
-    def __init__(self, width: int, heads: int, perceptual_width: int):
+    def __init__(self, width: int, heads: int, perceptual_width: int, adaln: bool = False):
         super().__init__()
+        self.ada = nn.Linear(width, 6 * width) if adaln else None  # (shift, scale) per norm
+        if self.ada is not None:
+            nn.init.zeros_(self.ada.weight)
+            nn.init.zeros_(self.ada.bias)
         self.norm1 = nn.LayerNorm(width)
         self.cognition_attn = nn.MultiheadAttention(width, heads, batch_first=True)
         self.norm2 = nn.LayerNorm(width)
@@ -30,15 +36,23 @@ class DiTBlock(nn.Module):
         self.norm3 = nn.LayerNorm(width)
         self.mlp = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width))
 
-    def forward(self, x: Tensor, perceptual: Tensor) -> Tensor:
-        h = self.norm1(x)
+    def forward(self, x: Tensor, perceptual: Tensor, condition: Tensor) -> Tensor:
+        mods = [(0.0, 0.0)] * 3
+        if self.ada is not None:
+            m = self.ada(condition)[:, None].chunk(6, -1)
+            mods = [(m[0], m[1]), (m[2], m[3]), (m[4], m[5])]
+
+        def norm(layer: nn.LayerNorm, y: Tensor, i: int) -> Tensor:
+            shift, scale = mods[i]
+            return layer(y) * (1 + scale) + shift
+
+        h = norm(self.norm1, x, 0)
         x = x + self.cognition_attn(h, h, h, need_weights=False)[0]
         cond, actions = x[:, :1], x[:, 1:]
-        actions = (
-            actions + self.perception_attn(self.norm2(actions), perceptual, perceptual, need_weights=False)[0]
-        )
+        q = norm(self.norm2, actions, 1)
+        actions = actions + self.perception_attn(q, perceptual, perceptual, need_weights=False)[0]
         x = torch.cat([cond, actions], 1)
-        return x + self.mlp(self.norm3(x))
+        return x + self.mlp(norm(self.norm3, x, 2))
 
 
 class DiT(nn.Module):
@@ -53,6 +67,7 @@ class DiT(nn.Module):
         heads: int,
         cognitive_width: int,
         perceptual_width: int,
+        conditioning: str = "token",
     ):
         super().__init__()
         self.width = width
@@ -60,7 +75,10 @@ class DiT(nn.Module):
         self.pos = nn.Parameter(torch.randn(1, chunk + 1, width) * 0.02)
         self.time = nn.Sequential(nn.Linear(width, width), nn.SiLU(), nn.Linear(width, width))
         self.cond_in = nn.Linear(cognitive_width, width)
-        self.blocks = nn.ModuleList(DiTBlock(width, heads, perceptual_width) for _ in range(depth))
+        if conditioning not in ("token", "adaln"):
+            raise ValueError(f"unknown conditioning {conditioning!r}: use 'token' or 'adaln'")
+        adaln = conditioning == "adaln"
+        self.blocks = nn.ModuleList(DiTBlock(width, heads, perceptual_width, adaln) for _ in range(depth))
         self.norm = nn.LayerNorm(width)
         self.out = nn.Linear(width, action_dim)
         nn.init.zeros_(self.out.weight)
@@ -70,5 +88,5 @@ class DiT(nn.Module):
         cond = self.time(sinusoidal(tau, self.width)) + self.cond_in(cognitive)
         x = torch.cat([cond[:, None], self.action_in(noisy)], 1) + self.pos[:, : noisy.shape[1] + 1]
         for block in self.blocks:
-            x = block(x, perceptual)
+            x = block(x, perceptual, cond)
         return self.out(self.norm(x[:, 1:]))
