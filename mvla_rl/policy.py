@@ -322,10 +322,10 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         (raw actions) and optionally ``action_is_pad`` [B, T, chunk], ``step`` [B, T] (the
         frames' episode steps, the memory entries' timesteps; else one per frame) and
         ``imagination_features`` (``{"f0": [B, T, K, C, H, W], ...}``, precomputed by
-        ``imagination.cache``: the world model is then not run) or else ``imagination_frames``
-        [B, T, P+1, 3, H, W] (each frame's last P+1 frames, for the world model), ``("vla_action", "noise")``
-        [B, T, repeat, chunk, A] with ``("vla_action", "tau")`` [B, T, repeat] (fixed
-        diffusion draws).
+        ``imagination.cache``: the world model is then not run) or else
+        ``imagination_frames`` [B, T, P+1, 3, H, W] (each frame's last P+1 frames, for the
+        world model), ``("vla_action", "noise")`` [B, T, repeat, chunk, A] with
+        ``("vla_action", "tau")`` [B, T, repeat] (fixed diffusion draws).
         ``state [B]``: the recurrent state (``memory`` and/or ``lstm``) before the first
         step (stream sampling carries it between optimiser steps); empty if None. Returns
         the loss and the final state (detached), or None for a stateless policy.

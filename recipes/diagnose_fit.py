@@ -28,7 +28,7 @@ from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data.atomic import write_json
 from mvla_rl.evaluation.rollout import make_eval_env
 from mvla_rl.policy import CHUNK_KEY
-from mvla_rl.training.imitation import BatchBuilder, FrameTable, policy_config
+from mvla_rl.training.imitation import BatchBuilder, FrameTable, policy_for
 
 
 def first_action_error(policy: MemoryVLAPolicy, batch) -> list[float]:
@@ -42,16 +42,9 @@ def first_action_error(policy: MemoryVLAPolicy, batch) -> list[float]:
 
 def fit_probe(cfg: DictConfig, table: FrameTable) -> dict:
     torch.manual_seed(cfg.seed)
-    overrides = OmegaConf.to_container(cfg.overrides, resolve=True)
-    overrides.setdefault("vision", {})["image_size"] = table.image_size
-    if table.state is not None:
-        overrides.setdefault("proprio", {}).setdefault("dim", int(table.state.shape[-1]))
-    pcfg = policy_config(cfg.policy, overrides)
-    policy = MemoryVLAPolicy(pcfg, seed=cfg.seed)
-    policy.normalizer.fit(table.action)
-    if policy.proprio is not None:
-        policy.state_normalizer.fit(table.state)
-    build = BatchBuilder(table, pcfg, None)
+    policy = policy_for(table, cfg.policy, OmegaConf.to_container(cfg.overrides, resolve=True))
+    policy.seed = cfg.seed  # DDIM from a fixed noise sample when measuring
+    build = BatchBuilder(table, policy.config, None)
     frames = torch.linspace(0, len(table) - 1, cfg.frames).long()
     rows = build(frames[:, None], torch.ones(len(frames), 1, dtype=torch.bool))
     true = rows[CHUNK_KEY][:, 0, 0, :3]
@@ -83,7 +76,7 @@ def fit_probe(cfg: DictConfig, table: FrameTable) -> dict:
     }
 
 
-def training_layouts(cfg: DictConfig, table: FrameTable) -> dict:
+def training_layouts(cfg: DictConfig) -> dict:
     policy = MemoryVLAPolicy.from_pretrained(cfg.checkpoint, seed=cfg.seed)
     card = json.loads((Path(cfg.dataset) / "card.json").read_text())
     seeds = [e["seed"] for e in card["episodes"] if e["task"] == cfg.task][: cfg.episodes]
@@ -102,7 +95,7 @@ def main(cfg: DictConfig) -> None:
     if cfg.steps > 0:
         report["fit"] = fit_probe(cfg, table)
     if cfg.checkpoint:
-        report["training_layouts"] = training_layouts(cfg, table)
+        report["training_layouts"] = training_layouts(cfg)
     write_json(Path(cfg.out), report)
     print(f"wrote {cfg.out}")
 

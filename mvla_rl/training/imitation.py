@@ -53,6 +53,30 @@ def policy_config(preset: str, overrides: dict[str, Any] | None = None) -> Polic
     return getattr(PolicyConfig, preset)(**overrides)
 
 
+def policy_for(table: FrameTable, preset: str, overrides: dict[str, Any]) -> MemoryVLAPolicy:
+    """A fresh policy of ``preset`` sized and normalised for ``table``: its image size, its
+    robot-state width, action (and state) bounds fitted from its frames."""
+    overrides = {k: dict(v) for k, v in overrides.items()}
+    overrides.setdefault("vision", {}).setdefault("image_size", table.image_size)
+    pcfg = policy_config(preset, overrides)
+    if pcfg.vision.image_size != table.image_size:
+        raise ValueError(
+            f"policy image_size {pcfg.vision.image_size} != dataset image size {table.image_size}"
+        )
+    if pcfg.proprio.enabled:
+        if table.state is None:
+            raise ValueError(
+                "the datasets have no ('observation', 'state'): train with "
+                "+overrides.proprio.enabled=false (images only)"
+            )
+        pcfg.proprio.dim = int(table.state.shape[-1])
+    policy = MemoryVLAPolicy(pcfg)
+    policy.normalizer.fit(table.action)
+    if policy.proprio is not None:
+        policy.state_normalizer.fit(table.state)
+    return policy
+
+
 @dataclass
 class TrainConfig:
     datasets: list[str] = field(default_factory=lambda: ["data/demo"])
@@ -236,24 +260,8 @@ def train(cfg: TrainConfig) -> dict:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
     torch.manual_seed(cfg.seed)  # the same initial weights on every rank
     table = FrameTable(list(cfg.datasets))
-    overrides = {k: dict(v) for k, v in dict(cfg.overrides).items()}
-    overrides.setdefault("vision", {}).setdefault("image_size", table.image_size)
-    if overrides.get("proprio", {}).get("enabled", True):
-        if table.state is None:
-            raise ValueError(
-                "the datasets have no ('observation', 'state'): train with "
-                "+overrides.proprio.enabled=false (images only)"
-            )
-        overrides.setdefault("proprio", {}).setdefault("dim", int(table.state.shape[-1]))
-    pcfg = policy_config(cfg.policy, overrides)
-    if pcfg.vision.image_size != table.image_size:
-        raise ValueError(
-            f"policy image_size {pcfg.vision.image_size} != dataset image size {table.image_size}"
-        )
-    policy = MemoryVLAPolicy(pcfg).to(device)
-    policy.normalizer.fit(table.action)
-    if policy.proprio is not None:
-        policy.state_normalizer.fit(table.state)
+    policy = policy_for(table, cfg.policy, {k: dict(v) for k, v in dict(cfg.overrides).items()}).to(device)
+    pcfg = policy.config
     if policy.imagination is not None and cfg.world_model:
         wm_state = torch.load(cfg.world_model, map_location="cpu", weights_only=False)["model"]
         policy.imagination.world_model.load_state_dict(wm_state)
