@@ -123,6 +123,11 @@ class ActionConfig:
     depth: int = 4
     heads: int = 4
     train_steps: int = 100
+    # what the DiT predicts: the clean chunk, or the noise (the paper's "epsilon"). Trained
+    # from scratch for a few thousand steps, epsilon prediction does not fit the demos and
+    # sample prediction does (recipes/diagnose_fit.py, the first-action error after 400
+    # steps on 64 frames, in README), so sample is the default
+    prediction: Literal["sample", "epsilon"] = "sample"
     inference_steps: int = 10
     cfg_scale: float = 1.5
     cfg_dropout: float = 0.1

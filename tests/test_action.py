@@ -28,9 +28,9 @@ def test_cfg_scale_one_is_the_conditional_prediction_in_one_batch():
     p, c = torch.randn(3, 6, 8), torch.randn(3, 16)
     batches = []
     hook = expert.model.register_forward_hook(lambda m, args, out: batches.append(args[0].shape[0]))
-    cond = expert.predict_noise(x, tau, p, c, scale=1.0)
+    cond = expert.predict(x, tau, p, c, scale=1.0)
     torch.testing.assert_close(cond, expert.model(x, tau, c, p))
-    guided = expert.predict_noise(x, tau, p, c, scale=1.5)
+    guided = expert.predict(x, tau, p, c, scale=1.5)
     uncond = expert.model(x, tau, expert.null_cognitive.expand_as(c), p)
     torch.testing.assert_close(guided, uncond + 1.5 * (cond - uncond))
     hook.remove()
@@ -134,3 +134,19 @@ def test_adaln_starts_as_the_token_network_and_then_reads_the_condition():
     assert not torch.allclose(adaln(x, tau, c, p), token(x, tau, c, p))
     with pytest.raises(ValueError, match="unknown conditioning"):
         DiT(7, 4, 32, 2, 2, 16, 8, conditioning="film")
+
+
+def test_sample_prediction_regresses_the_clean_chunk_and_ddim_returns_it():
+    expert = _expert(prediction="sample", cfg_dropout=0.0, repeat=1, cfg_scale=1.0)
+    _randomise(expert)
+    p, c, a = torch.randn(2, 6, 8), torch.randn(2, 16), torch.rand(2, 4, 7) * 2 - 1
+    noise, tau = torch.randn(2, 1, 4, 7), torch.tensor([[3], [70]])
+    noisy = expert.train_scheduler.add_noise(a, noise[:, 0], tau[:, 0])
+    expected = (expert.model(noisy, tau[:, 0], c, p) - a).pow(2).mean()
+    torch.testing.assert_close(expert.loss(p, c, a, noise=noise, tau=tau), expected)
+    target = torch.rand(2, 4, 7) * 1.6 - 0.8  # a DiT that always predicts this chunk ...
+    expert.model.forward = lambda noisy, tau, cognitive, perceptual: target
+    sampled = expert.sample(p, c, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(sampled, target)  # ... is sampled
+    with pytest.raises(ValueError, match="unknown prediction"):
+        _expert(prediction="velocity")

@@ -55,7 +55,8 @@ def test_ppo_step_raises_the_log_prob_of_advantaged_chains():
     td.set("value_target", torch.ones(4, 1))
     out = loss_fn(td)
     assert out["clip_fraction"] == 0 and abs(float(out["approx_kl"])) < 1e-5
-    opt = torch.optim.SGD(list(policy.parameters()) + list(critic.parameters()), lr=1e-3)
+    # a small step (first order): the clean-chunk DiT moves the last DDIM mean one for one
+    opt = torch.optim.SGD(list(policy.parameters()) + list(critic.parameters()), lr=1e-4)
     before_v = critic(p, c).detach()
     opt.zero_grad()
     (out["loss_objective"] + out["loss_critic"]).backward()

@@ -16,10 +16,13 @@ from mvla_rl.config import ActionConfig
 
 
 class DiffusionActionExpert(nn.Module):
-    """Epsilon-prediction diffusion over normalised chunks [B, T, A] in [-1, 1]."""
+    """Diffusion over normalised chunks [B, T, A] in [-1, 1]; the DiT predicts the noise
+    (``prediction="epsilon"``, the paper) or the clean chunk (``"sample"``)."""
 
     def __init__(self, cfg: ActionConfig, cognitive_width: int, perceptual_width: int):
         super().__init__()
+        if cfg.prediction not in ("epsilon", "sample"):
+            raise ValueError(f"unknown prediction {cfg.prediction!r}: use 'epsilon' or 'sample'")
         self.cfg = cfg
         self.model = DiT(
             cfg.action_dim,
@@ -35,7 +38,7 @@ class DiffusionActionExpert(nn.Module):
         schedule = {
             "num_train_timesteps": cfg.train_steps,
             "beta_schedule": "squaredcos_cap_v2",
-            "prediction_type": "epsilon",
+            "prediction_type": cfg.prediction,
             "clip_sample": False,
         }
         self.train_scheduler = DDPMScheduler(**schedule)
@@ -51,8 +54,9 @@ class DiffusionActionExpert(nn.Module):
         noise: Tensor | None = None,
         tau: Tensor | None = None,
     ) -> Tensor:
-        """Masked MSE on the noise; each sample repeated ``repeat`` times with fresh noise
-        and timesteps; the cognitive token is dropped to the null token w.p. ``cfg_dropout``.
+        """Masked MSE on the clean chunk (``prediction="sample"``) or the noise; each sample
+        repeated ``repeat`` times with fresh noise and timesteps; the cognitive token is
+        dropped to the null token w.p. ``cfg_dropout``.
 
         ``noise [B, repeat, T, A]`` and ``tau [B, repeat]`` fix the draws (a reproducible
         validation loss, or data-parallel runs compared with one process)."""
@@ -70,17 +74,19 @@ class DiffusionActionExpert(nn.Module):
             if tau is None
             else tau.reshape(-1)
         )
-        eps = self.model(self.train_scheduler.add_noise(a, noise, tau), tau, c, p)
-        err = F.mse_loss(eps, noise, reduction="none").mean(-1)
+        out = self.model(self.train_scheduler.add_noise(a, noise, tau), tau, c, p)
+        target = noise if self.cfg.prediction == "epsilon" else a
+        err = F.mse_loss(out, target, reduction="none").mean(-1)
         if pad is None:
             return err.mean()
         keep = (~pad.repeat_interleave(r, 0)).float()
         return (err * keep).sum() / keep.sum().clamp(min=1.0)
 
-    def predict_noise(
+    def predict(
         self, noisy: Tensor, tau: Tensor, perceptual: Tensor, cognitive: Tensor, scale: float
     ) -> Tensor:
-        """Guided noise: ``u + scale (c - u)`` in one doubled batch; no doubling at scale <= 1."""
+        """Guided prediction (noise or clean chunk): ``u + scale (c - u)`` in one doubled
+        batch; no doubling at scale <= 1."""
         if scale <= 1.0:
             return self.model(noisy, tau, cognitive, perceptual)
         null = self.null_cognitive.expand_as(cognitive)
@@ -113,6 +119,6 @@ class DiffusionActionExpert(nn.Module):
             self.sampler.set_timesteps(steps)
         for tau in self.sampler.timesteps:  # DDIM's step reads only the schedule: safe to share
             t = torch.full((b,), int(tau), device=perceptual.device, dtype=torch.long)
-            eps = self.predict_noise(x, t, perceptual, cognitive, scale)
-            x = self.sampler.step(eps, tau, x, eta=0.0).prev_sample
+            out = self.predict(x, t, perceptual, cognitive, scale)
+            x = self.sampler.step(out, tau, x, eta=0.0).prev_sample
         return x.clamp(-1.0, 1.0)

@@ -49,8 +49,8 @@ def _timesteps(expert) -> Tensor:
 def _mean(expert, x: Tensor, tau: Tensor, p: Tensor, c: Tensor) -> Tensor:
     """The deterministic DDIM update of ``x`` at step ``tau`` (guided as at inference)."""
     t = torch.full((x.shape[0],), int(tau), device=x.device, dtype=torch.long)
-    eps = expert.predict_noise(x, t, p, c, expert.cfg.cfg_scale)
-    return expert.sampler.step(eps, tau, x, eta=0.0).prev_sample
+    out = expert.predict(x, t, p, c, expert.cfg.cfg_scale)
+    return expert.sampler.step(out, tau, x, eta=0.0).prev_sample
 
 
 def _gauss_log_prob(x: Tensor, mean: Tensor, std: float, act_steps: int) -> Tensor:
