@@ -155,9 +155,9 @@ class TaskSim:
         return self.controller.state(self.data)
 
     def observe(self) -> tuple[np.ndarray, np.ndarray]:
-        """(proprioception [7], privileged [P]) of the current state."""
+        """(proprioception [10], privileged [P]) of the current state."""
         s = self.state()
-        head = np.concatenate([self.tool(), self.controller.target[:3], s[3:], [self.t]])
+        head = np.concatenate([self.tool(), self.controller.target[:3], s[3:7], [self.t]])
         return s, np.concatenate([head, self.task.privileged(self.model, self.data)]).astype(np.float32)
 
     def privileged(self) -> np.ndarray:
@@ -181,10 +181,11 @@ class TaskEnv(gym.Env):
     """Gymnasium env of one task: ``mvla/<Task>-v0``.
 
     Observation (a Dict): ``image`` uint8 [H, W, 3] from the front camera,
-    ``state`` float32 [7] (``[x, y, z, roll, pitch, yaw, gap]``), ``instruction`` (text),
-    ``privileged`` float32 [P] (simulator state for experts and critics; not a
-    policy input), and ``wrist_image`` when ``wrist_camera=True``. The reward is 1 on
-    the step that succeeds; ``info`` carries ``success`` and ``score``.
+    ``state`` float32 [10] (``[x, y, z, roll, pitch, yaw, gap, cmd_x, cmd_y, cmd_z]``: the
+    hand's pose, finger gap and commanded position), ``instruction`` (text), ``privileged``
+    float32 [P] (simulator state for experts and critics; not a policy input), and
+    ``wrist_image`` when ``wrist_camera=True``. The reward is 1 on the step that succeeds;
+    ``info`` carries ``success`` and ``score``.
 
     ``instruction_format="bytes"`` gives the instruction as UTF-8 bytes zero-padded in
     a uint8 [256] Box (stable-baselines3 accepts only array observations);

@@ -22,7 +22,8 @@ from envs.tasks.pick import HALF, HELD_GAP, ConveyorPick, PickPlace
 from envs.tasks.touch import RememberColor, ShellGameTouch
 
 OPEN, CLOSE = -1.0, 1.0
-EXPERT_VERSION = 2  # bumped when an expert's behaviour changes: part of a demo dataset's identity
+# bumped when an expert or the recorded observation changes: part of a demo dataset's identity
+EXPERT_VERSION = 3
 
 
 def reach(layout: Layout, priv: Tensor, goal: Tensor, gripper: Tensor | float) -> Tensor:

@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 
 ACTION_DIM = 7
-STATE_DIM = 7
+STATE_DIM = 10
 POS_SCALE = 0.05  # metres per step at |a| = 1 (0.5 m/s at 10 Hz)
 ROT_SCALE = 0.25  # radians per step at |a| = 1
 LEASH = 0.08  # the target never runs further than this ahead of the hand
@@ -112,7 +112,11 @@ class GripperController:
         data.ctrl[6:8] = FINGER_MAX * (1.0 - float(action[6])) / 2.0
 
     def state(self, data: mujoco.MjData) -> np.ndarray:
-        """Proprioception ``[x, y, z, roll, pitch, yaw, gap]`` (metres, radians)."""
+        """Proprioception ``[x, y, z, roll, pitch, yaw, gap, cmd_x, cmd_y, cmd_z]`` (metres,
+        radians): the hand's pose, the finger gap and the commanded position. Actions move
+        the command, which leads the hand by up to ``LEASH`` while it moves; without it a
+        policy cannot tell how far the hand will still travel, and overshoots."""
         q = data.qpos[self.qpos_adr]
         gap = data.qpos[self.finger_adr].sum()
-        return np.array([q[0], q[1], q[2], q[5], q[4], q[3], gap], dtype=np.float32)
+        cmd = self.target[:3]
+        return np.array([q[0], q[1], q[2], q[5], q[4], q[3], gap, *cmd], dtype=np.float32)

@@ -73,7 +73,7 @@ def test_resume_continues_exactly(demos, tmp_path):
     fitted = ActionNormalizer(7).fit(DemoDataset(demos).frames["action"])  # saved with the weights
     torch.testing.assert_close(policy.normalizer.low, fitted.low)
     torch.testing.assert_close(policy.normalizer.high, fitted.high)
-    states = ActionNormalizer(7).fit(DemoDataset(demos).frames["observation", "state"])  # proprio on
+    states = ActionNormalizer(10).fit(DemoDataset(demos).frames["observation", "state"])  # proprio on
     torch.testing.assert_close(policy.state_normalizer.low, states.low)
     torch.testing.assert_close(policy.state_normalizer.high, states.high)
 

@@ -170,7 +170,7 @@ def test_robot_state_conditions_the_action_and_is_checked():
     policy.state_normalizer.low.fill_(-1.0)
     policy.state_normalizer.high.fill_(1.0)
     td = obs(_images(0), ["a", "a"], [True, True])
-    td.set(("observation", "state"), torch.zeros(2, 7))
+    td.set(("observation", "state"), torch.zeros(2, 10))
     base = policy(td.clone())["vla_action", "chunk"]
     moved = td.clone()
     moved["observation", "state"][1] = 0.5  # only env 1's state changes
@@ -180,7 +180,7 @@ def test_robot_state_conditions_the_action_and_is_checked():
     with pytest.raises(KeyError, match=r"no robot state at \('observation', 'state'\)"):
         policy(td.exclude(("observation", "state")))
     td.set(("observation", "state"), torch.zeros(2, 4))
-    with pytest.raises(ValueError, match=r"must have shape \(2, 7\), got \(2, 4\)"):
+    with pytest.raises(ValueError, match=r"must have shape \(2, 10\), got \(2, 4\)"):
         policy(td)
     assert "robot-state MLP" in policy.num_parameters()
 

@@ -171,6 +171,17 @@ def test_gym_env_observation_and_bytes_instruction():
     np.testing.assert_array_equal(obs["state"], obs2["state"])
 
 
+def test_state_gives_the_commanded_position_that_leads_the_moving_hand():
+    env = gym.make("mvla/ShellGameTouch-v0", image_size=32)
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_allclose(obs["state"][7:], obs["state"][:3], atol=1e-3)  # at rest: hand = command
+    action = np.zeros(7, np.float32)
+    action[0] = 1.0  # +5 cm on the command
+    obs2, *_ = env.step(action)
+    assert abs(obs2["state"][7] - obs["state"][7] - 0.05) < 1e-4  # the command moved 5 cm ...
+    assert 0.0 < obs2["state"][0] - obs["state"][0] < 0.05  # ... the hand less: it lags
+
+
 def test_gripper_holds_objects_by_contact():
     """The cube rises with the fingers only while they squeeze it."""
     task = envs.task_class("PickPlace")
