@@ -7,8 +7,10 @@
 ``eval_every`` steps, the mean absolute error of its first predicted action (position
 dims, normalised units) against the expert's, beside predicting the mean action.
 ``checkpoint``: that policy played on the first ``episodes`` *training* layouts of
-``task`` (a policy that fails there has not fitted the data; one that succeeds there
-but not on held-out seeds has over-fitted). Writes ``out`` (JSON).
+``task``, one episode each (a policy that fails there has not fitted the data; one
+that succeeds there but not on held-out seeds has over-fitted), counted as success,
+failed (ended otherwise: a wrong object touched) or unfinished after ``max_steps``
+(drifting or stuck). Writes ``out`` (JSON).
 """
 
 from __future__ import annotations
@@ -82,10 +84,23 @@ def training_layouts(cfg: DictConfig) -> dict:
     seeds = [e["seed"] for e in card["episodes"] if e["task"] == cfg.task][: cfg.episodes]
     env = make_eval_env(cfg.task, len(seeds), seeds, policy.config.vision.image_size, policy.env_transforms)
     traj = env.rollout(cfg.max_steps, policy, break_when_any_done=False)
-    wins = traj["next", "success"].any(1).reshape(-1)
-    rate = float(wins.float().mean())
-    print(f"{cfg.task}: {int(wins.sum())}/{len(seeds)} of its training layouts solved by {cfg.checkpoint}")
-    return {"task": cfg.task, "episodes": len(seeds), "success": rate, "checkpoint": cfg.checkpoint}
+    done = traj["next", "done"].reshape(len(seeds), -1)
+    first = (done.long().cumsum(1) - done.long()) == 0  # the steps of each env's first episode
+    ended = done.any(1)
+    wins = (traj["next", "success"].reshape(len(seeds), -1) & first).any(1)
+    outcome = {
+        "success": int(wins.sum()),
+        "failed": int((ended & ~wins).sum()),  # ended without success: e.g. a wrong cup touched
+        "unfinished": int((~ended).sum()),  # still going after max_steps: drifting, or stuck
+    }
+    print(f"{cfg.task}: of {len(seeds)} of its training layouts, by {cfg.checkpoint}: {outcome}")
+    return {
+        "task": cfg.task,
+        "episodes": len(seeds),
+        "success": outcome["success"] / len(seeds),
+        "outcomes": outcome,
+        "checkpoint": cfg.checkpoint,
+    }
 
 
 @hydra.main(config_path="configs", config_name="diagnose_fit", version_base="1.3")

@@ -103,7 +103,8 @@ def test_ensemble_weights_chunks_by_agreement_with_the_newest():
 
 
 def test_open_loop_runs_k_actions_then_asks_again():
-    ex = ChunkExecutor(ExecutionConfig(mode="open_loop", open_loop_steps=2), chunk=4, action_dim=1)
+    cfg = ExecutionConfig(mode="open_loop", open_loop_steps=2, binarize_gripper=False)
+    ex = ChunkExecutor(cfg, chunk=4, action_dim=1)
     state = TensorDict({"queue": torch.zeros(1, 2, 1), "left": torch.zeros(1, 1, dtype=torch.long)}, [1])
     chunk = torch.tensor([[[1.0], [2.0], [3.0], [4.0]]])
     got = []
@@ -112,6 +113,11 @@ def test_open_loop_runs_k_actions_then_asks_again():
         a, state = ex.step(state, chunk + 10 * len(got), torch.tensor([False]), need)
         got.append((bool(need), a.item()))
     assert got == [(True, 1.0), (False, 2.0), (True, 21.0), (False, 22.0)]
+    binary = ChunkExecutor(ExecutionConfig(mode="open_loop", open_loop_steps=2), chunk=4, action_dim=2)
+    chunk = torch.tensor([[[0.3, -1.04], [0.2, 0.7], [0.0, 0.0], [0.0, 0.0]]])  # a gripper off the grid
+    a, state = binary.step(binary.empty((1,)), chunk, torch.tensor([True]), torch.tensor([True]))
+    a2, _ = binary.step(state, chunk, torch.tensor([False]), torch.tensor([False]))
+    assert a.tolist() == [[pytest.approx(0.3), -1.0]] and a2.tolist() == [[pytest.approx(0.2), 1.0]]
 
 
 def test_adaln_starts_as_the_token_network_and_then_reads_the_condition():

@@ -14,7 +14,7 @@ from mvla_rl.action import ActionNormalizer
 from mvla_rl.data import DemoConfig, DemoDataset, collect_demos
 from mvla_rl.data.sampling import history_indices
 from mvla_rl.training.augment import AugmentConfig, FrameAugmentation
-from mvla_rl.training.imitation import TrainConfig, policy_config, train
+from mvla_rl.training.imitation import FrameTable, TrainConfig, policy_config, policy_for, train
 from tests.policy_utils import tiny_config
 
 TINY = {
@@ -76,6 +76,14 @@ def test_resume_continues_exactly(demos, tmp_path):
     states = ActionNormalizer(10).fit(DemoDataset(demos).frames["observation", "state"])  # proprio on
     torch.testing.assert_close(policy.state_normalizer.low, states.low)
     torch.testing.assert_close(policy.state_normalizer.high, states.high)
+
+
+def test_the_gripper_is_binarised_only_when_the_demos_gripper_is_binary(demos):
+    table = FrameTable([str(demos)])
+    tiny = {k: dict(v) for k, v in TINY.items()}
+    assert policy_for(table, "reactive", tiny).config.execution.binarize_gripper
+    table.action[:, -1] = torch.linspace(-0.7, 0.7, len(table))  # a continuous last dim (a torque)
+    assert not policy_for(table, "reactive", tiny).config.execution.binarize_gripper
 
 
 def test_unknown_sampler_and_preset_are_errors(demos, tmp_path):

@@ -58,12 +58,13 @@ class ChunkExecutor:
     def step(
         self, state: TensorDictBase, chunk: Tensor, is_init: Tensor, need: Tensor
     ) -> tuple[Tensor, TensorDict]:
-        """Flat batch: state [B], chunk [B, T, A] (unnormalised), is_init/need [B] -> action [B, A]."""
+        """Flat batch: state [B], chunk [B, T, A] (unnormalised), is_init/need [B] -> action [B, A]
+        (the gripper, the last dim, binarised to -1 / +1 in both modes when ``binarize_gripper``)."""
         if self.cfg.mode == "open_loop":
             k = self.cfg.open_loop_steps
             queue = torch.where(need[:, None, None], chunk[:, :k], state["queue"])
             left = torch.where(need[:, None], torch.full_like(state["left"], k), state["left"])
-            action = queue[torch.arange(queue.shape[0]), (k - left).squeeze(-1)]
+            action = self._gripper(queue[torch.arange(queue.shape[0]), (k - left).squeeze(-1)])
             return action, TensorDict({"queue": queue, "left": left - 1}, batch_size=state.batch_size)
         keep = ~is_init[:, None]
         chunks = torch.cat([chunk[:, None], state["chunks"][:, :-1]], 1)
@@ -73,7 +74,10 @@ class ChunkExecutor:
         preds = torch.gather(chunks, 2, idx).squeeze(2)  # [B, K, A]: each chunk's entry for now
         weights = torch.exp(self.cfg.ensemble_alpha * F.cosine_similarity(preds, preds[:, :1], dim=-1))
         weights = weights * valid
-        action = (weights[..., None] * preds).sum(1) / weights.sum(1, keepdim=True)
-        if self.cfg.binarize_gripper:
-            action[:, -1] = torch.where(action[:, -1] > 0, 1.0, -1.0)
+        action = self._gripper((weights[..., None] * preds).sum(1) / weights.sum(1, keepdim=True))
         return action, TensorDict({"chunks": chunks, "age": age, "valid": valid}, batch_size=state.batch_size)
+
+    def _gripper(self, action: Tensor) -> Tensor:
+        if not self.cfg.binarize_gripper:
+            return action
+        return torch.cat([action[:, :-1], torch.where(action[:, -1:] > 0, 1.0, -1.0)], -1)

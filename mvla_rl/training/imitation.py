@@ -55,9 +55,13 @@ def policy_config(preset: str, overrides: dict[str, Any] | None = None) -> Polic
 
 def policy_for(table: FrameTable, preset: str, overrides: dict[str, Any]) -> MemoryVLAPolicy:
     """A fresh policy of ``preset`` sized and normalised for ``table``: its image size, its
-    robot-state width, action (and state) bounds fitted from its frames."""
+    robot-state width, action (and state) bounds fitted from its frames; the last action
+    dim is binarised at execution only if it is a binary gripper (-1 / +1) in the demos
+    (the suite's; dm-control's torques are not)."""
     overrides = {k: dict(v) for k, v in overrides.items()}
     overrides.setdefault("vision", {}).setdefault("image_size", table.image_size)
+    binary = bool(((table.action[:, -1] == 1) | (table.action[:, -1] == -1)).all())
+    overrides.setdefault("execution", {}).setdefault("binarize_gripper", binary)
     pcfg = policy_config(preset, overrides)
     if pcfg.vision.image_size != table.image_size:
         raise ValueError(

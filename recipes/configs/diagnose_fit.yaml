@@ -14,7 +14,7 @@ lr: 5e-4
 eval_every: 100
 checkpoint: null           # a trained policy to play on its own training layouts
 task: ShellGameTouch
-episodes: 8                # training layouts played
+episodes: 20               # training layouts played, one episode each
 max_steps: 30
 seed: 0
 out: results/diagnose_fit.json

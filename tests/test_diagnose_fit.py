@@ -1,0 +1,59 @@
+"""recipes/diagnose_fit.py end to end: the fit probe's curve and baseline, the outcome counts."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+from mvla_rl.data import DemoConfig, collect_demos
+from mvla_rl.policy import CHUNK_KEY
+from mvla_rl.training.imitation import BatchBuilder, FrameTable, policy_for
+from tests.policy_utils import tiny_policy
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_diagnose_fit_reports_the_fit_curve_and_the_training_layout_outcomes(tmp_path):
+    demos = collect_demos(
+        DemoConfig(tasks=["ShellGameTouch"], episodes=3, image_size=32, out_dir=str(tmp_path / "d")), False
+    )
+    policy = tiny_policy(True)
+    policy.save_pretrained(tmp_path / "policy")
+    out = tmp_path / "fit.json"
+    args = [
+        f"dataset={demos}",
+        "frames=4",
+        "steps=2",
+        "batch=2",
+        "eval_every=1",
+        f"checkpoint={tmp_path / 'policy'}",
+        "episodes=3",
+        "max_steps=4",
+        f"out={out}",
+    ]
+    run = subprocess.run(
+        [sys.executable, "recipes/diagnose_fit.py", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    report = json.loads(out.read_text())
+    fit = report["fit"]
+    assert [c["step"] for c in fit["curve"]] == [1, 2] and all(len(c["mae"]) == 3 for c in fit["curve"])
+    table = FrameTable([str(demos)])  # the baseline: predicting the mean first action of the 4 frames
+    frames = torch.linspace(0, len(table) - 1, 4).long()
+    build = BatchBuilder(table, policy_for(table, "reactive", {"action": {"chunk": 8}}).config, None)
+    true = build(frames[:, None], torch.ones(4, 1, dtype=torch.bool))[CHUNK_KEY][:, 0, 0, :3]
+    expected = (true - true.mean(0)).abs().mean(0).tolist()
+    torch.testing.assert_close(torch.tensor(fit["mean_action_mae"]), torch.tensor(expected))
+    layouts = report["training_layouts"]
+    counts = layouts["outcomes"]
+    assert layouts["episodes"] == 3 and sum(counts.values()) == 3
+    assert layouts["success"] == counts["success"] / 3
+    assert counts["unfinished"] == 3  # 4 steps at 5 cm per step cannot reach a cup from the start
