@@ -157,7 +157,8 @@ class TaskSim:
     def observe(self) -> tuple[np.ndarray, np.ndarray]:
         """(proprioception [10], privileged [P]) of the current state."""
         s = self.state()
-        head = np.concatenate([self.tool(), self.controller.target[:3], s[3:7], [self.t]])
+        rpy_gap = s[3:7]  # roll, pitch, yaw, finger gap
+        head = np.concatenate([self.tool(), self.controller.target[:3], rpy_gap, [self.t]])
         return s, np.concatenate([head, self.task.privileged(self.model, self.data)]).astype(np.float32)
 
     def privileged(self) -> np.ndarray:

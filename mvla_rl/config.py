@@ -101,8 +101,8 @@ class ImaginationConfig:
 @dataclass
 class ProprioConfig:
     """The robot's own state (``("observation", key)``, e.g. the suite's ``[x, y, z, roll,
-    pitch, yaw, gap, cmd_x, cmd_y, cmd_z]``) as an input, as in LeRobot's and Octo's policies: normalised to
-    [-1, 1] from dataset statistics and added, through an MLP, to the cognitive token
+    pitch, yaw, gap, cmd_x, cmd_y, cmd_z]``) as an input, as in LeRobot's and Octo's
+    policies: normalised to [-1, 1] from dataset statistics and added, through an MLP, to the cognitive token
     after memory and imagination (the bank keeps image and language only). The paper's
     policies see images alone; off gives that. On by default: the suite's fixed front
     camera at 32-64 px barely separates depth from height, and without the state the

@@ -5,7 +5,7 @@
 
 ``fit``: a fresh policy of the preset trained on ``frames`` fixed dataset frames; every
 ``eval_every`` steps, the mean absolute error of its first predicted action (position
-dims, normalised units) against the expert's, beside predicting the mean action.
+dims, in action units) against the expert's, beside predicting the mean action.
 ``checkpoint``: that policy played on the first ``episodes`` *training* layouts of
 ``task``, one episode each (a policy that fails there has not fitted the data; one
 that succeeds there but not on held-out seeds has over-fitted), counted as success,

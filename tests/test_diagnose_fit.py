@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import torch
 
@@ -13,8 +10,7 @@ from mvla_rl.data import DemoConfig, collect_demos
 from mvla_rl.policy import CHUNK_KEY
 from mvla_rl.training.imitation import BatchBuilder, FrameTable, policy_for
 from tests.policy_utils import tiny_policy
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.recipe_runner import run_recipe
 
 
 def test_diagnose_fit_reports_the_fit_curve_and_the_training_layout_outcomes(tmp_path):
@@ -35,14 +31,7 @@ def test_diagnose_fit_reports_the_fit_curve_and_the_training_layout_outcomes(tmp
         "max_steps=4",
         f"out={out}",
     ]
-    run = subprocess.run(
-        [sys.executable, "recipes/diagnose_fit.py", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert run.returncode == 0, run.stderr[-3000:]
+    run_recipe("diagnose_fit.py", args)
     report = json.loads(out.read_text())
     fit = report["fit"]
     assert [c["step"] for c in fit["curve"]] == [1, 2] and all(len(c["mae"]) == 3 for c in fit["curve"])

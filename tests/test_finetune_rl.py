@@ -4,28 +4,12 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import torch
 
 from mvla_rl.data import DemoConfig, collect_demos
 from tests.policy_utils import tiny_policy
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _run(args: list[str]) -> str:
-    out = subprocess.run(
-        [sys.executable, "recipes/finetune_rl.py", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert out.returncode == 0, out.stderr[-3000:]
-    return out.stdout
+from tests.recipe_runner import run_recipe
 
 
 def test_finetune_reports_before_and_after_regularises_with_demos_and_resumes(tmp_path):
@@ -53,7 +37,7 @@ def test_finetune_reports_before_and_after_regularises_with_demos_and_resumes(tm
         f"out_dir={tmp_path / 'run'}",
         f"results={results}",
     ]
-    _run([*common, "iterations=2"])
+    run_recipe("finetune_rl.py", [*common, "iterations=2"])
     report = json.loads(results.read_text())["ShellGameTouch"]
     assert report["episodes"] == 2 and 0.0 <= report["before"] <= 1.0 and 0.0 <= report["after"] <= 1.0
     bc = list((tmp_path / "run").rglob("loss_bc.csv"))
@@ -62,7 +46,7 @@ def test_finetune_reports_before_and_after_regularises_with_demos_and_resumes(tm
     assert len(values) == 2 and all(v > 0 for v in values)  # the demo loss entered every iteration
     first = torch.load(tmp_path / "run/checkpoint.pt", weights_only=False)
     assert first["iteration"] == 2 and len(first["curve"]) == 3  # before + after each iteration
-    _run([*common, "iterations=3"])  # resumes at iteration 2
+    run_recipe("finetune_rl.py", [*common, "iterations=3"])  # resumes at iteration 2
     resumed = torch.load(tmp_path / "run/checkpoint.pt", weights_only=False)
     assert resumed["iteration"] == 3 and resumed["curve"][:3] == first["curve"]
     assert (tmp_path / "run/final/model.safetensors").exists()

@@ -80,10 +80,9 @@ def test_resume_continues_exactly(demos, tmp_path):
 
 def test_the_gripper_is_binarised_only_when_the_demos_gripper_is_binary(demos):
     table = FrameTable([str(demos)])
-    tiny = {k: dict(v) for k, v in TINY.items()}
-    assert policy_for(table, "reactive", tiny).config.execution.binarize_gripper
+    assert policy_for(table, "reactive", TINY).config.execution.binarize_gripper
     table.action[:, -1] = torch.linspace(-0.7, 0.7, len(table))  # a continuous last dim (a torque)
-    assert not policy_for(table, "reactive", tiny).config.execution.binarize_gripper
+    assert not policy_for(table, "reactive", TINY).config.execution.binarize_gripper
 
 
 def test_unknown_sampler_and_preset_are_errors(demos, tmp_path):

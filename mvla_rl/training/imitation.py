@@ -264,7 +264,7 @@ def train(cfg: TrainConfig) -> dict:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
     torch.manual_seed(cfg.seed)  # the same initial weights on every rank
     table = FrameTable(list(cfg.datasets))
-    policy = policy_for(table, cfg.policy, {k: dict(v) for k, v in dict(cfg.overrides).items()}).to(device)
+    policy = policy_for(table, cfg.policy, dict(cfg.overrides)).to(device)
     pcfg = policy.config
     if policy.imagination is not None and cfg.world_model:
         wm_state = torch.load(cfg.world_model, map_location="cpu", weights_only=False)["model"]

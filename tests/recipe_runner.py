@@ -1,0 +1,23 @@
+"""Run a recipe script in a subprocess, as a user does, for the end-to-end recipe tests."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_recipe(script: str, args: list[str]) -> str:
+    """``python recipes/<script> <args>`` from the repository root; its stdout, or a failed
+    assertion with the end of its stderr."""
+    out = subprocess.run(
+        [sys.executable, f"recipes/{script}", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout
