@@ -325,7 +325,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         ``imagination.cache``: the world model is then not run) or else
         ``imagination_frames`` [B, T, P+1, 3, H, W] (each frame's last P+1 frames, for the
         world model), ``("vla_action", "noise")`` [B, T, repeat, chunk, A] with
-        ``("vla_action", "tau")`` [B, T, repeat] (fixed diffusion draws).
+        ``("vla_action", "tau")`` [B, T, repeat] (fixed diffusion draws), ``loss_weight``
+        [B, T] (per-frame weights, e.g. keyframe weights; else uniform).
         ``state [B]``: the recurrent state (``memory`` and/or ``lstm``) before the first
         step (stream sampling carries it between optimiser steps); empty if None. Returns
         the loss and the final state (detached), or None for a stateless policy.
@@ -385,8 +386,10 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         noise, tau = batch.get(("vla_action", "noise"), None), batch.get(("vla_action", "tau"), None)
         if noise is not None:
             noise, tau = noise.flatten(0, 1), tau.flatten(0, 1)
+        weight = batch.get("loss_weight", None)
+        weight = weight.flatten(0, 1) if weight is not None else None
         carry = TensorDict(final, batch_size=[b]) if final else None
-        return self.expert.loss(p, c, target, pad, noise, tau), carry
+        return self.expert.loss(p, c, target, pad, noise, tau, weight), carry
 
     # ---- TorchRL plumbing --------------------------------------------------------------
     def state_spec(self) -> Composite:

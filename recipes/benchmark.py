@@ -5,8 +5,8 @@ evaluate on held-out seeds, write results JSON, a markdown table and a bar chart
     python recipes/benchmark.py table=ablations       # the memory / imagination ablations
     python recipes/benchmark.py preset=gpu            # the larger GPU preset
 
-Resumable: a method already in the results file (for this preset and commit) is kept,
-and training inside a method resumes from its checkpoint. Each method is trained
+Resumable: a method already in the results file (for this preset, trained with the same
+recipe) is kept, and training inside a method resumes from its checkpoint. Each method is trained
 jointly on all the preset's tasks (one policy per method).
 """
 
@@ -132,21 +132,25 @@ def main(cfg: DictConfig) -> None:
             results["methods"] = old["methods"]
     base = OmegaConf.to_container(p.train, resolve=True)
     for name, spec in OmegaConf.to_container(table.methods, resolve=True).items():
-        if name in results["methods"] and set(results["methods"][name]["tasks"]) >= set(tasks):
+        run = {**base, **{k: v for k, v in spec.items() if k != "overrides"}}
+        run["overrides"] = merge(base.get("overrides", {}), spec.get("overrides", {}))
+        recipe = spec if spec.get("kind") == "sb3_ppo" else run
+        kept = results["methods"].get(name)
+        if kept and set(kept["tasks"]) >= set(tasks) and kept.get("recipe") == recipe:
             print(f"{name}: kept from {out_json}")
             continue
         if spec.get("kind") == "sb3_ppo":
             results["methods"][name] = sb3_row(
-                spec, tasks, root / cfg.table / name, p.eval_episodes, demo_seeds
-            )
+                spec, tasks, root / cfg.table / name, p.eval_episodes, demo_seeds, p.image_size
+            ) | {"recipe": recipe}
             results["commit"] = commit()
             write_json(out_json, results)
             continue
-        run = {**base, **{k: v for k, v in spec.items() if k != "overrides"}}
-        run["overrides"] = merge(base.get("overrides", {}), spec.get("overrides", {}))
-        run["augment"] = AugmentConfig(**run.get("augment", {}))
         tcfg = TrainConfig(
-            datasets=[str(data)], out_dir=str(root / cfg.table / name), progress=cfg.progress, **run
+            datasets=[str(data)],
+            out_dir=str(root / cfg.table / name),
+            progress=cfg.progress,
+            **(run | {"augment": AugmentConfig(**run.get("augment", {}))}),
         )
         summary = train(tcfg)
         from mvla_rl import MemoryVLAPolicy
@@ -154,7 +158,12 @@ def main(cfg: DictConfig) -> None:
         chosen = Path(tcfg.out_dir) / ("best" if (Path(tcfg.out_dir) / "best").exists() else "final")
         policy = MemoryVLAPolicy.from_pretrained(chosen, seed=0)  # best on validation seeds, if evaluated
         ecfg = EvalConfig(episodes=p.eval_episodes, num_envs=p.eval_envs, video_episodes=0)
-        row = {"train_minutes": summary["train_minutes"], "steps": summary["steps"], "tasks": {}}
+        row = {
+            "train_minutes": summary["train_minutes"],
+            "steps": summary["steps"],
+            "tasks": {},
+            "recipe": recipe,
+        }
         for task in tasks:
             r = evaluate_policy(policy, task, ecfg, demo_seeds)
             row["tasks"][task] = {k: r[k] for k in ("success", "ci95", "episodes", "score")}

@@ -6,6 +6,14 @@
 ``fit``: a fresh policy of the preset trained on ``frames`` fixed dataset frames; every
 ``eval_every`` steps, the mean absolute error of its first predicted action (position
 dims, in action units) against the expert's, beside predicting the mean action.
+``memory``: a fresh policy of the preset trained (group sampler) on up to
+``memory.episodes`` episodes of ``task`` only; every ``eval_every`` steps, on the task's
+last ``memory.held_out`` episodes (not trained on), the error of its first predicted
+action at each episode's decision frame (the first move after the opening hold, where a
+memory task's cue alone decides the action), each episode replayed in time order with its
+memory carried as in a rollout. A memoryless policy cannot beat guessing there (the
+median-action error); one whose memory carries the cue can. ``memory.keyframe_weight``
+as in training.
 ``checkpoint``: that policy played on the first ``episodes`` *training* layouts of
 ``task``, one episode each (a policy that fails there has not fitted the data; one
 that succeeds there but not on held-out seeds has over-fitted), counted as success,
@@ -25,9 +33,11 @@ import mvla_rl  # noqa: F401  (first: it sets MUJOCO_GL before torchrl imports m
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
+from torch import Tensor
 
 from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data.atomic import write_json
+from mvla_rl.data.sampling import GroupSampler, decision_frames
 from mvla_rl.evaluation.rollout import make_eval_env
 from mvla_rl.policy import CHUNK_KEY
 from mvla_rl.training.imitation import BatchBuilder, FrameTable, policy_for
@@ -78,6 +88,80 @@ def fit_probe(cfg: DictConfig, table: FrameTable) -> dict:
     }
 
 
+def decision_error(
+    policy: MemoryVLAPolicy, build: BatchBuilder, episodes: Tensor, decision: Tensor
+) -> list[float]:
+    """MAE of the first predicted action's position dims at the decision frames, each
+    episode replayed from its start in step mode with its memory carried."""
+    starts = torch.stack([torch.nonzero(build.table.episode == e)[0, 0] for e in episodes.tolist()])
+    span = int((decision - starts).max()) + 1
+    idx = starts[:, None] + torch.arange(span)
+    idx = torch.minimum(idx, decision[:, None])  # rows past their decision repeat it (unread)
+    is_init = torch.zeros_like(idx, dtype=torch.bool)
+    is_init[:, 0] = True
+    rows = build(idx, is_init)
+    state = policy.initial_state((len(episodes),))
+    pred = torch.empty(len(episodes), 3)
+    policy.eval()
+    with torch.no_grad():
+        for t in range(span):
+            td = rows[:, t].exclude("vla_action", "action_is_pad", "step", "loss_weight")
+            td.update(state)
+            out = policy(td)
+            state = out["next"].select(*state.keys())
+            at = starts + t == decision
+            pred[at] = out[CHUNK_KEY][at, 0, :3]
+    true = build.table.action[decision, :3]
+    return (pred - true).abs().mean(0).tolist()
+
+
+def memory_probe(cfg: DictConfig, table: FrameTable) -> dict:
+    m = cfg.memory
+    torch.manual_seed(cfg.seed)
+    mask = decision_frames(table.action, table.episode) & (table.task == table.tasks.index(cfg.task))
+    decision = torch.nonzero(mask).squeeze(-1)
+    ids = table.episode[decision]
+    if len(ids) <= m.held_out:
+        raise ValueError(
+            f"{len(ids)} episodes of {cfg.task} open with a hold: too few for memory.held_out={m.held_out}"
+        )
+    train_ids = ids[: len(ids) - m.held_out][: m.episodes]
+    test_ids, test_decision = ids[len(ids) - m.held_out :], decision[len(ids) - m.held_out :]
+    policy = policy_for(table, cfg.policy, OmegaConf.to_container(cfg.overrides, resolve=True))
+    policy.seed = cfg.seed
+    build = BatchBuilder(table, policy.config, None, m.keyframe_weight)
+    frames = torch.nonzero(torch.isin(table.episode, train_ids)).squeeze(-1)
+    sampler = GroupSampler(table.episode[frames], m.rows, m.window, cfg.seed)
+    true = table.action[test_decision, :3]
+    baseline = (true - true.median(0).values).abs().mean(0).tolist()
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr)
+    curve, t0 = [], time.perf_counter()
+    for step in range(1, m.steps + 1):
+        policy.train()
+        idx, is_init = sampler.sample()
+        loss, _ = policy.loss(build(frames[idx], is_init))
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        opt.step()
+        if step % cfg.eval_every == 0:
+            err = decision_error(policy, build, test_ids, test_decision)
+            curve.append({"step": step, "loss": loss.item(), "mae": err})
+            print(
+                f"memory step {step:5d}  loss {loss.item():.4f}  held-out decision-frame MAE (x, y, z) "
+                f"{[round(e, 3) for e in err]}  median-action MAE {[round(b, 3) for b in baseline]}  "
+                f"({time.perf_counter() - t0:.0f} s)"
+            )
+    return {
+        "task": cfg.task,
+        "train_episodes": len(train_ids),
+        "held_out_episodes": len(test_ids),
+        "keyframe_weight": m.keyframe_weight,
+        "median_action_mae": baseline,
+        "curve": curve,
+    }
+
+
 def training_layouts(cfg: DictConfig) -> dict:
     policy = MemoryVLAPolicy.from_pretrained(cfg.checkpoint, seed=cfg.seed)
     card = json.loads((Path(cfg.dataset) / "card.json").read_text())
@@ -109,6 +193,8 @@ def main(cfg: DictConfig) -> None:
     report = {"dataset": cfg.dataset, "policy": cfg.policy}
     if cfg.steps > 0:
         report["fit"] = fit_probe(cfg, table)
+    if cfg.memory.steps > 0:
+        report["memory"] = memory_probe(cfg, table)
     if cfg.checkpoint:
         report["training_layouts"] = training_layouts(cfg)
     write_json(Path(cfg.out), report)

@@ -74,6 +74,21 @@ def test_padded_chunk_steps_do_not_count():
     torch.testing.assert_close(expert.loss(p, c, a2, pad), clean)
 
 
+def test_sample_weights_scale_each_samples_share_of_the_loss():
+    expert = _expert(cfg_dropout=0.0, repeat=1)
+    p, c, a = torch.randn(3, 6, 8), torch.randn(3, 16), torch.rand(3, 4, 7)
+    noise, tau = torch.randn(3, 1, 4, 7), torch.tensor([[5], [40], [90]])
+
+    def loss(rows, weight=None):
+        w = None if weight is None else torch.tensor(weight)
+        return expert.loss(p[rows], c[rows], a[rows], None, noise[rows], tau[rows], w)
+
+    # a zero weight drops a sample; weights 1, 3 count the second sample three times
+    torch.testing.assert_close(loss([0, 1, 2], [1.0, 0.0, 1.0]), loss([0, 2]))
+    torch.testing.assert_close(loss([0, 1], [1.0, 3.0]), loss([0, 1, 1, 1]))
+    torch.testing.assert_close(loss([0, 1, 2], [2.0, 2.0, 2.0]), loss([0, 1, 2]))
+
+
 def test_normalizer_maps_percentiles_to_unit_range():
     actions = torch.linspace(-3, 5, 1001)[:, None].repeat(1, 7)
     actions[:, 6] = 1.0  # a constant dimension

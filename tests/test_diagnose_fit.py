@@ -46,3 +46,21 @@ def test_diagnose_fit_reports_the_fit_curve_and_the_training_layout_outcomes(tmp
     assert layouts["episodes"] == 3 and sum(counts.values()) == 3
     assert layouts["success"] == counts["success"] / 3
     assert counts["unfinished"] == 3  # 4 steps at 5 cm per step cannot reach a cup from the start
+
+
+def test_the_memory_probe_scores_held_out_decision_frames(tmp_path):
+    demos = collect_demos(
+        DemoConfig(tasks=["ShellGameTouch"], episodes=3, image_size=32, out_dir=str(tmp_path / "d")), False
+    )
+    out = tmp_path / "memory.json"
+    args = [f"dataset={demos}", "policy=memoryvla", "steps=0", "memory.steps=2", "memory.held_out=1"]
+    args += ["memory.rows=2", "memory.window=4", "memory.keyframe_weight=1", "eval_every=1", f"out={out}"]
+    run_recipe("diagnose_fit.py", args)
+    probe = json.loads(out.read_text())["memory"]
+    assert probe["train_episodes"] == 2 and probe["held_out_episodes"] == 1
+    assert [c["step"] for c in probe["curve"]] == [1, 2] and all(len(c["mae"]) == 3 for c in probe["curve"])
+    table = FrameTable([str(demos)])  # one held-out episode: the median baseline is 0
+    assert probe["median_action_mae"] == [0.0, 0.0, 0.0]
+    last = table.episode == table.episode.max()
+    moves = table.action[last, :3].abs().sum(-1) > 0
+    assert not moves[0] and moves.any()  # the expert holds through the cue, then moves

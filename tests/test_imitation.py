@@ -12,9 +12,16 @@ import envs
 from mvla_rl import MemoryVLAPolicy
 from mvla_rl.action import ActionNormalizer
 from mvla_rl.data import DemoConfig, DemoDataset, collect_demos
-from mvla_rl.data.sampling import history_indices
+from mvla_rl.data.sampling import history_indices, keyframe_weights
 from mvla_rl.training.augment import AugmentConfig, FrameAugmentation
-from mvla_rl.training.imitation import FrameTable, TrainConfig, policy_config, policy_for, train
+from mvla_rl.training.imitation import (
+    BatchBuilder,
+    FrameTable,
+    TrainConfig,
+    policy_config,
+    policy_for,
+    train,
+)
 from tests.policy_utils import tiny_config
 
 TINY = {
@@ -52,6 +59,25 @@ def _cfg(demos, out, **kw) -> TrainConfig:
     return TrainConfig(**base)
 
 
+def test_keyframe_weights_reach_the_loss(demos, tmp_path):
+    table = FrameTable([demos])
+    config = policy_config("reactive", TINY)
+    build = BatchBuilder(table, config, None, keyframe_weight=2.0)
+    idx, is_init = torch.arange(6)[None], torch.zeros(1, 6, dtype=torch.bool)
+    batch = build(idx, is_init)
+    torch.testing.assert_close(batch["loss_weight"], keyframe_weights(table.action, table.episode, 2.0)[idx])
+    assert "loss_weight" not in BatchBuilder(table, config, None)(idx, is_init).keys()
+    policy = policy_for(table, "reactive", TINY)
+    torch.manual_seed(0)
+    weighted, _ = policy.loss(batch)
+    batch["loss_weight"] = torch.ones(1, 6)
+    torch.manual_seed(0)
+    uniform, _ = policy.loss(batch)
+    torch.manual_seed(0)
+    assert torch.allclose(uniform, policy.loss(batch.exclude("loss_weight"))[0])
+    assert not torch.allclose(weighted, uniform)
+
+
 def test_resume_continues_exactly(demos, tmp_path):
     straight = train(_cfg(demos, tmp_path / "a"))
     assert straight["steps"] == 4
@@ -66,6 +92,9 @@ def test_resume_continues_exactly(demos, tmp_path):
     assert a.keys() == b.keys()
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    with pytest.raises(ValueError, match=r"other settings \(batch, lr\)"):
+        train(_cfg(demos, tmp_path / "b", batch=3, lr=1e-3, steps=6))  # not a continuation of b
+    assert train(_cfg(demos, tmp_path / "b", steps=5, progress=True))["steps"] == 5  # longer: resumes
     # the trained policy loads and differs from a fresh one (training did something)
     policy = MemoryVLAPolicy.from_pretrained(tmp_path / "a/final")
     fresh = MemoryVLAPolicy(policy.config)

@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import torch
 
-from mvla_rl.data.sampling import GroupSampler, StreamSampler, chunk_indices, history_indices
+from mvla_rl.data.sampling import (
+    GroupSampler,
+    StreamSampler,
+    chunk_indices,
+    decision_frames,
+    history_indices,
+    keyframe_weights,
+)
 
 # three episodes of lengths 3, 5, 2 (frames 0-2, 3-7, 8-9)
 EPISODE = torch.tensor([0, 0, 0, 1, 1, 1, 1, 1, 2, 2])
@@ -23,6 +30,25 @@ def test_history_indices_repeat_the_first_frame_like_catframes():
     assert h[4].tolist() == [3, 3, 4]
     assert h[7].tolist() == [5, 6, 7]
     assert h[8].tolist() == [8, 8, 8]
+
+
+def test_keyframe_weights_rise_where_the_action_changes_within_an_episode():
+    action = torch.zeros(10, 2)
+    action[2] = torch.tensor([1.0, 1.0])  # episode 0 holds, then moves: a change of 2
+    action[3:5] = torch.tensor([1.0, 0.0])  # episode 1 starts moving: no change at its start
+    action[5] = torch.tensor([0.0, 1.0])  # a change of 2, then of 1 when it stops
+    ape = torch.tensor([0, 0, 2, 0, 0, 2, 1, 0, 0, 0.0])  # mean 0.5
+    torch.testing.assert_close(keyframe_weights(action, EPISODE, strength=0.5), 1 + ape)
+    assert torch.equal(keyframe_weights(action, EPISODE, strength=0.0), torch.ones(10))
+
+
+def test_decision_frames_are_the_first_move_after_an_opening_hold():
+    action = torch.zeros(10, 7)
+    action[2, 0] = 1.0  # episode 0 holds two frames, then moves
+    action[3:5, 1] = 1.0  # episode 1 moves from its first frame: no hold, no decision
+    action[7, 6] = 1.0  # ... and later only its gripper changes: not a move
+    action[9, 2] = -1.0  # episode 2 holds one frame, then moves
+    assert torch.nonzero(decision_frames(action, EPISODE)).squeeze(-1).tolist() == [2, 9]
 
 
 def test_group_sampler_draws_sorted_frames_of_one_episode():

@@ -53,13 +53,15 @@ class DiffusionActionExpert(nn.Module):
         pad: Tensor | None = None,
         noise: Tensor | None = None,
         tau: Tensor | None = None,
+        weight: Tensor | None = None,
     ) -> Tensor:
         """Masked MSE on the clean chunk (``prediction="sample"``) or the noise; each sample
         repeated ``repeat`` times with fresh noise and timesteps; the cognitive token is
         dropped to the null token w.p. ``cfg_dropout``.
 
         ``noise [B, repeat, T, A]`` and ``tau [B, repeat]`` fix the draws (a reproducible
-        validation loss, or data-parallel runs compared with one process)."""
+        validation loss, or data-parallel runs compared with one process). ``weight [B]``:
+        per-sample weights, the loss their weighted mean over unpadded steps."""
         r = self.cfg.repeat
         p, c, a = (
             perceptual.repeat_interleave(r, 0),
@@ -77,10 +79,10 @@ class DiffusionActionExpert(nn.Module):
         out = self.model(self.train_scheduler.add_noise(a, noise, tau), tau, c, p)
         target = noise if self.cfg.prediction == "epsilon" else a
         err = F.mse_loss(out, target, reduction="none").mean(-1)
-        if pad is None:
-            return err.mean()
-        keep = (~pad.repeat_interleave(r, 0)).float()
-        return (err * keep).sum() / keep.sum().clamp(min=1.0)
+        keep = torch.ones_like(err) if pad is None else (~pad.repeat_interleave(r, 0)).float()
+        if weight is not None:
+            keep = keep * weight.to(err.dtype).repeat_interleave(r, 0)[:, None]
+        return (err * keep).sum() / keep.sum().clamp(min=1e-8)
 
     def predict(
         self, noisy: Tensor, tau: Tensor, perceptual: Tensor, cognitive: Tensor, scale: float

@@ -40,6 +40,36 @@ def chunk_indices(episode: Tensor, chunk: int) -> tuple[Tensor, Tensor]:
     return torch.minimum(idx, ends[:, None]), pad
 
 
+def keyframe_weights(action: Tensor, episode: Tensor, strength: float) -> Tensor:
+    """Per-frame loss weights [N] that up-weight the frames where the expert's action
+    changes: ``1 + strength * ape / mean(ape)`` with ``ape_t = |a_t - a_{t-1}|_1`` (0 at an
+    episode's first frame), the copycat-predictor error of keyframe-focused imitation
+    (Wen et al., 2021). Why: in a memory task the cue decides the action only where it
+    changes (the first move after a hold); elsewhere the robot's own motion already tells
+    which way it goes, so with uniform weights a history policy can lower the loss without
+    using its memory. ``strength`` 0 gives uniform weights (the paper's loss)."""
+    action = action.float().flatten(1)
+    starts, _ = episode_bounds(episode)
+    prev = action[torch.maximum(torch.arange(episode.shape[0]) - 1, starts)]
+    ape = (action - prev).abs().sum(-1)
+    if strength == 0 or ape.mean() == 0:
+        return torch.ones(episode.shape[0])
+    return 1.0 + strength * ape / ape.mean()
+
+
+def decision_frames(action: Tensor, episode: Tensor, dims: int = 3) -> Tensor:
+    """A mask [N]: each episode's first frame whose first ``dims`` action dims (the
+    position deltas) are not all zero, where the episode opens with a hold (in a memory
+    task the move after the cue, which the cue alone decides). Episodes that move from
+    their first frame, or never, have none."""
+    moving = action[:, :dims].abs().sum(-1) > 0
+    starts, _ = episode_bounds(episode)
+    count = torch.cumsum(moving.long(), 0)
+    before = torch.where(starts > 0, count[(starts - 1).clamp(min=0)], torch.zeros_like(count))
+    first = moving & (count - before == 1)
+    return first & (torch.arange(episode.shape[0]) > starts)
+
+
 def history_indices(episode: Tensor, frames: int) -> Tensor:
     """For each frame, its last ``frames`` frames oldest first [N, frames], repeating the
     episode's first frame before it starts (as ``CatFrames`` pads at reset)."""

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +31,7 @@ from tqdm import tqdm
 from mvla_rl.config import PolicyConfig
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.demos import DemoDataset
-from mvla_rl.data.sampling import SAMPLERS, chunk_indices, history_indices
+from mvla_rl.data.sampling import SAMPLERS, chunk_indices, history_indices, keyframe_weights
 from mvla_rl.imagination.cache import FEATURES_KEY, FRAMES_KEY
 from mvla_rl.policy import CHUNK_KEY, MemoryVLAPolicy
 from mvla_rl.training import distributed
@@ -92,6 +92,9 @@ class TrainConfig:
     batch: int = 4  # rows (groups / streams)
     window: int = 16  # frames per row
     steps: int = 2000
+    # up-weight the frames where the expert's action changes (keyframe-focused imitation,
+    # data.sampling.keyframe_weights); 0: uniform, the paper's loss
+    keyframe_weight: float = 0.0
     max_minutes: float = 0.0  # stop early when the wall-clock budget is spent (0: no budget)
     lr: float = 3e-4
     weight_decay: float = 0.01
@@ -133,9 +136,11 @@ class FrameTable:
                 "step": f["step"].contiguous().clone(),
             }
             part["text"] = f["language_instruction"].tolist()
+            self.tasks += [t for t in ds.tasks if t not in self.tasks]
+            to_table = torch.tensor([self.tasks.index(t) for t in ds.tasks])
+            part["task"] = to_table[f["task_id"].long()]
             parts.append(part)
             offset = int(part["episode"].max()) + 1
-            self.tasks += [t for t in ds.tasks if t not in self.tasks]
             self.demo_seeds |= {e["seed"] for e in ds.card["episodes"]}
         sizes = {p["image"].shape[-1] for p in parts}
         if len(sizes) > 1:
@@ -144,6 +149,7 @@ class FrameTable:
         self.action = torch.cat([p["action"] for p in parts])
         self.episode = torch.cat([p["episode"] for p in parts])
         self.step = torch.cat([p["step"] for p in parts])
+        self.task = torch.cat([p["task"] for p in parts])  # index into self.tasks [N]
         states = [p["state"] for p in parts]
         self.state = (  # robot state [N, S], or None where a dataset has none
             torch.cat([x.float() for x in states]) if all(x is not None for x in states) else None
@@ -169,8 +175,17 @@ class FrameTable:
 class BatchBuilder:
     """Frame indices [B, T] + is_init [B, T] -> the TensorDict ``policy.loss`` reads."""
 
-    def __init__(self, table: FrameTable, config: PolicyConfig, augment: FrameAugmentation | None):
+    def __init__(
+        self,
+        table: FrameTable,
+        config: PolicyConfig,
+        augment: FrameAugmentation | None,
+        keyframe_weight: float = 0.0,
+    ):
         self.table = table
+        self.weight = (
+            keyframe_weights(table.action, table.episode, keyframe_weight) if keyframe_weight else None
+        )
         self.chunk, self.pad = chunk_indices(table.episode, config.action.chunk)
         k = config.vision.history
         self.history = history_indices(table.episode, k) if k > 1 else None
@@ -197,6 +212,8 @@ class BatchBuilder:
             },
             batch_size=[b, t],
         )
+        if self.weight is not None:
+            td.set("loss_weight", self.weight[idx])
         if t_.features is not None:
             td.set(FEATURES_KEY, TensorDict({f"f{i}": f[idx] for i, f in enumerate(t_.features)}, [b, t]))
         elif self.world_model_history is not None:  # un-augmented, as the feature cache
@@ -204,6 +221,28 @@ class BatchBuilder:
         texts = [[t_.text[j] for j in row] for row in idx.tolist()]
         td.set("language_instruction", NonTensorStack.from_list(texts))
         return td
+
+
+# settings a resumed run may change: how long, where it reports, on what hardware
+_RESUMABLE = {
+    "steps",
+    "max_minutes",
+    "resume",
+    "progress",
+    "logger",
+    "device",
+    "compile",
+    "out_dir",
+    "checkpoint_every",
+    "eval_every",
+    "eval_episodes",
+    "eval_envs",
+}
+
+
+def training_identity(cfg: TrainConfig) -> dict[str, Any]:
+    """The settings a checkpoint was trained with that a resumed run must share."""
+    return {k: v for k, v in asdict(cfg).items() if k not in _RESUMABLE}
 
 
 def lr_lambda(cfg: TrainConfig):
@@ -272,7 +311,7 @@ def train(cfg: TrainConfig) -> dict:
     if policy.imagination is not None and not pcfg.imagination.trainable_world_model and cfg.feature_cache:
         table.attach_features(policy.imagination, cfg.progress)  # the frozen world model runs once per frame
     augment = FrameAugmentation(cfg.augment, table.image_size) if cfg.augment.enabled else None
-    build = BatchBuilder(table, pcfg, augment)
+    build = BatchBuilder(table, pcfg, augment, cfg.keyframe_weight)
     frames = distributed.shard(table.episode, rank, size)  # this rank's episodes (all of them alone)
     sampler = SAMPLERS[cfg.sampler](table.episode[frames], cfg.batch, cfg.window, cfg.seed + rank)
     params = [p for p in policy.parameters() if p.requires_grad]
@@ -288,8 +327,15 @@ def train(cfg: TrainConfig) -> dict:
     targets = {"model": policy, "optimizer": opt, "scheduler": sched}  # what a checkpoint restores
     if ema is not None:
         targets["ema"] = ema
+    recipe = training_identity(cfg)
     if cfg.resume and ckpt.exists():
         meta = load_checkpoint(ckpt, **targets)
+        if meta.get("recipe", recipe) != recipe:
+            changed = sorted(k for k in recipe if meta["recipe"].get(k) != recipe[k])
+            raise ValueError(
+                f"{ckpt} was trained with other settings ({', '.join(changed)}): resuming would "
+                "mix two runs; use another out_dir, or resume=false to start over"
+            )
         sampler.load_state_dict(meta["sampler"])
         start, elapsed, best, carry = meta["step"], meta["seconds"], meta["best"], meta["carry"]
         carry = TensorDict(carry, batch_size=[cfg.batch]).to(device) if carry is not None else None
@@ -311,6 +357,7 @@ def train(cfg: TrainConfig) -> dict:
             seconds=seconds,
             best=best,
             carry=carry.cpu().to_dict() if carry is not None else None,
+            recipe=recipe,
         )
 
     bar = tqdm(

@@ -17,13 +17,13 @@ presets:
     eval_episodes: 100       # per task, held-out seeds
     eval_envs: 10
     train:
-      steps: 3000
-      batch: 4
+      steps: 2500
+      batch: 8               # 64 frames a step: memory use emerges after ~80k frames per task (diagnose_fit's memory probe)
       window: 8
       lr: 5e-4
       warmup: 100
       checkpoint_every: 250
-      eval_every: 1000       # validation seeds (not the test seeds); the best checkpoint is tested
+      eval_every: 625        # validation seeds (not the test seeds); the best checkpoint is tested
       eval_episodes: 20
       overrides: {action: {chunk: 8}}   # the memory tasks' episodes are 6-16 steps long
     tables:

@@ -7,11 +7,18 @@ defaults:
 dataset: data/demo
 policy: reactive           # the preset of the fit probe (see train_imitation.py)
 overrides: {action: {chunk: 8}}
-frames: 64                 # fixed dataset frames the probe trains on (0 steps: skip the probe)
-steps: 400
+frames: 64                 # fixed dataset frames the probe trains on
+steps: 400                 # 0: skip the fit probe
 batch: 32
 lr: 5e-4
 eval_every: 100
+memory:                    # the memory probe on task's episodes (steps 0: skip)
+  episodes: 1000           # trained on (at most), before the held-out ones
+  held_out: 32             # the task's last episodes, where the decision error is measured
+  steps: 0
+  rows: 8                  # groups per batch
+  window: 8                # frames per group
+  keyframe_weight: 0
 checkpoint: null           # a trained policy to play on its own training layouts
 task: ShellGameTouch
 episodes: 20               # training layouts played, one episode each

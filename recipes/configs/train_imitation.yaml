@@ -14,6 +14,7 @@ sampler: group             # group (time-sorted frames of one episode) | stream 
 batch: 4                   # rows: groups or streams
 window: 16                 # frames per row
 steps: 2000
+keyframe_weight: 0         # up-weight frames where the expert action changes (keyframe-focused BC); 0: the paper's uniform loss
 max_minutes: 0             # wall-clock budget (0: none)
 lr: 3e-4
 weight_decay: 0.01
