@@ -15,6 +15,9 @@ held-out episodes), and then from the env's generator (``set_seed``).
 
 from __future__ import annotations
 
+import threading
+
+import mujoco
 import numpy as np
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
@@ -52,7 +55,10 @@ class MvlaEnv(EnvBase):
         super().__init__(batch_size=batch, device=device)
         model = build_model(self.task_cls.objects_xml())
         self.sims = [TaskSim(self.task_cls, model) for _ in range(num_scenes or 1)]
-        self.renderer = make_renderer(model, self.image_size)
+        self.model = model
+        # an OpenGL context serves the thread that made it current first: one renderer per
+        # calling thread (a Ray actor builds its env in one thread and steps it in another)
+        self._renderers = {threading.get_ident(): make_renderer(model, self.image_size)}
         self.wrist_camera = wrist_camera
         self.rng = np.random.default_rng(seed)
         n = len(self.sims)
@@ -89,9 +95,18 @@ class MvlaEnv(EnvBase):
         flag = Categorical(2, (*b, 1), dtype=torch.bool, device=self.device)
         self.full_done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=b)
 
+    @property
+    def renderer(self) -> mujoco.Renderer:
+        """This thread's renderer (made on its first call)."""
+        thread = threading.get_ident()
+        if thread not in self._renderers:
+            self._renderers[thread] = make_renderer(self.model, self.image_size)
+        return self._renderers[thread]
+
     def _render(self, sim: TaskSim, camera: str) -> np.ndarray:
-        self.renderer.update_scene(sim.data, camera=camera)
-        return self.renderer.render()
+        renderer = self.renderer
+        renderer.update_scene(sim.data, camera=camera)
+        return renderer.render()
 
     def _refresh(self, indices: np.ndarray) -> None:
         """Observe the scenes ``indices`` into the per-scene latest observation (render only those)."""
@@ -174,7 +189,8 @@ class MvlaEnv(EnvBase):
         self.rng = np.random.default_rng(seed)
 
     def close(self, *, raise_if_closed: bool = True) -> None:
-        if getattr(self, "renderer", None) is not None:
-            self.renderer.close()
-            self.renderer = None
+        renderers = getattr(self, "_renderers", {})
+        for thread in list(renderers):
+            if thread == threading.get_ident():  # another thread's context cannot be released here
+                renderers.pop(thread).close()
         super().close(raise_if_closed=raise_if_closed)

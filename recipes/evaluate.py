@@ -2,6 +2,7 @@
 
     python recipes/evaluate.py policy=runs/imitation/memoryvla/final tasks=[ShellGameTouch]
     python recipes/evaluate.py ... episodes=100 num_envs=10 workers=2   # MultiSyncCollector, 2 processes
+    python recipes/evaluate.py ... workers=2 backend=ray   # RayCollector (ray_address=auto: a cluster)
 
 Per task: success rate with a 95% Wilson interval and the mean final score, in a JSON
 file; mp4 videos of the first ``video_episodes`` episodes of scene 0; for policies with
@@ -42,7 +43,12 @@ def main(cfg: DictConfig) -> None:
     policy.record_memory_attention(cfg.figure and policy.memory is not None)
     out = Path(cfg.out_dir)
     ecfg = EvalConfig(
-        episodes=cfg.episodes, num_envs=cfg.num_envs, workers=cfg.workers, video_episodes=cfg.video_episodes
+        episodes=cfg.episodes,
+        num_envs=cfg.num_envs,
+        workers=cfg.workers,
+        backend=cfg.backend,
+        ray_address=cfg.ray_address,
+        video_episodes=cfg.video_episodes,
     )
     report = {"policy": str(policy_dir), "episodes_per_task": cfg.episodes, "tasks": {}}
     exclude = demo_seeds(policy_dir)

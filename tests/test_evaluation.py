@@ -46,6 +46,17 @@ def test_two_worker_processes_play_the_same_episodes():
     assert key(one) == key(two)
 
 
+def test_ray_workers_play_the_same_episodes():
+    pytest.importorskip("ray")
+    expert = envs.make_expert("ShellGameTouch")
+    one = evaluate_policy(expert, "ShellGameTouch", EvalConfig(episodes=8, num_envs=4), image_size=32)
+    ray = evaluate_policy(
+        expert, "ShellGameTouch", EvalConfig(episodes=8, num_envs=4, workers=2, backend="ray"), image_size=32
+    )
+    key = lambda r: [(e.seed, e.success, e.length) for e in r["results"]]  # noqa: E731
+    assert key(one) == key(ray)  # scene by scene, in order
+
+
 def test_demo_seeds_are_refused_as_test_seeds():
     clash = {episode_seed(7, "ShellGameTouch", 3)}
     with pytest.raises(ValueError, match="demo seeds"):

@@ -4,7 +4,9 @@ Scene ``i`` of ``num_envs`` plays the held-out seeds ``seeds[i::num_envs]`` in o
 (auto-reset by the collector) and the first ``episodes / num_envs`` episodes of every
 scene are counted, so the set of episodes is fixed by the seeds, not by which episodes
 happen to end first. ``workers = 0`` steps all scenes in this process with a
-``Collector``; ``workers >= 2`` splits them over processes with a ``MultiSyncCollector``.
+``Collector``; ``workers >= 2`` splits them over processes with a ``MultiSyncCollector``,
+or with ``backend="ray"`` over Ray actors with TorchRL's ``RayCollector`` (local or, with
+``ray_address``, on a running Ray cluster of several machines).
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ class EvalConfig:
     episodes: int = 100
     num_envs: int = 10
     workers: int = 0
+    backend: str = "processes"  # processes (MultiSyncCollector) | ray (RayCollector), for workers >= 2
+    ray_address: str | None = None  # a Ray cluster to join ("auto", "ray://host:10001"); None: a local one
     seed: int = HELD_OUT_SEED
     video_episodes: int = 1  # episodes of scene 0 whose frames are kept for videos
     frames_per_batch: int = 0  # 0: num_envs * 16
@@ -96,11 +100,17 @@ def make_collector(
     frames_per_batch: int,
     total_frames: int,
     threads: int | None = None,
+    backend: str = "processes",
+    ray_address: str | None = None,
 ):
-    """A ``Collector`` over ``num_envs`` scenes in this process (``workers`` < 2), or a
-    ``MultiSyncCollector`` over ``workers`` processes of ``num_envs / workers`` scenes
-    each (``threads`` torch threads per worker). Scene ``i`` plays ``seeds[i::num_envs]``;
+    """A ``Collector`` over ``num_envs`` scenes in this process (``workers`` < 2), or over
+    ``workers`` workers of ``num_envs / workers`` scenes each: a ``MultiSyncCollector`` of
+    processes (``threads`` torch threads per worker) or, ``backend="ray"``, a synchronous
+    ``RayCollector`` of Ray actors (one CPU each). Either way a batch holds the scenes in
+    order, worker ``w``'s after worker ``w - 1``'s. Scene ``i`` plays ``seeds[i::num_envs]``;
     a ``MemoryVLAPolicy``'s env transforms are added to every env."""
+    if backend not in ("processes", "ray"):
+        raise ValueError(f"unknown collector backend {backend!r}: use 'processes' or 'ray'")
     transforms = None
     if isinstance(policy, MemoryVLAPolicy):
         transforms = functools.partial(policy_transforms, policy.config)
@@ -129,6 +139,8 @@ def make_collector(
         )
         for w in range(workers)
     ]
+    if backend == "ray":
+        return _ray_collector(factories, policy, frames_per_batch, total_frames, ray_address)
     return MultiSyncCollector(
         factories,
         policy,
@@ -137,6 +149,26 @@ def make_collector(
         cat_results=0,
         num_sub_threads=threads or 1,
         auto_register_policy_transforms=False,
+    )
+
+
+def _ray_collector(factories, policy, frames_per_batch: int, total_frames: int, address: str | None):
+    try:
+        import ray
+        from torchrl.collectors.distributed import RayCollector
+    except ImportError as e:
+        raise ImportError("backend='ray' needs Ray: pip install -e .[ray]") from e
+    init = {"address": address} if address else {"num_cpus": len(factories), "include_dashboard": False}
+    if not ray.is_initialized():
+        ray.init(**init, log_to_driver=False)
+    return RayCollector(
+        factories,
+        policy,
+        frames_per_batch=frames_per_batch,
+        total_frames=total_frames,
+        sync=True,  # one batch from every worker per iteration, stacked in worker order
+        remote_configs={"num_cpus": 1},
+        collector_kwargs={"auto_register_policy_transforms": False},
     )
 
 
@@ -160,7 +192,18 @@ def evaluate_policy(
     total = -(-cfg.num_envs * (per_scene * max_steps + 1) // frames_per_batch) * frames_per_batch
     policy.eval()
     start = time.perf_counter()
-    collector = make_collector(policy, task, cfg.num_envs, cfg.workers, seeds, size, frames_per_batch, total)
+    collector = make_collector(
+        policy,
+        task,
+        cfg.num_envs,
+        cfg.workers,
+        seeds,
+        size,
+        frames_per_batch,
+        total,
+        backend=cfg.backend,
+        ray_address=cfg.ray_address,
+    )
     results: list[list[EpisodeResult]] = [[] for _ in range(cfg.num_envs)]
     lengths = np.zeros(cfg.num_envs, int)
     video: list[np.ndarray] = []

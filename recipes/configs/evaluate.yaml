@@ -9,6 +9,8 @@ tasks: [ShellGameTouch]
 episodes: 100              # per task, on held-out seeds
 num_envs: 10               # scenes stepped together
 workers: 0                 # 0: one process (Collector); >= 2: MultiSyncCollector over that many processes
+backend: processes         # processes | ray (TorchRL RayCollector, workers >= 2)
+ray_address: null          # ray: join a running cluster (auto, ray://host:10001); null starts a local one
 video_episodes: 1
 figure: true               # the memory-attention figure (policies with memory)
 seed: 0                    # the policy's sampling seed
