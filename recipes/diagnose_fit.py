@@ -1,7 +1,8 @@
-"""Does a policy fit its demonstrations? Two probes, for when held-out success is low.
+"""Does a policy fit its demonstrations? Three probes, for when held-out success is low.
 
     python recipes/diagnose_fit.py dataset=runs/benchmark/cpu/demos_main_32px policy=reactive
     python recipes/diagnose_fit.py ... checkpoint=runs/benchmark/cpu/main/reactive/best
+    python recipes/diagnose_fit.py ... steps=0 policy=memoryvla memory.steps=1200   # the memory probe
 
 ``fit``: a fresh policy of the preset trained on ``frames`` fixed dataset frames; every
 ``eval_every`` steps, the mean absolute error of its first predicted action (position
