@@ -70,7 +70,11 @@ def markdown(results: dict, tasks: list[str]) -> str:
     lines = [head, "|" + "---|" * (len(tasks) + 3)]
     for name, m in results["methods"].items():
         rates = [m["tasks"][t]["success"] for t in tasks]
-        cells = [f"{100 * r:.0f}" for r in rates]
+        cells = [
+            f"{100 * m['tasks'][t]['success']:.0f} [{100 * m['tasks'][t]['ci95'][0]:.0f}, "
+            f"{100 * m['tasks'][t]['ci95'][1]:.0f}]"
+            for t in tasks
+        ]
         lines.append(
             f"| {name} | "
             + " | ".join(cells)
@@ -174,6 +178,11 @@ def main(cfg: DictConfig) -> None:
         results["methods"][name] = row
         results["commit"] = commit()
         write_json(out_json, results)
+    order = [n for n in table.methods if n in results["methods"]]  # the preset's order, then any others
+    results["methods"] = {
+        n: results["methods"][n] for n in order + sorted(set(results["methods"]) - set(order))
+    }
+    write_json(out_json, results)
     Path(out_json.with_suffix(".md")).write_text(markdown(results, tasks))
     bar_chart(results, tasks, out_json.with_suffix(".png"))
     print(markdown(results, tasks))
