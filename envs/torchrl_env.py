@@ -55,7 +55,6 @@ class MvlaEnv(EnvBase):
         super().__init__(batch_size=batch, device=device)
         model = build_model(self.task_cls.objects_xml())
         self.sims = [TaskSim(self.task_cls, model) for _ in range(num_scenes or 1)]
-        self.model = model
         # an OpenGL context serves the thread that made it current first: one renderer per
         # calling thread (a Ray actor builds its env in one thread and steps it in another)
         self._renderers = {threading.get_ident(): make_renderer(model, self.image_size)}
@@ -100,7 +99,7 @@ class MvlaEnv(EnvBase):
         """This thread's renderer (made on its first call)."""
         thread = threading.get_ident()
         if thread not in self._renderers:
-            self._renderers[thread] = make_renderer(self.model, self.image_size)
+            self._renderers[thread] = make_renderer(self.sims[0].model, self.image_size)
         return self._renderers[thread]
 
     def _render(self, sim: TaskSim, camera: str) -> np.ndarray:
@@ -189,8 +188,8 @@ class MvlaEnv(EnvBase):
         self.rng = np.random.default_rng(seed)
 
     def close(self, *, raise_if_closed: bool = True) -> None:
-        renderers = getattr(self, "_renderers", {})
-        for thread in list(renderers):
-            if thread == threading.get_ident():  # another thread's context cannot be released here
-                renderers.pop(thread).close()
+        # this thread's renderer only: another thread's context cannot be released here
+        renderer = getattr(self, "_renderers", {}).pop(threading.get_ident(), None)
+        if renderer is not None:
+            renderer.close()
         super().close(raise_if_closed=raise_if_closed)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import mvla_rl  # noqa: F401  (first: it sets MUJOCO_GL before torchrl imports mujoco)
@@ -34,11 +35,12 @@ import mvla_rl  # noqa: F401  (first: it sets MUJOCO_GL before torchrl imports m
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
 from torch import Tensor
 
 from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data.atomic import write_json
-from mvla_rl.data.sampling import GroupSampler, decision_frames
+from mvla_rl.data.sampling import GroupSampler, decision_frames, episode_bounds
 from mvla_rl.evaluation.rollout import make_eval_env
 from mvla_rl.policy import CHUNK_KEY
 from mvla_rl.training.imitation import BatchBuilder, FrameTable, policy_for
@@ -53,6 +55,36 @@ def first_action_error(policy: MemoryVLAPolicy, batch) -> list[float]:
     return (pred - true).abs().mean(0).tolist()
 
 
+def train_and_measure(
+    policy: MemoryVLAPolicy,
+    batch: Callable[[], TensorDict],
+    measure: Callable[[], list[float]],
+    steps: int,
+    cfg: DictConfig,
+    probe: str,
+    what: str,
+) -> list[dict]:
+    """AdamW at ``cfg.lr`` (grad clip 1.0) on ``batch()`` for ``steps``; every
+    ``cfg.eval_every`` steps the position-dim MAE ``measure()`` gives, printed and kept."""
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr)
+    curve, t0 = [], time.perf_counter()
+    for step in range(1, steps + 1):
+        policy.train()
+        loss, _ = policy.loss(batch())
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        opt.step()
+        if step % cfg.eval_every == 0:
+            err = measure()
+            curve.append({"step": step, "loss": loss.item(), "mae": err})
+            print(
+                f"{probe} step {step:5d}  loss {loss.item():.4f}  {what} MAE (x, y, z) "
+                f"{[round(e, 3) for e in err]}  ({time.perf_counter() - t0:.0f} s)"
+            )
+    return curve
+
+
 def fit_probe(cfg: DictConfig, table: FrameTable) -> dict:
     torch.manual_seed(cfg.seed)
     policy = policy_for(table, cfg.policy, OmegaConf.to_container(cfg.overrides, resolve=True))
@@ -62,24 +94,15 @@ def fit_probe(cfg: DictConfig, table: FrameTable) -> dict:
     rows = build(frames[:, None], torch.ones(len(frames), 1, dtype=torch.bool))
     true = rows[CHUNK_KEY][:, 0, 0, :3]
     baseline = (true - true.mean(0)).abs().mean(0).tolist()
-    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr)
-    curve, t0 = [], time.perf_counter()
-    for step in range(1, cfg.steps + 1):
-        policy.train()
+
+    def batch() -> TensorDict:
         pick = frames[torch.randint(0, len(frames), (cfg.batch,))]
-        loss, _ = policy.loss(build(pick[:, None], torch.ones(cfg.batch, 1, dtype=torch.bool)))
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
-        opt.step()
-        if step % cfg.eval_every == 0:
-            err = first_action_error(policy, rows)
-            curve.append({"step": step, "loss": loss.item(), "mae": err})
-            print(
-                f"fit step {step:5d}  loss {loss.item():.4f}  first-action MAE (x, y, z) "
-                f"{[round(e, 3) for e in err]}  mean-action MAE {[round(b, 3) for b in baseline]}  "
-                f"({time.perf_counter() - t0:.0f} s)"
-            )
+        return build(pick[:, None], torch.ones(cfg.batch, 1, dtype=torch.bool))
+
+    curve = train_and_measure(
+        policy, batch, lambda: first_action_error(policy, rows), cfg.steps, cfg, "fit", "first-action"
+    )
+    print(f"mean-action MAE (x, y, z) {[round(b, 3) for b in baseline]}")
     return {
         "frames": cfg.frames,
         "batch": cfg.batch,
@@ -89,20 +112,18 @@ def fit_probe(cfg: DictConfig, table: FrameTable) -> dict:
     }
 
 
-def decision_error(
-    policy: MemoryVLAPolicy, build: BatchBuilder, episodes: Tensor, decision: Tensor
-) -> list[float]:
+def decision_error(policy: MemoryVLAPolicy, build: BatchBuilder, decision: Tensor) -> list[float]:
     """MAE of the first predicted action's position dims at the decision frames, each
     episode replayed from its start in step mode with its memory carried."""
-    starts = torch.stack([torch.nonzero(build.table.episode == e)[0, 0] for e in episodes.tolist()])
+    starts = episode_bounds(build.table.episode)[0][decision]
     span = int((decision - starts).max()) + 1
     idx = starts[:, None] + torch.arange(span)
     idx = torch.minimum(idx, decision[:, None])  # rows past their decision repeat it (unread)
     is_init = torch.zeros_like(idx, dtype=torch.bool)
     is_init[:, 0] = True
     rows = build(idx, is_init)
-    state = policy.initial_state((len(episodes),))
-    pred = torch.empty(len(episodes), 3)
+    state = policy.initial_state((len(decision),))
+    pred = torch.empty(len(decision), 3)
     policy.eval()
     with torch.no_grad():
         for t in range(span):
@@ -127,7 +148,7 @@ def memory_probe(cfg: DictConfig, table: FrameTable) -> dict:
             f"{len(ids)} episodes of {cfg.task} open with a hold: too few for memory.held_out={m.held_out}"
         )
     train_ids = ids[: len(ids) - m.held_out][: m.episodes]
-    test_ids, test_decision = ids[len(ids) - m.held_out :], decision[len(ids) - m.held_out :]
+    test_decision = decision[len(ids) - m.held_out :]
     policy = policy_for(table, cfg.policy, OmegaConf.to_container(cfg.overrides, resolve=True))
     policy.seed = cfg.seed
     build = BatchBuilder(table, policy.config, None, m.keyframe_weight)
@@ -135,28 +156,25 @@ def memory_probe(cfg: DictConfig, table: FrameTable) -> dict:
     sampler = GroupSampler(table.episode[frames], m.rows, m.window, cfg.seed)
     true = table.action[test_decision, :3]
     baseline = (true - true.median(0).values).abs().mean(0).tolist()
-    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr)
-    curve, t0 = [], time.perf_counter()
-    for step in range(1, m.steps + 1):
-        policy.train()
+
+    def batch() -> TensorDict:
         idx, is_init = sampler.sample()
-        loss, _ = policy.loss(build(frames[idx], is_init))
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
-        opt.step()
-        if step % cfg.eval_every == 0:
-            err = decision_error(policy, build, test_ids, test_decision)
-            curve.append({"step": step, "loss": loss.item(), "mae": err})
-            print(
-                f"memory step {step:5d}  loss {loss.item():.4f}  held-out decision-frame MAE (x, y, z) "
-                f"{[round(e, 3) for e in err]}  median-action MAE {[round(b, 3) for b in baseline]}  "
-                f"({time.perf_counter() - t0:.0f} s)"
-            )
+        return build(frames[idx], is_init)
+
+    curve = train_and_measure(
+        policy,
+        batch,
+        lambda: decision_error(policy, build, test_decision),
+        m.steps,
+        cfg,
+        "memory",
+        "held-out decision-frame",
+    )
+    print(f"median-action MAE (x, y, z) {[round(b, 3) for b in baseline]}")
     return {
         "task": cfg.task,
         "train_episodes": len(train_ids),
-        "held_out_episodes": len(test_ids),
+        "held_out_episodes": len(test_decision),
         "keyframe_weight": m.keyframe_weight,
         "median_action_mae": baseline,
         "curve": curve,
