@@ -7,7 +7,9 @@ evaluate on held-out seeds, write results JSON, a markdown table and a bar chart
 
 Resumable: a method already in the results file (for this preset, trained with the same
 recipe) is kept, and training inside a method resumes from its checkpoint. Each method is trained
-jointly on all the preset's tasks (one policy per method).
+jointly on all the preset's tasks (one policy per method). MemoryVLA++ methods first adapt
+the world model on the same demos (once per table, ``<runs>/<table>/world_model``; the
+preset's ``world_model`` settings), then train with it frozen.
 """
 
 from __future__ import annotations
@@ -22,8 +24,10 @@ from omegaconf import DictConfig, OmegaConf
 from mvla_rl.data import DemoConfig, DemoDataset, collect_demos
 from mvla_rl.data.atomic import write_json
 from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
+from mvla_rl.imagination.world_model import WorldModelConfig
 from mvla_rl.training.augment import AugmentConfig
 from mvla_rl.training.imitation import TrainConfig, train
+from mvla_rl.training.world_model import WorldModelTrainConfig, adapt_world_model
 
 
 def commit() -> str:
@@ -110,6 +114,17 @@ def bar_chart(results: dict, tasks: list[str], path: Path) -> None:
     tmp.replace(path)
 
 
+def world_model_for(data: Path, out: Path, preset: DictConfig, progress: bool) -> None:
+    """Adapt (or resume) the world model on the table's demos into ``out``."""
+    spec = OmegaConf.to_container(preset.get("world_model", {}), resolve=True)
+    model = WorldModelConfig(**spec.pop("model", {}))
+    metrics = adapt_world_model(
+        WorldModelTrainConfig(dataset=str(data), out_dir=str(out), progress=progress, model=model, **spec)
+    )
+    one, copy = metrics["world_model_1_step"], metrics["copy_current_frame"]
+    print(f"world model: PSNR {one['psnr']:.2f} dB (copy the frame: {copy['psnr']:.2f}), {out}", flush=True)
+
+
 @hydra.main(config_path="configs", config_name="benchmark", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     p = cfg.presets[cfg.preset]
@@ -138,6 +153,9 @@ def main(cfg: DictConfig) -> None:
     for name, spec in OmegaConf.to_container(table.methods, resolve=True).items():
         run = {**base, **{k: v for k, v in spec.items() if k != "overrides"}}
         run["overrides"] = merge(base.get("overrides", {}), spec.get("overrides", {}))
+        adapt = run.get("policy") == "memoryvla_pp" and not run.get("world_model")
+        if adapt:  # adapted on this table's demos before the method trains
+            run["world_model"] = str(root / cfg.table / "world_model" / "checkpoint.pt")
         recipe = spec if spec.get("kind") == "sb3_ppo" else run
         kept = results["methods"].get(name)
         if kept and set(kept["tasks"]) >= set(tasks) and kept.get("recipe") == recipe:
@@ -150,6 +168,8 @@ def main(cfg: DictConfig) -> None:
             results["commit"] = commit()
             write_json(out_json, results)
             continue
+        if adapt:
+            world_model_for(data, Path(run["world_model"]).parent, p, cfg.progress)
         tcfg = TrainConfig(
             datasets=[str(data)],
             out_dir=str(root / cfg.table / name),

@@ -34,6 +34,22 @@ def test_losses_train_and_imagination_has_the_right_shape():
     assert frames.shape == (2, 3, 3, 32, 32) and 0 <= frames.min() and frames.max() <= 1
 
 
+def test_imagination_is_the_current_frame_plus_the_decoded_change():
+    wm = _model().eval()
+    frames = _frames(2, 2)
+    with torch.no_grad():
+        torch.nn.init.zeros_(wm.unet.conv_out.weight)
+        torch.nn.init.zeros_(wm.unet.conv_out.bias)
+        still = wm.imagine(frames, ["a", "b"], steps=1)  # predicts no change: the current frame, exactly
+        current = frames[:, -1].float() / 255
+        torch.testing.assert_close(still, current[:, None].expand_as(still))
+        torch.nn.init.constant_(wm.unet.conv_out.bias, 0.5)
+        z = wm.encode(frames[:, -1])[:, None]
+        change = torch.full((2, 3, *z.shape[2:]), 0.5)
+        expected = (current[:, None] + wm.decode(z + change) - wm.decode(z)).clamp(0, 1)
+        torch.testing.assert_close(wm.imagine(frames, ["a", "b"], steps=1), expected)
+
+
 def test_features_are_multiscale_and_fixed_by_the_noise_seed():
     wm = _model().eval()
     current = _frames(2, 2)

@@ -8,7 +8,12 @@ of the current frame and of the ``past_frames`` before it are concatenated on ch
 to every noisy future latent (SVD's image conditioning, widened: one frame does not show
 which way or how fast things move, two do);
 the instruction, embedded byte by byte and averaged, is the cross-attention context.
-It predicts x0 (the paper adapts the world model with an x0-reconstruction loss).
+It predicts x0 (the paper adapts the world model with an x0-reconstruction loss) of the
+*change* of the latents from the current frame's, and an imagined frame is the current
+frame plus the decoded change: predicting no change reproduces the current frame
+exactly, so what the UNet learns is motion, and the autoencoder's reconstruction error
+cancels where nothing moves (decoding the future latents directly lost 0.3 dB PSNR to
+the copy-the-frame baseline on the moving-object tasks, mostly in the static scene).
 
 ``features()`` runs partial denoising (1, 3 or 5 steps from seeded noise) and returns
 the multi-scale intermediate UNet features (mid block and every up block, read with
@@ -116,6 +121,10 @@ class LatentVideoWorldModel(nn.Module):
             )
         return self.encode(frames).flatten(1, 2)
 
+    def _current(self, zc: Tensor) -> Tensor:
+        """The current frame's latents [B, C, h, w] from the stacked conditioning."""
+        return zc[:, -self.cfg.latent_channels :]
+
     def _unet(self, noisy: Tensor, tau: Tensor, zc: Tensor, context: Tensor) -> Tensor:
         cond = zc[:, None].expand(-1, noisy.shape[1], -1, -1, -1)
         ids = torch.zeros(noisy.shape[0], 3, device=noisy.device)
@@ -133,7 +142,8 @@ class LatentVideoWorldModel(nn.Module):
         """x0-reconstruction loss: frames uint8 [B, P+1, 3, H, W] (see ``condition``), future
         uint8 [B, K, 3, H, W]."""
         with torch.no_grad():
-            z0, zc = self.encode(future), self.condition(frames)
+            zc = self.condition(frames)
+            z0 = self.encode(future) - self._current(zc)[:, None]
         noise = torch.randn_like(z0)
         tau = torch.randint(0, self.cfg.train_steps, (z0.shape[0],), device=z0.device)
         noisy = self.scheduler.add_noise(z0, noise, tau)
@@ -147,9 +157,11 @@ class LatentVideoWorldModel(nn.Module):
         steps: int,
         generator: torch.Generator | None,
         shared_noise: bool = False,
-    ) -> Tensor:
-        """``shared_noise``: one noise sample for every row, so that a frame's result does not
-        depend on the batch it is in (what makes imagination features cacheable)."""
+    ) -> tuple[Tensor, Tensor]:
+        """The predicted latent change of the K future frames [B, K, C, h, w] and the
+        conditioning latents. ``shared_noise``: one noise sample for every row, so that a
+        frame's result does not depend on the batch it is in (what makes imagination
+        features cacheable)."""
         zc, ctx = self.condition(frames), self.context(instructions)
         b = zc.shape[0]
         shape = (1 if shared_noise else b, self.cfg.horizon, self.cfg.latent_channels, *zc.shape[-2:])
@@ -159,7 +171,7 @@ class LatentVideoWorldModel(nn.Module):
         for tau in self.sampler.timesteps:
             x0 = self._unet(x, torch.full((b,), int(tau), device=x.device), zc, ctx)
             x = self.sampler.step(x0, tau, x, eta=0.0).prev_sample
-        return x0
+        return x0, zc
 
     @torch.no_grad()
     def imagine(
@@ -170,8 +182,12 @@ class LatentVideoWorldModel(nn.Module):
         generator: torch.Generator | None = None,
     ) -> Tensor:
         """Imagined future frames float [B, K, 3, H, W] in [0, 1] after ``steps`` denoising
-        steps, from the last frames uint8 [B, P+1, 3, H, W]."""
-        return self.decode(self._denoise(frames, instructions, steps, generator))
+        steps, from the last frames uint8 [B, P+1, 3, H, W]: the current frame plus the
+        decoded change, decode(z + dz) - decode(z)."""
+        change, zc = self._denoise(frames, instructions, steps, generator)
+        z = self._current(zc)[:, None]
+        moved = self.decode(z + change) - self.decode(z)
+        return (frames[:, -1:].float() / 255 + moved).clamp(0, 1)
 
     def features(
         self,

@@ -27,13 +27,16 @@ def save_checkpoint(path: str | Path, **state: Any) -> Path:
     return path
 
 
-def load_checkpoint(path: str | Path, **targets: Any) -> dict[str, Any]:
+def load_checkpoint(path: str | Path, recipe: dict[str, Any] | None = None, **targets: Any) -> dict[str, Any]:
     """Load into ``targets`` (modules / optimisers by name) and restore the RNG; returns the
-    other stored values. A truncated or foreign file is a clear error."""
+    other stored values. A truncated or foreign file is a clear error, and so is one saved
+    with another ``recipe`` (the settings a resumed run must share; see ``check_recipe``)."""
     try:
         data = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:  # torch raises several types for a damaged file
         raise ValueError(f"checkpoint {path} is corrupt: {e}") from e
+    if recipe is not None:
+        check_recipe(path, data.get("recipe", recipe), recipe)
     missing = [k for k in targets if k not in data]
     if missing:
         raise ValueError(f"checkpoint {path} has no {missing}")
@@ -43,3 +46,26 @@ def load_checkpoint(path: str | Path, **targets: Any) -> dict[str, Any]:
     torch.set_rng_state(rng["torch"])
     np.random.set_state(rng["numpy"])
     return data
+
+
+def check_recipe(path: str | Path, stored: dict[str, Any], recipe: dict[str, Any]) -> None:
+    """Refuse to resume a checkpoint trained with other settings (naming them)."""
+    if stored != recipe:
+        changed = sorted(k for k in recipe if stored.get(k) != recipe[k])
+        raise ValueError(
+            f"{path} was trained with other settings ({', '.join(changed)}): resuming would "
+            "mix two runs; use another out_dir, or resume=false to start over"
+        )
+
+
+def make_logger(kind: str, out: Path, name: str):
+    """A TorchRL logger writing under ``out``: ``csv`` or ``tensorboard``."""
+    from torchrl.record.loggers import CSVLogger
+
+    if kind == "csv":
+        return CSVLogger(exp_name=name, log_dir=str(out))
+    if kind == "tensorboard":
+        from torchrl.record.loggers import TensorboardLogger
+
+        return TensorboardLogger(exp_name=name, log_dir=str(out))
+    raise ValueError(f"unknown logger {kind!r}: use 'csv' or 'tensorboard'")

@@ -42,12 +42,15 @@ def setup(device: torch.device) -> tuple[int, int]:
     return rank, size
 
 
-def wrap(loss: ImitationLoss, device: torch.device) -> nn.Module:
-    """DDP around the loss module when running with several ranks, else the module itself."""
+def wrap(loss: nn.Module, device: torch.device, find_unused_parameters: bool = False) -> nn.Module:
+    """DDP around the loss module when running with several ranks, else the module itself.
+    ``find_unused_parameters``: for losses that use a part of the model only in some steps."""
     if not (dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
         return loss
     ids = [device.index or 0] if device.type == "cuda" else None
-    return nn.parallel.DistributedDataParallel(loss, device_ids=ids)
+    return nn.parallel.DistributedDataParallel(
+        loss, device_ids=ids, find_unused_parameters=find_unused_parameters
+    )
 
 
 def shard(episode: Tensor, rank: int, size: int) -> Tensor:

@@ -36,7 +36,7 @@ from mvla_rl.imagination.cache import FEATURES_KEY, FRAMES_KEY
 from mvla_rl.policy import CHUNK_KEY, MemoryVLAPolicy
 from mvla_rl.training import distributed
 from mvla_rl.training.augment import AugmentConfig, FrameAugmentation
-from mvla_rl.training.checkpoint import load_checkpoint, save_checkpoint
+from mvla_rl.training.checkpoint import load_checkpoint, make_logger, save_checkpoint
 from mvla_rl.training.distributed import ImitationLoss
 
 VALIDATION_SEED = 2_000_003  # periodic evaluation during training; the final test uses another seed
@@ -259,18 +259,6 @@ def lr_lambda(cfg: TrainConfig):
     return factor
 
 
-def _logger(cfg: TrainConfig, out: Path):
-    from torchrl.record.loggers import CSVLogger
-
-    if cfg.logger == "csv":
-        return CSVLogger(exp_name="imitation", log_dir=str(out))
-    if cfg.logger == "tensorboard":
-        from torchrl.record.loggers import TensorboardLogger
-
-        return TensorboardLogger(exp_name="imitation", log_dir=str(out))
-    raise ValueError(f"unknown logger {cfg.logger!r}: use 'csv' or 'tensorboard'")
-
-
 def validate(policy: MemoryVLAPolicy, tasks: list[str], cfg: TrainConfig, demo_seeds: set[int]) -> float:
     """Mean success over ``tasks`` on validation seeds (for the best checkpoint)."""
     from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
@@ -329,13 +317,7 @@ def train(cfg: TrainConfig) -> dict:
         targets["ema"] = ema
     recipe = training_identity(cfg)
     if cfg.resume and ckpt.exists():
-        meta = load_checkpoint(ckpt, **targets)
-        if meta.get("recipe", recipe) != recipe:
-            changed = sorted(k for k in recipe if meta["recipe"].get(k) != recipe[k])
-            raise ValueError(
-                f"{ckpt} was trained with other settings ({', '.join(changed)}): resuming would "
-                "mix two runs; use another out_dir, or resume=false to start over"
-            )
+        meta = load_checkpoint(ckpt, recipe, **targets)
         sampler.load_state_dict(meta["sampler"])
         start, elapsed, best, carry = meta["step"], meta["seconds"], meta["best"], meta["carry"]
         carry = TensorDict(carry, batch_size=[cfg.batch]).to(device) if carry is not None else None
@@ -345,7 +327,7 @@ def train(cfg: TrainConfig) -> dict:
         policy.encoder.compile()
         policy.expert.compile()
     loss_fn = distributed.wrap(ImitationLoss(policy), device)
-    logger = _logger(cfg, out) if rank == 0 else None
+    logger = make_logger(cfg.logger, out, "imitation") if rank == 0 else None
     final_policy = ema.module if ema is not None else policy
 
     def save(step: int, seconds: float) -> None:

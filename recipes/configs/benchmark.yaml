@@ -26,6 +26,7 @@ presets:
       eval_every: 625        # validation seeds (not the test seeds); the best checkpoint is tested
       eval_episodes: 20
       overrides: {action: {chunk: 8}}   # the memory tasks' episodes are 6-16 steps long
+    world_model: {steps: 600}  # fields of WorldModelTrainConfig, for the MemoryVLA++ methods
     tables:
       main:
         tasks: [ShellGameTouch, RememberColor3]
@@ -36,6 +37,11 @@ presets:
           framestack4: {policy: framestack4}
           sb3_ppo: {kind: sb3_ppo, minutes: 10}   # per task, reward-trained, no demos
           framestack8: {policy: framestack8}
+      imagination:           # MemoryVLA++ vs MemoryVLA on the moving-object tasks
+        tasks: [InterceptMedium, ConveyorPickMid]
+        methods:
+          memoryvla: {policy: memoryvla}
+          memoryvla_pp: {policy: memoryvla_pp}   # world model adapted first on the same demos
       ablations:
         tasks: [ShellGameTouch, RememberColor3]
         methods:
@@ -54,6 +60,7 @@ presets:
     eval_envs: 20
     train: {steps: 20000, batch: 32, window: 16, lr: 3e-4, warmup: 500, checkpoint_every: 1000,
             eval_every: 5000, eval_episodes: 20}
+    world_model: {steps: 3000, batch: 32}
     tables:
       main:
         tasks: [ShellGameTouch, RememberColor3, RememberColor5, RememberColor9, PushButtonsInOrder,

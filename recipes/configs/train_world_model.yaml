@@ -1,16 +1,24 @@
 # Adapt the world model on demonstrations: python recipes/train_world_model.py dataset=data/demos/...
+# Fields of mvla_rl.training.world_model.WorldModelTrainConfig.
 defaults:
   - _self_
   - override hydra/job_logging: disabled
   - override hydra/hydra_logging: disabled
 
 dataset: data/demo
-horizon: 4
-past_frames: 1          # frames before the current one it reads (0: the current frame alone)
+model:                  # mvla_rl.imagination.world_model.WorldModelConfig; image_size is the dataset's
+  horizon: 4            # K imagined frames
+  past_frames: 1        # frames before the current one it reads (0: the current frame alone)
+  latent_channels: 4    # the sizes must match the policy's ImaginationConfig to load into MemoryVLA++
+  vae_channels: [16, 32, 32, 32]
+  unet_channels: [32, 64]
+  text_width: 64
+  max_prompt_bytes: 96
+  train_steps: 100      # diffusion steps of the noise schedule
 stride: 1
 steps: 600
 vae_steps: 200          # autoencoder first, then the video UNet on its latents (with the VAE loss kept)
-batch: 16
+batch: 16               # per rank
 lr: 1e-3
 seed: 0
 held_out_every: 5       # episodes whose id % held_out_every == 0 are held out for the metrics
@@ -18,6 +26,8 @@ eval_clips: 24
 eval_steps_full: 10     # "full" denoising for the figure and metrics (1 step is the policy's)
 checkpoint_every: 100
 resume: true
+progress: true
+logger: csv             # csv | tensorboard
 out_dir: runs/world_model
 
 hydra:

@@ -1,0 +1,211 @@
+"""Adapting the latent video world model on demonstrations (the loop ``train_world_model.py`` runs).
+
+One step: a batch of training clips (a frame, its ``past_frames`` before it, its next K
+frames every ``stride`` steps); the autoencoder's reconstruction loss on the current and
+future frames, and after ``vae_steps`` also the UNet's x0-reconstruction loss on their
+latents (the autoencoder first, so that the UNet learns on latents that mean something).
+
+Held-out clips (episode id % ``held_out_every`` == 0) give PSNR, SSIM and optical-flow
+end-point error of the imagined futures with 1 and with full denoising, beside the
+"copy the current frame" baseline, and a figure of true vs imagined futures (paper
+Fig. 11). ``checkpoint.pt`` (atomic) holds the weights, optimiser, step and RNG: a
+rerun resumes exactly and refuses other settings. Under ``torchrun`` each rank trains
+on its own shard of the training episodes and DDP averages the gradients.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from tqdm import tqdm
+
+from mvla_rl.data.atomic import write_json
+from mvla_rl.data.demos import DemoDataset
+from mvla_rl.data.sampling import history_indices
+from mvla_rl.evaluation.video import write_png
+from mvla_rl.imagination.metrics import flow_epe, future_clips, mse, psnr_of_mse, ssim
+from mvla_rl.imagination.world_model import LatentVideoWorldModel, WorldModelConfig
+from mvla_rl.training import distributed
+from mvla_rl.training.checkpoint import load_checkpoint, make_logger, save_checkpoint
+
+
+@dataclass
+class WorldModelTrainConfig:
+    dataset: str = "data/demo"
+    model: WorldModelConfig = field(default_factory=WorldModelConfig)  # image_size: the dataset's
+    stride: int = 1  # steps between imagined frames
+    steps: int = 600
+    vae_steps: int = 200  # autoencoder alone first, then the UNet too (the autoencoder loss kept)
+    batch: int = 16  # clips per step and rank
+    lr: float = 1e-3
+    seed: int = 0
+    held_out_every: int = 5  # episodes whose id % held_out_every == 0 are held out for the metrics
+    eval_clips: int = 24
+    eval_steps_full: int = 10  # "full" denoising for the metrics and figure (1 step is the policy's)
+    checkpoint_every: int = 100
+    resume: bool = True
+    progress: bool = True
+    logger: str = "csv"  # csv | tensorboard
+    out_dir: str = "runs/world_model"
+
+
+_RESUMABLE = {"steps", "resume", "progress", "logger", "out_dir", "checkpoint_every"} | {
+    "eval_clips",
+    "eval_steps_full",
+}
+
+
+class WorldModelLoss(nn.Module):
+    """``forward(frames, future, instructions, video) -> loss``: the autoencoder loss on the
+    current and future frames, plus (``video``) the UNet's x0 loss. A module, so that DDP
+    synchronises its gradients."""
+
+    def __init__(self, world_model: LatentVideoWorldModel):
+        super().__init__()
+        self.world_model = world_model
+
+    def forward(self, frames: Tensor, future: Tensor, instructions: list[str], video: bool) -> Tensor:
+        loss = self.world_model.vae_loss(torch.cat([frames[:, -1:], future], 1))
+        if video:
+            loss = loss + self.world_model.loss(frames, future, instructions)
+        return loss
+
+
+def _hwc(x: Tensor) -> np.ndarray:
+    """[..., 3, H, W] uint8 or float in [0, 1] -> uint8 [..., H, W, 3]."""
+    if x.is_floating_point():
+        x = (x.clamp(0, 1) * 255).round().to(torch.uint8)
+    return x.movedim(-3, -1).numpy()
+
+
+@torch.no_grad()
+def evaluate_world_model(
+    wm: LatentVideoWorldModel,
+    images: Tensor,
+    history: Tensor,
+    texts: list[str],
+    current: np.ndarray,
+    future: np.ndarray,
+    full_steps: int,
+    seed: int,
+) -> tuple[dict[str, dict[str, float]], np.ndarray]:
+    """Mean MSE, PSNR (of the mean MSE), SSIM and flow EPE over the clips ``current [M]``,
+    ``future [M, K]`` for 1 and ``full_steps`` denoising steps and for copying the
+    current frame; and a figure (rows true / 1 step / full, for the first two clips)."""
+    buckets: dict[str, dict[str, list[float]]] = {
+        name: {"mse": [], "ssim": [], "epe": []}
+        for name in ("world_model_1_step", "world_model_full", "copy_current_frame")
+    }
+    gen = torch.Generator().manual_seed(seed)
+    rows = []
+    wm.eval()
+    for i, f in zip(current, future, strict=True):
+        frames = images[history[i]][None]
+        one = _hwc(wm.imagine(frames, [texts[i]], steps=1, generator=gen)[0])
+        many = _hwc(wm.imagine(frames, [texts[i]], steps=full_steps, generator=gen)[0])
+        true, cur = _hwc(images[torch.as_tensor(f)]), _hwc(images[i])
+        for name, pred in zip(buckets, (one, many, np.repeat(cur[None], len(true), 0)), strict=True):
+            buckets[name]["mse"].append(mse(true, pred))
+            buckets[name]["ssim"].append(ssim(true, pred))
+            buckets[name]["epe"].append(flow_epe(cur, true, pred))
+        if len(rows) < 2:
+            rows.append(np.concatenate([np.concatenate(list(x), 1) for x in (true, one, many)], 0))
+    summary = {}
+    for name, b in buckets.items():
+        m = {k: float(np.mean(v)) for k, v in b.items()}
+        m["psnr"] = psnr_of_mse(m["mse"])  # PSNR of the mean MSE: clips with a static future stay finite
+        summary[name] = m
+    return summary, np.concatenate(rows, 0)
+
+
+def adapt_world_model(cfg: WorldModelTrainConfig) -> dict[str, Any]:
+    """Train (or resume) on ``cfg.dataset``; write ``checkpoint.pt``, ``metrics.json`` and
+    ``imagined_futures.png`` to ``cfg.out_dir``; return the metrics (rank 0)."""
+    rank, size = distributed.setup(torch.device("cpu"))
+    torch.manual_seed(cfg.seed)  # the same initial weights on every rank
+    ds = DemoDataset(cfg.dataset)
+    images = ds.frames["observation", "image"].contiguous()
+    texts = ds.frames["language_instruction"].tolist()
+    episode, step = ds.frames["episode"].numpy(), ds.frames["step"].numpy()
+    mcfg = dataclasses.replace(cfg.model, image_size=images.shape[-1])
+    history = history_indices(ds.frames["episode"], mcfg.past_frames + 1)  # [N, P+1], oldest first
+    current, future = future_clips(episode, step, mcfg.horizon, cfg.stride)
+    held = episode[current] % cfg.held_out_every == 0
+    mine = ~held & (episode[current] % size == rank)  # this rank's training episodes
+    train_cur, train_fut = current[mine], future[mine]
+    pick = np.random.default_rng(cfg.seed).permutation(held.sum())[: cfg.eval_clips]
+    eval_cur, eval_fut = current[held][pick], future[held][pick]
+    if len(train_cur) == 0 or len(eval_cur) == 0:
+        raise ValueError(
+            f"{cfg.dataset}: too few episodes for a train / held-out split of {mcfg.horizon}-frame "
+            f"future clips (held_out_every={cfg.held_out_every}, ranks={size})"
+        )
+
+    wm = LatentVideoWorldModel(mcfg)
+    opt = torch.optim.AdamW(wm.parameters(), lr=cfg.lr)
+    out = Path(cfg.out_dir)
+    ckpt = out / ("checkpoint.pt" if rank == 0 else f"checkpoint.rank{rank}.pt")
+    recipe = {k: v for k, v in asdict(cfg).items() if k not in _RESUMABLE} | {"model": asdict(mcfg)}
+    recipe = json.loads(json.dumps(recipe))  # tuples and lists alike, from Python or from hydra
+    start, elapsed = 0, 0.0
+    if cfg.resume and ckpt.exists():
+        meta = load_checkpoint(ckpt, recipe, model=wm, optimizer=opt)
+        start, elapsed = meta["step"], meta["seconds"]
+    elif size > 1:
+        torch.manual_seed(cfg.seed + rank)  # each rank its own batches and noise
+    loss_fn = distributed.wrap(WorldModelLoss(wm), torch.device("cpu"), find_unused_parameters=True)
+    logger = make_logger(cfg.logger, out, "world_model") if rank == 0 else None
+    bar = tqdm(
+        range(start, cfg.steps), initial=start, total=cfg.steps, desc="world model", disable=not cfg.progress
+    )
+    t0 = time.perf_counter()
+    wm.train()
+    for it in bar:
+        idx = torch.randint(0, len(train_cur), (cfg.batch,))
+        cur = torch.as_tensor(train_cur)[idx]
+        loss = loss_fn(
+            images[history[cur]],
+            images[torch.as_tensor(train_fut)[idx]],
+            [texts[i] for i in cur],
+            it >= cfg.vae_steps,
+        )
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(wm.parameters(), 1.0)
+        opt.step()
+        if logger is not None and it % 10 == 0:
+            logger.log_scalar("loss", loss.item(), step=it)
+            bar.set_postfix(loss=f"{loss.item():.4f}")
+        if (it + 1) % cfg.checkpoint_every == 0 or it + 1 == cfg.steps:
+            seconds = elapsed + time.perf_counter() - t0
+            save_checkpoint(ckpt, model=wm, optimizer=opt, step=it + 1, seconds=seconds, recipe=recipe)
+    bar.close()
+    minutes = (elapsed + time.perf_counter() - t0) / 60
+    distributed.cleanup()
+    if rank > 0:
+        return {"rank": rank, "steps": cfg.steps}
+    metrics, figure = evaluate_world_model(
+        wm, images, history, texts, eval_cur, eval_fut, cfg.eval_steps_full, cfg.seed
+    )
+    results = {
+        "dataset": cfg.dataset,
+        "tasks": ds.tasks,
+        "steps": cfg.steps,
+        "past_frames": mcfg.past_frames,
+        "horizon": mcfg.horizon,
+        "train_minutes": minutes,
+        "ranks": size,
+        "held_out_clips": int(len(eval_cur)),
+        **metrics,
+    }
+    write_json(out / "metrics.json", results)
+    write_png(figure, out / "imagined_futures.png")
+    return results
