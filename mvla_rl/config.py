@@ -96,6 +96,7 @@ class ImaginationConfig:
     vae_channels: tuple[int, ...] = (16, 32, 32, 32)
     unet_channels: tuple[int, ...] = (32, 64)  # multiples of 32 (the SVD UNet's GroupNorm)
     text_width: int = 64
+    world_model_path: str | None = None  # a local SVD directory (unet/, vae/): replaces the sizes above
 
 
 @dataclass

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from diffusers import AutoencoderKLTemporalDecoder, UNetSpatioTemporalConditionModel
 
 from mvla_rl.imagination.world_model import FeaturePyramid, LatentVideoWorldModel, WorldModelConfig
 
@@ -79,3 +80,66 @@ def test_fpn_tokens_mix_every_scale():
     assert out.shape == (2, 3, 4, 16)
     coarse = [feats[0] + 1.0, *feats[1:]]
     assert not torch.allclose(fpn(coarse), out)  # the top-down path carries the coarsest scale
+
+
+def _tiny_svd(root) -> tuple[UNetSpatioTemporalConditionModel, AutoencoderKLTemporalDecoder]:
+    """A tiny checkpoint in Stable Video Diffusion's layout (unet/, vae/), saved with
+    ``save_pretrained`` as real SVD weights are."""
+    torch.manual_seed(1)
+    unet = UNetSpatioTemporalConditionModel(
+        sample_size=4,
+        in_channels=8,  # SVD: 4 noisy latent channels, then the conditioning image's 4
+        out_channels=4,
+        down_block_types=("CrossAttnDownBlockSpatioTemporal", "DownBlockSpatioTemporal"),
+        up_block_types=("UpBlockSpatioTemporal", "CrossAttnUpBlockSpatioTemporal"),
+        block_out_channels=(32, 32),
+        layers_per_block=1,
+        cross_attention_dim=24,
+        num_attention_heads=(2, 2),
+        addition_time_embed_dim=8,
+        projection_class_embeddings_input_dim=24,
+    )
+    vae = AutoencoderKLTemporalDecoder(
+        down_block_types=("DownEncoderBlock2D",) * 3, block_out_channels=(32, 32, 32), latent_channels=4
+    )
+    unet.save_pretrained(root / "unet")
+    vae.save_pretrained(root / "vae")
+    return unet.eval(), vae.eval()
+
+
+def test_svd_weights_load_from_a_local_directory(tmp_path):
+    unet, vae = _tiny_svd(tmp_path / "svd")
+    cfg = WorldModelConfig(horizon=3, image_size=32, past_frames=1, pretrained=str(tmp_path / "svd"))
+    wm = LatentVideoWorldModel(cfg).eval()
+    assert isinstance(wm.vae, AutoencoderKLTemporalDecoder)
+    assert wm.cfg.text_width == 24 and wm.feature_channels == [32, 32, 32] and wm.latent_size == 8
+    saved = unet.state_dict()
+    for k, v in wm.unet.state_dict().items():
+        if not k.startswith("conv_in"):
+            torch.testing.assert_close(v, saved[k], rtol=0, atol=0, msg=k)
+    w = wm.unet.conv_in.weight
+    assert w.shape[1] == 12  # noisy, previous frame, current frame
+    torch.testing.assert_close(w[:, :4], saved["conv_in.weight"][:, :4])
+    torch.testing.assert_close(w[:, 8:], saved["conv_in.weight"][:, 4:])
+    assert not w[:, 4:8].any()  # the previous frame's channels start at zero
+    # so the loaded UNet computes what SVD's did on [noisy, current], whatever the previous frame
+    noisy, past, cur = (
+        torch.randn(2, 3, 4, 8, 8, generator=torch.Generator().manual_seed(i)) for i in range(3)
+    )
+    tau, ctx, ids = torch.tensor([10, 50]), torch.randn(2, 1, 24), torch.zeros(2, 3)
+    with torch.no_grad():
+        ours = wm.unet(torch.cat([noisy, past, cur], 2), tau, ctx, ids).sample
+        theirs = unet(torch.cat([noisy, cur], 2), tau, ctx, ids).sample
+    torch.testing.assert_close(ours, theirs)
+    frames = _frames(2, 2)
+    with torch.no_grad():
+        assert wm.imagine(frames, ["a", "b"], steps=1).shape == (2, 3, 3, 32, 32)
+        torch.testing.assert_close(
+            wm.encode(frames[:, 1]),
+            vae.encode(frames[:, 1].float() / 127.5 - 1).latent_dist.mean * vae.config.scaling_factor,
+        )
+    wm.train()
+    (wm.vae_loss(_frames(2, 3)) + wm.loss(frames, _frames(2, 3, seed=1), ["a", "b"])).backward()
+    assert wm.unet.conv_in.weight.grad[:, 4:8].abs().sum() > 0  # adaptation can learn to read it
+    with pytest.raises(FileNotFoundError, match="no unet/config.json"):
+        LatentVideoWorldModel(WorldModelConfig(pretrained=str(tmp_path)))

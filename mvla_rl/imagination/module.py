@@ -37,6 +37,7 @@ class LatentImagination(nn.Module):
                 unet_channels=cfg.unet_channels,
                 text_width=cfg.text_width,
                 past_frames=cfg.past_frames,
+                pretrained=cfg.world_model_path,
             )
         )
         self.world_model.requires_grad_(cfg.trainable_world_model)

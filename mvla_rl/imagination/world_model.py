@@ -22,11 +22,20 @@ forward hooks) of the last step: the input of the imagination FPN.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from diffusers import AutoencoderKL, DDIMScheduler, DDPMScheduler, UNetSpatioTemporalConditionModel
+from diffusers import (
+    AutoencoderKL,
+    AutoencoderKLTemporalDecoder,
+    DDIMScheduler,
+    DDPMScheduler,
+    UNetSpatioTemporalConditionModel,
+)
 from torch import Tensor, nn
 
 from mvla_rl.encoders.tokenizer import PAD, ByteTokenizer
@@ -43,14 +52,77 @@ class WorldModelConfig:
     max_prompt_bytes: int = 96
     train_steps: int = 100
     past_frames: int = 1  # frames before the current one in the conditioning (0: the current alone)
+    pretrained: str | None = None  # a local SVD directory (unet/, vae/): its weights and sizes
+
+
+def _load_svd(root: str, past_frames: int) -> tuple[nn.Module, UNetSpatioTemporalConditionModel]:
+    """The autoencoder and UNet of a local Stable Video Diffusion directory (diffusers'
+    layout: ``unet/`` and ``vae/``, an ``AutoencoderKLTemporalDecoder`` or ``AutoencoderKL``).
+    SVD conditions on one image latent; the ``past_frames`` latents read before it get new
+    ``conv_in`` input channels initialised to zero, so the loaded UNet computes exactly what
+    it did until adaptation teaches it to use them."""
+    path = Path(root)
+    for part in ("unet", "vae"):
+        if not (path / part / "config.json").exists():
+            raise FileNotFoundError(f"{path} is not a local SVD checkpoint: no {part}/config.json")
+    unet = UNetSpatioTemporalConditionModel.from_pretrained(path / "unet", local_files_only=True)
+    kind = json.loads((path / "vae" / "config.json").read_text()).get("_class_name")
+    vae_cls = AutoencoderKLTemporalDecoder if kind == "AutoencoderKLTemporalDecoder" else AutoencoderKL
+    vae = vae_cls.from_pretrained(path / "vae", local_files_only=True)
+    c = vae.config.latent_channels
+    if unet.config.in_channels != 2 * c:
+        raise ValueError(
+            f"{path}: the UNet reads {unet.config.in_channels} channels, SVD's layout is 2 x "
+            f"{c} (noisy latents, then the conditioning image's)"
+        )
+    if past_frames:
+        old = unet.conv_in
+        new = nn.Conv2d((2 + past_frames) * c, old.out_channels, old.kernel_size, old.stride, old.padding)
+        with torch.no_grad():
+            new.weight.zero_()
+            new.weight[:, :c] = old.weight[:, :c]  # noisy latents
+            new.weight[:, -c:] = old.weight[:, c:]  # the current frame, last (past frames: zeros)
+            new.bias.copy_(old.bias)
+        unet.conv_in = new
+        unet.register_to_config(in_channels=new.in_channels)
+    return vae, unet
 
 
 class LatentVideoWorldModel(nn.Module):
+    """``cfg.pretrained``: the UNet and autoencoder of a local SVD checkpoint (their sizes
+    replace ``latent_channels``, ``vae_channels``, ``unet_channels`` and ``text_width``);
+    otherwise the small configuration of ``cfg``, trained from scratch."""
+
     def __init__(self, cfg: WorldModelConfig):
         super().__init__()
+        if cfg.pretrained:
+            self.vae, self.unet = _load_svd(cfg.pretrained, cfg.past_frames)
+            cfg = dataclasses.replace(
+                cfg,
+                latent_channels=self.vae.config.latent_channels,
+                vae_channels=tuple(self.vae.config.block_out_channels),
+                unet_channels=tuple(self.unet.config.block_out_channels),
+                text_width=self.unet.config.cross_attention_dim,
+            )
+        else:
+            self.vae, self.unet = self._small(cfg)
         self.cfg = cfg
+        self.latent_size = cfg.image_size // 2 ** (len(cfg.vae_channels) - 1)
+        self.tokenizer = ByteTokenizer(cfg.max_prompt_bytes)
+        self.text = nn.Embedding(self.tokenizer.vocab_size, cfg.text_width)
+        schedule = {
+            "num_train_timesteps": cfg.train_steps,
+            "beta_schedule": "squaredcos_cap_v2",
+            "prediction_type": "sample",
+        }
+        self.scheduler = DDPMScheduler(**schedule)
+        self.sampler = DDIMScheduler(**schedule, clip_sample=False)
+        self.feature_channels = [cfg.unet_channels[-1], *reversed(cfg.unet_channels)]  # mid, then up blocks
+
+    @staticmethod
+    def _small(cfg: WorldModelConfig) -> tuple[AutoencoderKL, UNetSpatioTemporalConditionModel]:
         n = len(cfg.vae_channels)
-        self.vae = AutoencoderKL(
+        vae = AutoencoderKL(
             in_channels=3,
             out_channels=3,
             down_block_types=("DownEncoderBlock2D",) * n,
@@ -60,10 +132,9 @@ class LatentVideoWorldModel(nn.Module):
             norm_num_groups=8,
             sample_size=cfg.image_size,
         )
-        self.latent_size = cfg.image_size // 2 ** (n - 1)
         heads = tuple(max(c // 16, 1) for c in cfg.unet_channels)
-        self.unet = UNetSpatioTemporalConditionModel(
-            sample_size=self.latent_size,
+        unet = UNetSpatioTemporalConditionModel(
+            sample_size=cfg.image_size // 2 ** (n - 1),
             in_channels=(2 + cfg.past_frames) * cfg.latent_channels,
             out_channels=cfg.latent_channels,
             down_block_types=("CrossAttnDownBlockSpatioTemporal",)
@@ -79,16 +150,7 @@ class LatentVideoWorldModel(nn.Module):
             projection_class_embeddings_input_dim=48,
             num_frames=cfg.horizon,
         )
-        self.tokenizer = ByteTokenizer(cfg.max_prompt_bytes)
-        self.text = nn.Embedding(self.tokenizer.vocab_size, cfg.text_width)
-        schedule = {
-            "num_train_timesteps": cfg.train_steps,
-            "beta_schedule": "squaredcos_cap_v2",
-            "prediction_type": "sample",
-        }
-        self.scheduler = DDPMScheduler(**schedule)
-        self.sampler = DDIMScheduler(**schedule, clip_sample=False)
-        self.feature_channels = [cfg.unet_channels[-1], *reversed(cfg.unet_channels)]  # mid, then up blocks
+        return vae, unet
 
     # ---- pieces -------------------------------------------------------------------------
     def encode(self, frames: Tensor) -> Tensor:
@@ -98,10 +160,18 @@ class LatentVideoWorldModel(nn.Module):
         z = self.vae.encode(x).latent_dist.mean * self.vae.config.scaling_factor
         return z.reshape(*lead, *z.shape[1:])
 
+    def _vae_decode(self, z: Tensor, frames: int) -> Tensor:
+        """Unscaled latents [N, C, h, w] (clips of ``frames`` in a row) -> images in [-1, 1]-ish."""
+        if isinstance(self.vae, AutoencoderKLTemporalDecoder):  # SVD's decoder mixes a clip's frames
+            return self.vae.decode(z, num_frames=frames).sample
+        return self.vae.decode(z).sample
+
     def decode(self, latents: Tensor) -> Tensor:
-        """latents [..., C, h, w] -> images float [..., 3, H, W] in [0, 1]."""
+        """latents [..., C, h, w] (``[B, K, ...]``: clips of K frames) -> images float
+        [..., 3, H, W] in [0, 1]."""
         lead = latents.shape[:-3]
-        x = self.vae.decode(latents.reshape(-1, *latents.shape[-3:]) / self.vae.config.scaling_factor).sample
+        flat = latents.reshape(-1, *latents.shape[-3:]) / self.vae.config.scaling_factor
+        x = self._vae_decode(flat, lead[-1] if len(lead) > 1 else 1)
         return ((x.clamp(-1, 1) + 1) / 2).reshape(*lead, *x.shape[1:])
 
     def context(self, instructions: list[str]) -> Tensor:
@@ -135,7 +205,7 @@ class LatentVideoWorldModel(nn.Module):
         """Autoencoder reconstruction (+ a small KL) on uint8 frames [..., 3, H, W]."""
         x = frames.reshape(-1, *frames.shape[-3:]).float() / 127.5 - 1
         post = self.vae.encode(x).latent_dist
-        recon = self.vae.decode(post.sample()).sample
+        recon = self._vae_decode(post.sample(), frames.shape[-4] if frames.ndim > 4 else 1)
         return F.mse_loss(recon, x) + 1e-6 * post.kl().mean()
 
     def loss(self, frames: Tensor, future: Tensor, instructions: list[str]) -> Tensor:
