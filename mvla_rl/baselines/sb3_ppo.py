@@ -12,8 +12,10 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureCNN
 from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack, VecTransposeImage
 
 from mvla_rl.evaluation.rollout import wilson_interval
@@ -42,6 +44,29 @@ def vec_env(task: str, n: int, image_size: int, frames: int, seed: int):
     return VecTransposeImage(VecFrameStack(venv, frames, channels_order="last"))
 
 
+class SmallImageCNN(BaseFeaturesExtractor):
+    """NatureCNN's layout for images under 36 px, which its 8x8 / 4 and 4x4 / 2 kernels do not
+    fit: three 3x3 convs (stride 2, 2, 1, 32-64-64 channels), then a linear layer."""
+
+    def __init__(self, observation_space: gym.spaces.Box, features_dim: int = 512):
+        super().__init__(observation_space, features_dim)
+        self.cnn = torch.nn.Sequential(
+            torch.nn.Conv2d(observation_space.shape[0], 32, 3, stride=2, padding=1),
+            torch.nn.ReLU(),
+            torch.nn.Conv2d(32, 64, 3, stride=2, padding=1),
+            torch.nn.ReLU(),
+            torch.nn.Conv2d(64, 64, 3, stride=1, padding=1),
+            torch.nn.ReLU(),
+            torch.nn.Flatten(),
+        )
+        with torch.no_grad():
+            n = self.cnn(torch.as_tensor(observation_space.sample()[None]).float()).shape[1]
+        self.linear = torch.nn.Sequential(torch.nn.Linear(n, features_dim), torch.nn.ReLU())
+
+    def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        return self.linear(self.cnn(observations))
+
+
 class WallClock(BaseCallback):
     def __init__(self, seconds: float):
         super().__init__()
@@ -57,8 +82,17 @@ def train_ppo(
     """PPO on ``task`` for ``minutes``; saves ``out/ppo.zip``. Returns what it did."""
     out.mkdir(parents=True, exist_ok=True)
     venv = vec_env(task, envs, image_size, frames, seed)
+    extractor = NatureCNN if image_size >= 36 else SmallImageCNN
     model = PPO(
-        "CnnPolicy", venv, n_steps=128, batch_size=256, n_epochs=4, learning_rate=2.5e-4, seed=seed, verbose=0
+        "CnnPolicy",
+        venv,
+        n_steps=128,
+        batch_size=256,
+        n_epochs=4,
+        learning_rate=2.5e-4,
+        seed=seed,
+        verbose=0,
+        policy_kwargs={"features_extractor_class": extractor},
     )
     start = time.perf_counter()
     model.learn(total_timesteps=10**9, callback=WallClock(minutes * 60))

@@ -53,6 +53,21 @@ presets:
           no_timestep_encoding: {policy: memoryvla, overrides: {memory: {timestep_encoding: false}}}
           perceptual_only: {policy: memoryvla, overrides: {memory: {streams: perceptual}}}
           cognitive_only: {policy: memoryvla, overrides: {memory: {streams: cognitive}}}
+  smoke:                     # every kind of method end to end in a minute or two (the tests run it): not a result
+    demo_episodes: 5
+    image_size: 32
+    eval_episodes: 2
+    eval_envs: 2
+    train: {steps: 2, batch: 2, window: 2, lr: 5e-4, warmup: 1, checkpoint_every: 2, eval_every: 0,
+            eval_episodes: 0, overrides: {action: {chunk: 4}}}
+    world_model: {steps: 2, vae_steps: 1, batch: 2, eval_clips: 1, eval_steps_full: 1}
+    tables:
+      main:
+        tasks: [ShellGameTouch]
+        methods:
+          reactive: {policy: reactive}
+          memoryvla_pp: {policy: memoryvla_pp}
+          sb3_ppo: {kind: sb3_ppo, minutes: 0.02}
   gpu:                       # one GPU: the whole suite, longer training
     demo_episodes: 200
     image_size: 64

@@ -1,0 +1,31 @@
+"""The benchmark recipe end to end on its smoke preset: demos, imitation (with the world
+model adapted first for MemoryVLA++), the SB3 reference, evaluation on held-out seeds,
+the results JSON in the documented schema, the table and the chart; a rerun keeps rows."""
+
+from __future__ import annotations
+
+import json
+
+from tests.recipe_runner import run_recipe
+
+
+def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_path):
+    args = ["preset=smoke", f"runs_dir={tmp_path}/runs", f"results_dir={tmp_path}/results"]
+    first = run_recipe("benchmark.py", args)
+    results = json.loads((tmp_path / "results/benchmark_main.json").read_text())
+    assert results["preset"] == "smoke" and len(results["commit"]) >= 7
+    assert set(results["methods"]) == {"reactive", "memoryvla_pp", "sb3_ppo"}
+    for name, row in results["methods"].items():
+        assert row["train_minutes"] > 0, name
+        r = row["tasks"]["ShellGameTouch"]
+        assert r["episodes"] == 2 and 0 <= r["ci95"][0] <= r["success"] <= r["ci95"][1] <= 1, name
+        assert 0 <= r["score"] <= 100, name
+    pp = results["methods"]["memoryvla_pp"]["recipe"]
+    assert pp["world_model"].endswith("main/world_model/checkpoint.pt")
+    assert (tmp_path / "runs/smoke/main/world_model/metrics.json").exists()
+    assert "world model: PSNR" in first
+    table = (tmp_path / "results/benchmark_main.md").read_text()
+    assert table.count("\n") >= 4 and "memoryvla_pp" in table
+    assert (tmp_path / "results/benchmark_main.png").stat().st_size > 0
+    again = run_recipe("benchmark.py", args)
+    assert all(f"{name}: kept from" in again for name in results["methods"])
