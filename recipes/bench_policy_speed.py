@@ -1,6 +1,6 @@
 """Policy call latency on the default config: reactive vs memory, side by side.
 
-    python recipes/bench_policy_speed.py
+    python recipes/bench_policy_speed.py [image_size=32 out=results/bench_policy_speed_32px.json]
 
 (1) reactive vs MemoryVLA at batch 1 and 8 (a full bank of L = 16 entries);
 (2) MemoryVLA at episode step 1000 vs step 16 (the bank is bounded, so the same cost);
@@ -83,16 +83,19 @@ def timed(fn, calls: int) -> float:
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(0)
+    vision = {"image_size": cfg.image_size}
     policies = {
-        "reactive": MemoryVLAPolicy(PolicyConfig.reactive()).eval(),
-        "memoryvla": MemoryVLAPolicy(PolicyConfig.memoryvla()).eval(),
-        "memoryvla_pp": MemoryVLAPolicy(PolicyConfig.memoryvla_pp()).eval(),
+        "reactive": MemoryVLAPolicy(PolicyConfig.reactive(vision=vision)).eval(),
+        "memoryvla": MemoryVLAPolicy(PolicyConfig.memoryvla(vision=vision)).eval(),
+        "memoryvla_pp": MemoryVLAPolicy(PolicyConfig.memoryvla_pp(vision=vision)).eval(),
         "memoryvla_pp_refresh4": MemoryVLAPolicy(
-            PolicyConfig.memoryvla_pp(imagination={"refresh": 4})
+            PolicyConfig.memoryvla_pp(vision=vision, imagination={"refresh": 4})
         ).eval(),
     }
     results: dict = {
         "threads": cfg.threads,
+        "image_size": cfg.image_size,
+        "perceptual_tokens": policies["memoryvla"].memory.shapes["perceptual"][0],
         "parameters": {k: p.num_parameters() for k, p in policies.items()},
     }
     for batch in cfg.batches:
