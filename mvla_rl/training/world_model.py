@@ -57,7 +57,13 @@ class WorldModelTrainConfig:
     out_dir: str = "runs/world_model"
 
 
-_RESUMABLE = {"steps", "resume", "progress", "logger", "out_dir", "checkpoint_every"} | {
+_RESUMABLE = {
+    "steps",
+    "resume",
+    "progress",
+    "logger",
+    "out_dir",
+    "checkpoint_every",
     "eval_clips",
     "eval_steps_full",
 }
@@ -140,7 +146,7 @@ def adapt_world_model(cfg: WorldModelTrainConfig) -> dict[str, Any]:
     current, future = future_clips(episode, step, mcfg.horizon, cfg.stride)
     held = episode[current] % cfg.held_out_every == 0
     mine = ~held & (episode[current] % size == rank)  # this rank's training episodes
-    train_cur, train_fut = current[mine], future[mine]
+    train_cur, train_fut = torch.as_tensor(current[mine]), torch.as_tensor(future[mine])
     pick = np.random.default_rng(cfg.seed).permutation(held.sum())[: cfg.eval_clips]
     eval_cur, eval_fut = current[held][pick], future[held][pick]
     if len(train_cur) == 0 or len(eval_cur) == 0:
@@ -170,12 +176,9 @@ def adapt_world_model(cfg: WorldModelTrainConfig) -> dict[str, Any]:
     wm.train()
     for it in bar:
         idx = torch.randint(0, len(train_cur), (cfg.batch,))
-        cur = torch.as_tensor(train_cur)[idx]
+        cur = train_cur[idx]
         loss = loss_fn(
-            images[history[cur]],
-            images[torch.as_tensor(train_fut)[idx]],
-            [texts[i] for i in cur],
-            it >= cfg.vae_steps,
+            images[history[cur]], images[train_fut[idx]], [texts[i] for i in cur], it >= cfg.vae_steps
         )
         opt.zero_grad(set_to_none=True)
         loss.backward()
