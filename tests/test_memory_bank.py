@@ -74,6 +74,23 @@ def test_empty_bank_retrieves_the_current_tokens():
         assert not torch.allclose(out[0], x[0]) and torch.allclose(out[1], x[1])
 
 
+def test_a_full_bank_retrieves_the_same_without_the_attention_mask():
+    # a batch of full banks skips the padding mask; a row gets the same result beside a
+    # partly filled row (masked path) and an empty one (replaced by the current tokens)
+    torch.manual_seed(0)
+    for fusion in ("gate", "add"):
+        stream = MemoryStream(16, layers=2, heads=4, fusion=fusion, timestep_encoding=True).eval()
+        x, entries, times = torch.randn(3, 5, 16), torch.randn(3, 4, 5, 16), torch.rand(3, 4) * 10
+        valid = torch.tensor([[True] * 4, [True, True, False, False], [False] * 4])
+        mixed, _ = stream(x, entries, times, valid)
+        alone, _ = stream(x[:1], entries[:1], times[:1], valid[:1])
+        torch.testing.assert_close(alone, mixed[:1])
+        torch.testing.assert_close(mixed[2], x[2])
+        # row 1's two entries alone form a full bank: the mask left them exactly these
+        partial, _ = stream(x[1:2], entries[1:2, :2], times[1:2, :2], valid[1:2, :2])
+        torch.testing.assert_close(partial, mixed[1:2])
+
+
 def test_is_init_clears_only_the_environments_that_reset():
     torch.manual_seed(0)
     mem = PerceptualCognitiveMemory(MemoryConfig(length=3), n_tokens=4, perceptual_width=8, cognitive_width=8)

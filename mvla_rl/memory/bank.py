@@ -75,6 +75,8 @@ def write(
 
 def clear(entries: Tensor, times: Tensor, valid: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Empty the streams of the batch rows where ``mask [B]`` is set."""
+    if not bool(mask.any()):  # most steps of a rollout: nothing to copy
+        return entries, times, valid
     keep = ~mask.view(-1, 1)
     return (
         entries * keep[..., None, None].to(entries.dtype),

@@ -78,7 +78,9 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
                     f"memory state {key!r} has shape {tuple(value.shape)}, this policy's memory "
                     f"expects {(*batch, *spec.shape)} (length={self.cfg.length}, streams={self.cfg.streams})"
                 )
-            if value.is_floating_point() and not torch.isfinite(value).all():
+            # one reduction first (a NaN or inf anywhere makes the sum non-finite), exact if it is not
+            floating = value.is_floating_point()
+            if floating and not torch.isfinite(value.sum()) and not torch.isfinite(value).all():
                 raise ValueError(f"memory state {key!r} has non-finite values")
 
     def step(

@@ -41,7 +41,7 @@ class RetrievalLayer(nn.Module):
         self.norm2 = nn.LayerNorm(width)
 
     def forward(
-        self, q: Tensor, k: Tensor, v: Tensor, ignore: Tensor, need_weights: bool = False
+        self, q: Tensor, k: Tensor, v: Tensor, ignore: Tensor | None, need_weights: bool = False
     ) -> tuple[Tensor, Tensor | None]:
         """Returns the updated queries and, if asked, the head-averaged attention [B, Nq, Nk]."""
         h, weights = self.attn(q, k, v, key_padding_mask=ignore, need_weights=need_weights)
@@ -76,21 +76,21 @@ class MemoryStream(nn.Module):
     ) -> tuple[Tensor, Tensor | None]:
         b, cap, n, d = entries.shape
         values = entries.flatten(1, 2)
-        keys = values
-        if self.te is not None:
-            keys = values + self.te(times)[:, :, None, :].expand(-1, -1, n, -1).flatten(1, 2)
+        keys = values if self.te is None else (entries + self.te(times)[:, :, None]).flatten(1, 2)
         empty = ~valid.any(-1)
-        ignore = ~valid[:, :, None].expand(-1, -1, n).flatten(1)
-        first = torch.zeros_like(ignore)
-        first[:, 0] = True
-        ignore = ignore & ~(empty[:, None] & first)  # an empty bank attends to one slot; replaced below
+        any_empty = bool(empty.any())
+        ignore = None  # a full bank (the steady state of a rollout) needs no attention mask
+        if not bool(valid.all()):
+            ignore = ~valid[:, :, None].expand(-1, -1, n).flatten(1)
+            ignore[:, 0] &= ~empty  # an empty bank attends to one slot; replaced below
         h, weights = x, None
         for i, layer in enumerate(self.layers):
             h, weights = layer(h, keys, values, ignore, need_weights and i == len(self.layers) - 1)
         if weights is not None:
             weights = weights.mean(1).view(b, cap, n).sum(-1) * (~empty)[:, None]
-        retrieved = torch.where(empty[:, None, None], x, h)
+        retrieved = torch.where(empty[:, None, None], x, h) if any_empty else h
         if self.fusion == "add":  # nothing to add from an empty bank
-            return x + torch.where(empty[:, None, None], torch.zeros_like(h), h), weights
+            added = torch.where(empty[:, None, None], torch.zeros_like(h), h) if any_empty else h
+            return x + added, weights
         g = torch.sigmoid(self.gate(torch.cat([x, retrieved], -1)))
         return g * retrieved + (1 - g) * x, weights

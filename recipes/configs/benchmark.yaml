@@ -37,6 +37,11 @@ presets:
           framestack4: {policy: framestack4}
           sb3_ppo: {kind: sb3_ppo, minutes: 10}   # per task, reward-trained, no demos
           framestack8: {policy: framestack8}
+      shell:                 # one memory task alone: twice the main table's frames per task
+        tasks: [ShellGameTouch]
+        methods:
+          reactive: {policy: reactive}
+          memoryvla: {policy: memoryvla}
       imagination:           # MemoryVLA++ vs MemoryVLA on the moving-object tasks
         tasks: [InterceptMedium, ConveyorPickMid]
         methods:
