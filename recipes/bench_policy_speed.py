@@ -6,12 +6,14 @@
 (2) MemoryVLA at episode step 1000 vs step 16 (the bank is bounded, so the same cost);
 (3) for contrast, the same network fed the last 16 frames instead of a memory bank
 (the encoder runs on 16 frames and the expert attends to all their perceptual tokens);
-(4) MemoryVLA++ (imagination on) with the world model run every call and every 4th.
+(4) MemoryVLA++ (imagination on) with the world model run every call and every 4th;
+(5) the memory module and the world model alone, for their shares of a call.
 Rounds alternate between the variants; the median round is kept. Writes JSON.
 """
 
 from __future__ import annotations
 
+import functools
 import statistics
 import time
 from pathlib import Path
@@ -71,6 +73,14 @@ def call(policy: MemoryVLAPolicy, td: TensorDict) -> None:
         td.set("imagination", out["next", "imagination"])
 
 
+def memory_step(policy: MemoryVLAPolicy, td: TensorDict):
+    """The memory module's step (retrieval, fusion, write-back) on ``td``'s tokens and bank."""
+    p, c = policy.encode(td)
+    memory = td["memory"]
+    is_init = td["is_init"].view(-1)
+    return lambda: policy.memory.step(p, c, memory, is_init)
+
+
 def timed(fn, calls: int) -> float:
     fn()
     start = time.perf_counter()
@@ -112,11 +122,19 @@ def main(cfg: DictConfig) -> None:
         n = policies["reactive"].config.vision.image_size
         frames = torch.randint(0, 256, (batch, 16, 3, n, n), dtype=torch.uint8)
         texts = ["touch the cup that hides the ball"] * batch
-        rounds: dict[str, list[float]] = {k: [] for k in [*cases, "history16"]}
+        parts = {  # the memory module and the world model alone, on the same inputs
+            "memory_module": memory_step(policies["memoryvla"], cases["memoryvla_step16"][1]),
+            "world_model": functools.partial(
+                policies["memoryvla_pp"].imagination.features, frames[:, -2:], texts
+            ),
+        }
+        rounds: dict[str, list[float]] = {k: [] for k in [*cases, *parts, "history16"]}
         with torch.no_grad():
             for _ in range(cfg.repeats):
                 for name, (policy, td) in cases.items():
                     rounds[name].append(timed(lambda p=policy, t=td: call(p, t), cfg.calls))
+                for name, fn in parts.items():
+                    rounds[name].append(timed(fn, cfg.calls))
                 rounds["history16"].append(
                     timed(
                         lambda f=frames, t=texts: history_call(policies["reactive"], f, t),
@@ -133,6 +151,8 @@ def main(cfg: DictConfig) -> None:
             "history16_over_reactive": ms["history16"] / ms["reactive"],
             "pp_over_memoryvla": ms["memoryvla_pp"] / ms["memoryvla_step16"],
             "pp_refresh4_over_memoryvla": ms["memoryvla_pp_refresh4"] / ms["memoryvla_step16"],
+            "memory_module_share": ms["memory_module"] / ms["memoryvla_step16"],
+            "world_model_share": ms["world_model"] / ms["memoryvla_pp"],
         }
         results[f"batch{batch}"] = row
         print(
@@ -140,7 +160,10 @@ def main(cfg: DictConfig) -> None:
             f"({row['memory_over_reactive']:.3f}x) | step 1000 vs 16: {row['step1000_over_step16']:.3f}x | "
             f"last-16-frames network {ms['history16']:.1f} ms ({row['history16_over_reactive']:.2f}x) | "
             f"MemoryVLA++ {ms['memoryvla_pp']:.1f} ms ({row['pp_over_memoryvla']:.2f}x of MemoryVLA), "
-            f"refresh 4: {ms['memoryvla_pp_refresh4']:.1f} ms ({row['pp_refresh4_over_memoryvla']:.2f}x)",
+            f"refresh 4: {ms['memoryvla_pp_refresh4']:.1f} ms ({row['pp_refresh4_over_memoryvla']:.2f}x) | "
+            f"memory module alone {ms['memory_module']:.1f} ms ({row['memory_module_share']:.1%} of a "
+            f"MemoryVLA call) | world model alone {ms['world_model']:.1f} ms "
+            f"({row['world_model_share']:.1%} of a MemoryVLA++ call)",
             flush=True,
         )
     write_json(Path(cfg.out), results)

@@ -1,16 +1,25 @@
-"""The paper's per-frame augmentation (appendix "Data Augmentation"), on uint8 frames.
+"""The paper's frame augmentation (appendix "Data Augmentation"), on uint8 frames.
 
 In a fixed order: random resized crop of 90% of the area (aspect 1.0) back to the input
 size, brightness (+-0.2), contrast and saturation (x[0.8, 1.2]), hue (+-0.05). Built on
 kornia's batched augmentations; off at evaluation (the policy never calls it).
+
+``per="clip"`` (the default) draws one set of parameters per training row and applies it
+to every frame of the row, as a camera that stays put between frames; ``per="frame"``
+draws them for every frame on its own. A memory policy relates the current frame to
+the frames in its bank, and independent crops and colour shifts of those frames hide
+that relation: trained per frame, MemoryVLA never learned to recall ShellGameTouch's
+cue; without augmentation it did (README, "What blocked memory").
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import kornia.augmentation as K
 import torch
+from kornia.augmentation.container.params import ParamItem
 from torch import Tensor, nn
 
 
@@ -22,14 +31,20 @@ class AugmentConfig:
     contrast: float = 0.2
     saturation: float = 0.2
     hue: float = 0.05
+    per: Literal["clip", "frame"] = "clip"  # one draw per training row, or per frame
 
 
 class FrameAugmentation(nn.Module):
-    """uint8 [..., 3k, H, W] -> uint8 of the same shape; each 3-channel frame on its own."""
+    """uint8 [B, T, 3k, H, W] (rows of T frames, k stacked per frame) -> uint8 of the same
+    shape. ``per="clip"``: one draw per row b for all its T x k frames; ``"frame"``: one
+    per 3-channel frame."""
 
     def __init__(self, cfg: AugmentConfig, image_size: int):
         super().__init__()
+        if cfg.per not in ("clip", "frame"):
+            raise ValueError(f"unknown augmentation per={cfg.per!r}: use 'clip' or 'frame'")
         self.enabled = cfg.enabled
+        self.per = cfg.per
         self.ops = K.AugmentationSequential(
             K.RandomResizedCrop((image_size, image_size), scale=(cfg.crop_area, cfg.crop_area), ratio=(1, 1)),
             K.RandomBrightness((1 - cfg.brightness, 1 + cfg.brightness)),
@@ -48,4 +63,22 @@ class FrameAugmentation(nn.Module):
             )
         shape = images.shape
         x = images.reshape(-1, 3, *shape[-2:]).float() / 255.0
-        return (self.ops(x).clamp(0, 1) * 255).round().to(torch.uint8).reshape(shape)
+        params = None
+        if self.per == "clip":
+            rows = shape[0] if images.ndim > 3 else 1
+            params = self._repeat(self.ops.forward_parameters(torch.Size([rows, *x.shape[1:]])), x.shape)
+        out = self.ops(x, params=params)
+        return (out.clamp(0, 1) * 255).round().to(torch.uint8).reshape(shape)
+
+    @staticmethod
+    def _repeat(params: list[ParamItem], shape: torch.Size) -> list[ParamItem]:
+        """Per-row parameters [rows, ...] -> per-frame [rows * frames, ...], row-major."""
+        rows = len(params[0].data["batch_prob"])
+        each = shape[0] // rows
+
+        def expand(key: str, value: Tensor) -> Tensor:
+            if key == "forward_input_shape":
+                return torch.tensor(shape)
+            return value.repeat_interleave(each, 0)
+
+        return [ParamItem(p.name, {k: expand(k, v) for k, v in p.data.items()}) for p in params]

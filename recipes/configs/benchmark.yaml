@@ -26,6 +26,7 @@ presets:
       eval_every: 625        # validation seeds (not the test seeds); the best checkpoint is tested
       eval_episodes: 20
       overrides: {action: {chunk: 8}}   # the memory tasks' episodes are 6-16 steps long
+      augment: {per: clip}   # one crop and colour draw per training row (per frame, memory is never learned)
     world_model: {steps: 600}  # fields of WorldModelTrainConfig, for the MemoryVLA++ methods
     tables:
       main:
@@ -40,8 +41,10 @@ presets:
       shell:                 # one memory task alone: twice the main table's frames per task
         tasks: [ShellGameTouch]
         methods:
-          reactive: {policy: reactive}
           memoryvla: {policy: memoryvla}
+          reactive: {policy: reactive}
+          reactive_frame_aug: {policy: reactive, augment: {per: frame}}     # the paper's per-frame draws
+          memoryvla_frame_aug: {policy: memoryvla, augment: {per: frame}}
       imagination:           # MemoryVLA++ vs MemoryVLA on the moving-object tasks
         tasks: [InterceptMedium, ConveyorPickMid]
         methods:
