@@ -1,4 +1,4 @@
-"""Does a policy fit its demonstrations? Three probes, for when held-out success is low.
+"""Does a policy fit its demonstrations? Its probes, for when held-out success is low.
 
     python recipes/diagnose_fit.py dataset=runs/benchmark/cpu/demos_main_32px policy=reactive
     python recipes/diagnose_fit.py ... checkpoint=runs/benchmark/cpu/main/reactive/best
@@ -19,7 +19,12 @@ as in training.
 ``task``, one episode each (a policy that fails there has not fitted the data; one
 that succeeds there but not on held-out seeds has over-fitted), counted as success,
 failed (ended otherwise: a wrong object touched) or unfinished after ``max_steps``
-(drifting or stuck). Writes ``out`` (JSON).
+(drifting or stuck); and, with ``counterfactual`` > 0, that many held-out layouts each
+played once per hidden target (the ball under each cup, each colour cued), in closed
+loop: a policy that ignores the cue touches the same object whatever it was, so it
+succeeds for at most one target of a layout; one that recalls it, for all. Its decision
+error on the task's last ``memory.held_out`` demo episodes is reported too. Writes
+``out`` (JSON).
 """
 
 from __future__ import annotations
@@ -33,15 +38,19 @@ import mvla_rl  # noqa: F401  (first: it sets MUJOCO_GL before torchrl imports m
 
 # isort: split
 import hydra
+import mujoco
+import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDict
+from tensordict import NonTensorStack, TensorDict
 from torch import Tensor
 
+import envs
+from envs.base import TaskEnv
 from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.sampling import GroupSampler, decision_frames, episode_bounds
-from mvla_rl.evaluation.rollout import make_eval_env
+from mvla_rl.evaluation.rollout import held_out_seeds, make_eval_env
 from mvla_rl.policy import CHUNK_KEY
 from mvla_rl.training.imitation import BatchBuilder, FrameTable, policy_for
 
@@ -206,6 +215,75 @@ def training_layouts(cfg: DictConfig) -> dict:
     }
 
 
+def counterfactual(cfg: DictConfig, policy: MemoryVLAPolicy) -> dict:
+    """Held-out layouts x every hidden target, played in closed loop (see the docstring)."""
+    task_cls = envs.task_class(cfg.task)
+    choices = getattr(task_cls, "n_choices", 3)
+    seeds = held_out_seeds(cfg.task, cfg.counterfactual)
+    size = policy.config.vision.image_size
+    games = []
+    for seed in seeds:
+        for target in range(choices):
+            env = TaskEnv(task_cls, image_size=size)
+            env.reset(options={"episode_seed": seed})
+            env.sim.task.set_hidden(env.sim.model, env.sim.data, target)
+            mujoco.mj_forward(env.sim.model, env.sim.data)
+            games.append(env)
+    obs = [env._obs() for env in games]
+    n = len(games)
+    state = policy.initial_state((n,))
+    playing, success = torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool)
+    policy.eval()
+    for t in range(cfg.max_steps):
+        td = TensorDict(
+            {
+                "observation": {
+                    "image": torch.from_numpy(np.stack([o["image"] for o in obs])).permute(0, 3, 1, 2),
+                    "state": torch.from_numpy(np.stack([o["state"] for o in obs])),
+                },
+                "is_init": torch.full((n, 1), t == 0),
+            },
+            batch_size=[n],
+        )
+        td.set("language_instruction", NonTensorStack.from_list([o["instruction"] for o in obs]))
+        td.update(state)
+        with torch.no_grad():
+            out = policy(td)
+        state = out["next"].select(*state.keys())
+        for i in torch.nonzero(playing).squeeze(-1).tolist():
+            obs[i], _, terminated, truncated, info = games[i].step(out["action"][i].numpy())
+            if terminated or truncated:
+                playing[i], success[i] = False, bool(info["success"])
+        if not playing.any():
+            break
+    for env in games:
+        env.close()
+    per_layout = success.view(len(seeds), choices).sum(-1)
+    by = torch.bincount(per_layout, minlength=choices + 1).tolist()
+    print(f"{cfg.task}: {len(seeds)} held-out layouts x {choices} targets, layouts by successes {by}")
+    return {
+        "layouts": len(seeds),
+        "targets": choices,
+        "success": float(success.float().mean()),
+        "layouts_by_successes": by,  # index k: layouts where the policy succeeded for k targets
+        "unfinished": int(playing.sum()),
+    }
+
+
+def checkpoint_probes(cfg: DictConfig, table: FrameTable) -> dict:
+    """The training layouts, the decision error and the counterfactual of ``cfg.checkpoint``."""
+    report = {"training_layouts": training_layouts(cfg)}
+    policy = MemoryVLAPolicy.from_pretrained(cfg.checkpoint, seed=cfg.seed)
+    mask = decision_frames(table.action, table.episode) & (table.task == table.tasks.index(cfg.task))
+    decision = torch.nonzero(mask).squeeze(-1)[-cfg.memory.held_out :]
+    build = BatchBuilder(table, policy.config, None)
+    report["decision_error"] = decision_error(policy, build, decision)
+    print(f"decision-frame MAE (x, y, z) {[round(e, 3) for e in report['decision_error']]}")
+    if cfg.counterfactual > 0:
+        report["counterfactual"] = counterfactual(cfg, policy)
+    return report
+
+
 @hydra.main(config_path="configs", config_name="diagnose_fit", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     table = FrameTable([cfg.dataset])
@@ -215,7 +293,7 @@ def main(cfg: DictConfig) -> None:
     if cfg.memory.steps > 0:
         report["memory"] = memory_probe(cfg, table)
     if cfg.checkpoint:
-        report["training_layouts"] = training_layouts(cfg)
+        report |= checkpoint_probes(cfg, table)
     write_json(Path(cfg.out), report)
     print(f"wrote {cfg.out}")
 

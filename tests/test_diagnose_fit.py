@@ -1,4 +1,5 @@
-"""recipes/diagnose_fit.py end to end: the fit probe's curve and baseline, the outcome counts."""
+"""recipes/diagnose_fit.py end to end: the fit probe's curve and baseline, the outcome counts,
+the counterfactual layouts."""
 
 from __future__ import annotations
 
@@ -29,6 +30,7 @@ def test_diagnose_fit_reports_the_fit_curve_and_the_training_layout_outcomes(tmp
         f"checkpoint={tmp_path / 'policy'}",
         "episodes=3",
         "max_steps=4",
+        "counterfactual=1",
         f"out={out}",
     ]
     run_recipe("diagnose_fit.py", args)
@@ -46,6 +48,10 @@ def test_diagnose_fit_reports_the_fit_curve_and_the_training_layout_outcomes(tmp
     assert layouts["episodes"] == 3 and sum(counts.values()) == 3
     assert layouts["success"] == counts["success"] / 3
     assert counts["unfinished"] == 3  # 4 steps at 5 cm per step cannot reach a cup from the start
+    assert len(report["decision_error"]) == 3 and all(e >= 0 for e in report["decision_error"])
+    cf = report["counterfactual"]  # one held-out layout, the ball under each of the 3 cups
+    assert (cf["layouts"], cf["targets"], cf["unfinished"], cf["success"]) == (1, 3, 3, 0.0)
+    assert cf["layouts_by_successes"] == [1, 0, 0, 0]
 
 
 def test_the_memory_probe_scores_held_out_decision_frames(tmp_path):

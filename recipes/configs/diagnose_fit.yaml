@@ -23,6 +23,7 @@ checkpoint: null           # a trained policy to play on its own training layout
 task: ShellGameTouch
 episodes: 20               # training layouts played, one episode each
 max_steps: 30
+counterfactual: 0           # held-out layouts played once per hidden target (with checkpoint)
 seed: 0
 out: results/diagnose_fit.json
 
