@@ -140,10 +140,10 @@ def test_clip_augmentation_draws_once_per_row_and_frame_augmentation_per_frame()
     frame = torch.randint(0, 256, (1, 1, 3, 32, 32), dtype=torch.uint8)
     images = frame.expand(3, 4, 3, 32, 32).clone()  # 3 rows of 4 identical frames
     torch.manual_seed(0)
-    clip = FrameAugmentation(AugmentConfig(), 32)(images)
+    clip = FrameAugmentation(AugmentConfig(per="clip"), 32)(images)
     assert all(torch.equal(clip[b, t], clip[b, 0]) for b in range(3) for t in range(4))
     assert not torch.equal(clip[0, 0], clip[1, 0]) and not torch.equal(clip[0, 0], images[0, 0])
-    per_frame = FrameAugmentation(AugmentConfig(per="frame"), 32)(images)
+    per_frame = FrameAugmentation(AugmentConfig(), 32)(images)  # the default
     assert not torch.equal(per_frame[0, 0], per_frame[0, 1])
     with pytest.raises(ValueError, match="per="):
         FrameAugmentation(AugmentConfig(per="row"), 32)

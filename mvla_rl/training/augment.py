@@ -4,12 +4,12 @@ In a fixed order: random resized crop of 90% of the area (aspect 1.0) back to th
 size, brightness (+-0.2), contrast and saturation (x[0.8, 1.2]), hue (+-0.05). Built on
 kornia's batched augmentations; off at evaluation (the policy never calls it).
 
-``per="clip"`` (the default) draws one set of parameters per training row and applies it
-to every frame of the row, as a camera that stays put between frames; ``per="frame"``
-draws them for every frame on its own. A memory policy relates the current frame to
-the frames in its bank, and independent crops and colour shifts of those frames hide
-that relation: trained per frame, MemoryVLA never learned to recall ShellGameTouch's
-cue; without augmentation it did (README, "What blocked memory").
+``per="frame"`` (the default, the paper's "per-frame") draws the parameters for every
+frame on its own; ``per="clip"`` draws one set per training row and applies it to all
+the row's frames, as a camera that stays put between frames. On the suite's 32 px
+frames and a from-scratch encoder, MemoryVLA trained with either never learned to recall
+ShellGameTouch's cue, and without augmentation it did (README, "What kept the memory
+from being learned"): the benchmark's CPU preset trains with ``enabled=False``.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ class AugmentConfig:
     contrast: float = 0.2
     saturation: float = 0.2
     hue: float = 0.05
-    per: Literal["clip", "frame"] = "clip"  # one draw per training row, or per frame
+    per: Literal["frame", "clip"] = "frame"  # one draw per frame, or per training row
 
 
 class FrameAugmentation(nn.Module):

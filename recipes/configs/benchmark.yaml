@@ -26,7 +26,7 @@ presets:
       eval_every: 625        # validation seeds (not the test seeds); the best checkpoint is tested
       eval_episodes: 20
       overrides: {action: {chunk: 8}}   # the memory tasks' episodes are 6-16 steps long
-      augment: {per: clip}   # one crop and colour draw per training row (per frame, memory is never learned)
+      augment: {enabled: false}   # with the paper's augmentation the memory is not learned (table shell)
     world_model: {steps: 600}  # fields of WorldModelTrainConfig, for the MemoryVLA++ methods
     tables:
       main:
@@ -38,11 +38,12 @@ presets:
           framestack4: {policy: framestack4}
           sb3_ppo: {kind: sb3_ppo, minutes: 10}   # per task, reward-trained, no demos
           framestack8: {policy: framestack8}
-      shell:                 # one memory task alone: twice the main table's frames per task
+      shell:                 # one memory task alone (twice the main table's frames of it), and augmentation
         tasks: [ShellGameTouch]
         methods:
           memoryvla: {policy: memoryvla}
           reactive: {policy: reactive}
+          memoryvla_clip_aug: {policy: memoryvla, augment: {per: clip}}     # one draw per training row
           reactive_frame_aug: {policy: reactive, augment: {per: frame}}     # the paper's per-frame draws
           memoryvla_frame_aug: {policy: memoryvla, augment: {per: frame}}
       imagination:           # MemoryVLA++ vs MemoryVLA on the moving-object tasks
