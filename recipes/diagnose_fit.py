@@ -190,8 +190,7 @@ def memory_probe(cfg: DictConfig, table: FrameTable) -> dict:
     }
 
 
-def training_layouts(cfg: DictConfig) -> dict:
-    policy = MemoryVLAPolicy.from_pretrained(cfg.checkpoint, seed=cfg.seed)
+def training_layouts(cfg: DictConfig, policy: MemoryVLAPolicy) -> dict:
     card = json.loads((Path(cfg.dataset) / "card.json").read_text())
     seeds = [e["seed"] for e in card["episodes"] if e["task"] == cfg.task][: cfg.episodes]
     env = make_eval_env(cfg.task, len(seeds), seeds, policy.config.vision.image_size, policy.env_transforms)
@@ -218,7 +217,9 @@ def training_layouts(cfg: DictConfig) -> dict:
 def counterfactual(cfg: DictConfig, policy: MemoryVLAPolicy) -> dict:
     """Held-out layouts x every hidden target, played in closed loop (see the docstring)."""
     task_cls = envs.task_class(cfg.task)
-    choices = getattr(task_cls, "n_choices", 3)
+    choices = getattr(task_cls, "n_choices", None)
+    if choices is None:
+        raise ValueError(f"counterfactual plays touch-choice memory tasks, not {cfg.task}")
     seeds = held_out_seeds(cfg.task, cfg.counterfactual)
     size = policy.config.vision.image_size
     games = []
@@ -272,8 +273,8 @@ def counterfactual(cfg: DictConfig, policy: MemoryVLAPolicy) -> dict:
 
 def checkpoint_probes(cfg: DictConfig, table: FrameTable) -> dict:
     """The training layouts, the decision error and the counterfactual of ``cfg.checkpoint``."""
-    report = {"training_layouts": training_layouts(cfg)}
     policy = MemoryVLAPolicy.from_pretrained(cfg.checkpoint, seed=cfg.seed)
+    report = {"training_layouts": training_layouts(cfg, policy)}
     mask = decision_frames(table.action, table.episode) & (table.task == table.tasks.index(cfg.task))
     decision = torch.nonzero(mask).squeeze(-1)[-cfg.memory.held_out :]
     build = BatchBuilder(table, policy.config, None)

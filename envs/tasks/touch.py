@@ -32,6 +32,7 @@ class ShellGameTouch(Task):
     name = "ShellGameTouch"
     max_steps = 90
     kind = "memory"
+    n_choices = 3  # cups
     chance = 1 / 3
     fields: ClassVar[dict[str, int]] = {"cue_on": 1, "target": 1, "target_pos": 3, "cups": 9}
     CUP_R, CUP_H = 0.04, 0.035  # radius, half height

@@ -66,14 +66,14 @@ class FrameAugmentation(nn.Module):
         params = None
         if self.per == "clip":
             rows = shape[0] if images.ndim > 3 else 1
-            params = self._repeat(self.ops.forward_parameters(torch.Size([rows, *x.shape[1:]])), x.shape)
+            drawn = self.ops.forward_parameters(torch.Size([rows, *x.shape[1:]]))
+            params = self._repeat(drawn, rows, x.shape)
         out = self.ops(x, params=params)
         return (out.clamp(0, 1) * 255).round().to(torch.uint8).reshape(shape)
 
     @staticmethod
-    def _repeat(params: list[ParamItem], shape: torch.Size) -> list[ParamItem]:
+    def _repeat(params: list[ParamItem], rows: int, shape: torch.Size) -> list[ParamItem]:
         """Per-row parameters [rows, ...] -> per-frame [rows * frames, ...], row-major."""
-        rows = len(params[0].data["batch_prob"])
         each = shape[0] // rows
 
         def expand(key: str, value: Tensor) -> Tensor:
