@@ -25,11 +25,12 @@ from mvla_rl.data.atomic import write_json
 from mvla_rl.evaluation.rollout import make_collector
 
 
-def measure(policy, task: str, num_envs: int, workers: int, frames: int) -> float:
-    """Frames per second after the first batch (start-up is not timed)."""
+def measure(policy, task: str, num_envs: int, workers: int, frames: int, batch_steps: int) -> float:
+    """Frames per second after the first batch (start-up is not timed); a batch is
+    ``batch_steps`` steps of every scene."""
     cpus = os.cpu_count() or 1
     torch.set_num_threads(cpus if workers < 2 else 1)
-    fpb = num_envs * 8
+    fpb = num_envs * batch_steps
     total = (max(frames // fpb, 2) + 1) * fpb
     collector = make_collector(
         policy, task, num_envs, workers, [], 64, fpb, total, max(1, cpus // max(1, workers))
@@ -46,7 +47,13 @@ def measure(policy, task: str, num_envs: int, workers: int, frames: int) -> floa
 
 @hydra.main(config_path="configs", config_name="bench_collectors", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    results = {"task": cfg.task, "num_envs": cfg.num_envs, "cpus": os.cpu_count(), "policies": {}}
+    results = {
+        "task": cfg.task,
+        "num_envs": cfg.num_envs,
+        "batch_steps": cfg.batch_steps,
+        "cpus": os.cpu_count(),
+        "policies": {},
+    }
     memory = MemoryVLAPolicy(PolicyConfig.memoryvla(), seed=0).eval()
     policies = {
         "scripted expert": (envs.make_expert(cfg.task), cfg.expert_frames),
@@ -55,7 +62,9 @@ def main(cfg: DictConfig) -> None:
     for name, (policy, frames) in policies.items():
         row = {}
         for workers in cfg.workers:
-            row[f"{workers}_workers"] = measure(policy, cfg.task, cfg.num_envs, workers, frames)
+            row[f"{workers}_workers"] = measure(
+                policy, cfg.task, cfg.num_envs, workers, frames, cfg.batch_steps
+            )
         row["speedup"] = row[f"{cfg.workers[-1]}_workers"] / row[f"{cfg.workers[0]}_workers"]
         results["policies"][name] = row
         print(

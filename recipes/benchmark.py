@@ -4,6 +4,7 @@ evaluate on held-out seeds, write results JSON, a markdown table and a bar chart
     python recipes/benchmark.py                       # CPU preset, main table
     python recipes/benchmark.py table=ablations       # the memory / imagination ablations
     python recipes/benchmark.py preset=gpu            # the larger GPU preset
+    python recipes/benchmark.py only=[reactive,memoryvla]   # (re)train just these rows, keep the rest
 
 Resumable: a method already in the results file (for this preset, trained with the same
 recipe) is kept, and training inside a method resumes from its checkpoint. Each method is trained
@@ -15,10 +16,12 @@ preset's ``world_model`` settings), then train with it frozen.
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 from pathlib import Path
 
 import hydra
+import torch
 from omegaconf import DictConfig, OmegaConf
 
 from mvla_rl.data import DemoConfig, DemoDataset, collect_demos
@@ -26,7 +29,7 @@ from mvla_rl.data.atomic import write_json
 from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
 from mvla_rl.imagination.world_model import WorldModelConfig
 from mvla_rl.training.augment import AugmentConfig
-from mvla_rl.training.imitation import TrainConfig, train
+from mvla_rl.training.imitation import TrainConfig, train, training_identity
 from mvla_rl.training.world_model import WorldModelTrainConfig, adapt_world_model
 
 
@@ -69,7 +72,35 @@ def sb3_row(
     return row
 
 
-def markdown(results: dict, tasks: list[str]) -> str:
+def run_of(spec: dict, base: dict, table_dir: Path) -> dict:
+    """A method's training settings: the preset's, with the method's own on top."""
+    run = {**base, **{k: v for k, v in spec.items() if k != "overrides"}}
+    run["overrides"] = merge(base.get("overrides", {}), spec.get("overrides", {}))
+    if run.get("policy") == "memoryvla_pp" and not run.get("world_model"):
+        run["world_model"] = str(table_dir / "world_model" / "checkpoint.pt")  # adapted first
+    return run
+
+
+def set_aside_if_stale(out: Path, recipe: dict) -> None:
+    """Move a method's run directory trained with another recipe to ``<name>.superseded``
+    (replacing an older one there), so that the rerun starts fresh and nothing is deleted."""
+    ckpt = out / "checkpoint.pt"
+    if not ckpt.exists():
+        return
+    try:
+        stored = torch.load(ckpt, map_location="cpu", weights_only=False).get("recipe")
+    except Exception as e:  # a damaged checkpoint is not resumable either
+        stored = f"unreadable ({e})"
+    if stored == recipe:
+        return
+    aside = out.with_name(f"{out.name}.superseded")
+    shutil.rmtree(aside, ignore_errors=True)
+    out.rename(aside)
+    print(f"{out.name}: its checkpoint was trained with another recipe, moved to {aside}", flush=True)
+
+
+def markdown(results: dict, tasks: list[str], stale: set[str] = frozenset()) -> str:
+    """The table; rows in ``stale`` (trained with another recipe than the preset's) marked †."""
     head = "| method | " + " | ".join(tasks) + " | average | train min |"
     lines = [head, "|" + "---|" * (len(tasks) + 3)]
     for name, m in results["methods"].items():
@@ -79,10 +110,16 @@ def markdown(results: dict, tasks: list[str]) -> str:
             f"{100 * m['tasks'][t]['ci95'][1]:.0f}]"
             for t in tasks
         ]
+        mark = " †" if name in stale else ""
         lines.append(
-            f"| {name} | "
+            f"| {name}{mark} | "
             + " | ".join(cells)
             + f" | {100 * sum(rates) / len(rates):.1f} | {m['train_minutes']:.1f} |"
+        )
+    if stale:
+        lines.append(
+            "\n† trained with another recipe than the preset's current one: "
+            f"`only=[{','.join(sorted(stale))}]` retrains " + ("it" if len(stale) == 1 else "them")
         )
     return "\n".join(lines) + "\n"
 
@@ -131,6 +168,11 @@ def main(cfg: DictConfig) -> None:
     table = p.tables[cfg.table]
     tasks = list(table.tasks)
     root = Path(cfg.runs_dir) / cfg.preset
+    specs = OmegaConf.to_container(table.methods, resolve=True)
+    only = list(cfg.only or specs)
+    unknown = sorted(set(only) - set(specs))
+    if unknown:
+        raise ValueError(f"only={unknown}: not methods of table {cfg.table!r} ({sorted(specs)})")
     data = collect_demos(
         DemoConfig(
             tasks=tasks,
@@ -150,12 +192,14 @@ def main(cfg: DictConfig) -> None:
         if old.get("preset") == cfg.preset:
             results["methods"] = old["methods"]
     base = OmegaConf.to_container(p.train, resolve=True)
-    for name, spec in OmegaConf.to_container(table.methods, resolve=True).items():
-        run = {**base, **{k: v for k, v in spec.items() if k != "overrides"}}
-        run["overrides"] = merge(base.get("overrides", {}), spec.get("overrides", {}))
-        adapt = run.get("policy") == "memoryvla_pp" and not run.get("world_model")
-        if adapt:  # adapted on this table's demos before the method trains
-            run["world_model"] = str(root / cfg.table / "world_model" / "checkpoint.pt")
+    runs = {name: run_of(spec, base, root / cfg.table) for name, spec in specs.items()}
+    for name, spec in specs.items():
+        if name not in only:
+            continue
+        run = runs[name]
+        adapt = run.get("policy") == "memoryvla_pp" and run["world_model"] == str(
+            root / cfg.table / "world_model" / "checkpoint.pt"
+        )
         recipe = spec if spec.get("kind") == "sb3_ppo" else run
         kept = results["methods"].get(name)
         if kept and set(kept["tasks"]) >= set(tasks) and kept.get("recipe") == recipe:
@@ -176,6 +220,7 @@ def main(cfg: DictConfig) -> None:
             progress=cfg.progress,
             **(run | {"augment": AugmentConfig(**run.get("augment", {}))}),
         )
+        set_aside_if_stale(Path(tcfg.out_dir), training_identity(tcfg))
         summary = train(tcfg)
         from mvla_rl import MemoryVLAPolicy
 
@@ -203,9 +248,12 @@ def main(cfg: DictConfig) -> None:
         n: results["methods"][n] for n in order + sorted(set(results["methods"]) - set(order))
     }
     write_json(out_json, results)
-    Path(out_json.with_suffix(".md")).write_text(markdown(results, tasks))
+    current = {n: (s if s.get("kind") == "sb3_ppo" else runs[n]) for n, s in specs.items()}
+    stale = {n for n, m in results["methods"].items() if m.get("recipe") != current.get(n)}
+    table_md = markdown(results, tasks, stale)
+    Path(out_json.with_suffix(".md")).write_text(table_md)
     bar_chart(results, tasks, out_json.with_suffix(".png"))
-    print(markdown(results, tasks))
+    print(table_md)
     print(f"wrote {out_json}, {out_json.with_suffix('.md')}, {out_json.with_suffix('.png')}")
 
 

@@ -6,7 +6,9 @@ Per iteration: a ``Collector`` rolls the policy out with its last denoising step
 Gaussian policy (the chain is stored with the batch, beside the memory the action was
 taken with); the critic (a head on the policy's temporal tokens) gives V(s) and V(s')
 from the stored states; TorchRL's GAE gives advantages at the environment level; a few
-epochs of clipped PPO update the action expert (and, optionally, the whole policy).
+epochs of clipped PPO update the action expert (and, optionally, the whole policy). The
+first ``critic_warmup`` iterations fit only the critic: advantages from a random critic
+would move the actor at random.
 Success on held-out seeds before, during and after; a checkpoint each iteration
 (``resume`` continues); a success curve. Execution is open loop, one action per chunk,
 so one env step is one MDP step (the same execution for the before/after evaluation).
@@ -141,11 +143,12 @@ def main(cfg: DictConfig) -> None:
         data = batch.reshape(-1)
         policy.train()
         stats = []
+        warming = it < cfg.critic_warmup  # the critic alone: the actor's loss is not applied
         for _ in range(cfg.epochs):
             for idx in torch.randperm(data.shape[0]).split(cfg.minibatch):
                 losses = loss_fn(data[idx])
-                total = losses["loss_objective"] + losses["loss_critic"]
-                if demos is not None:  # keep the expert close to the demonstrations
+                total = losses["loss_critic"] + (0.0 if warming else losses["loss_objective"])
+                if demos is not None and not warming:  # keep the expert close to the demonstrations
                     bc, _ = policy.loss(demos())
                     total = total + dppo.bc_coef * bc
                     losses["loss_bc"] = bc.detach()

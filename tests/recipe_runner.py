@@ -9,9 +9,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_recipe(script: str, args: list[str]) -> str:
+def run_recipe(script: str, args: list[str], check: bool = True) -> str:
     """``python recipes/<script> <args>`` from the repository root; its stdout, or a failed
-    assertion with the end of its stderr."""
+    assertion with the end of its stderr. ``check=False``: the script must fail; its stderr."""
     out = subprocess.run(
         [sys.executable, f"recipes/{script}", *args],
         cwd=ROOT,
@@ -19,5 +19,8 @@ def run_recipe(script: str, args: list[str]) -> str:
         text=True,
         timeout=600,
     )
+    if not check:
+        assert out.returncode != 0, out.stdout[-3000:]
+        return out.stderr
     assert out.returncode == 0, out.stderr[-3000:]
     return out.stdout

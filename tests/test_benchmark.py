@@ -29,3 +29,21 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     assert (tmp_path / "results/benchmark_main.png").stat().st_size > 0
     again = run_recipe("benchmark.py", args)
     assert all(f"{name}: kept from" in again for name in results["methods"])
+    # a changed preset with only=[reactive]: that row retrains, the other stale row is marked
+    changed = args + ["presets.smoke.train.lr=1e-3", "only=[reactive]"]
+    third = run_recipe("benchmark.py", changed)
+    assert "reactive: kept from" not in third and "memoryvla_pp: kept from" not in third
+    assert "reactive: its checkpoint was trained with another recipe" in third
+    assert (tmp_path / "runs/smoke/main/reactive.superseded/checkpoint.pt").exists()
+    table = (tmp_path / "results/benchmark_main.md").read_text()
+    assert "| memoryvla_pp † |" in table and "| reactive |" in table and "| sb3_ppo |" in table
+    assert "`only=[memoryvla_pp]` retrains it" in table
+    redone = json.loads((tmp_path / "results/benchmark_main.json").read_text())["methods"]
+    assert redone["reactive"]["recipe"]["lr"] == 1e-3
+    assert redone["memoryvla_pp"] == results["methods"]["memoryvla_pp"]
+
+
+def test_benchmark_only_names_unknown_methods(tmp_path):
+    args = ["preset=smoke", f"runs_dir={tmp_path}/runs", f"results_dir={tmp_path}/results"]
+    out = run_recipe("benchmark.py", args + ["only=[reactiv]"], check=False)
+    assert "only=['reactiv']: not methods of table 'main'" in out

@@ -1,4 +1,5 @@
-"""recipes/finetune_rl.py end to end on a tiny policy: the report, the BC regulariser, resume."""
+"""recipes/finetune_rl.py end to end on a tiny policy: the report, the BC regulariser, resume,
+the critic warm-up."""
 
 from __future__ import annotations
 
@@ -30,6 +31,7 @@ def test_finetune_reports_before_and_after_regularises_with_demos_and_resumes(tm
         "eval_every=1",
         "eval_episodes=2",
         "eval_envs=2",
+        "critic_warmup=0",
         "dppo.bc_coef=0.5",
         f"bc_dataset={demos}",
         "bc_batch=1",
@@ -51,3 +53,32 @@ def test_finetune_reports_before_and_after_regularises_with_demos_and_resumes(tm
     assert resumed["iteration"] == 3 and resumed["curve"][:3] == first["curve"]
     assert (tmp_path / "run/final/model.safetensors").exists()
     assert (tmp_path / "run/success_curve.png").exists()
+
+
+def test_critic_warmup_leaves_the_actor_untouched(tmp_path):
+    policy = tiny_policy(True)
+    policy.save_pretrained(tmp_path / "policy")
+    args = [
+        f"policy={tmp_path / 'policy'}",
+        "task=ShellGameTouch",
+        "num_envs=2",
+        "steps_per_env=4",
+        "epochs=2",
+        "minibatch=4",
+        "eval_episodes=1",
+        "eval_envs=1",
+        "iterations=1",
+        "critic_warmup=1",
+        "lr_critic=1e-2",
+        f"out_dir={tmp_path / 'run'}",
+        f"results={tmp_path / 'rl.json'}",
+    ]
+    run_recipe("finetune_rl.py", args)
+    state = torch.load(tmp_path / "run/checkpoint.pt", weights_only=False)
+    before = policy.state_dict()
+    expert = {k: v for k, v in state["policy"].items() if k.startswith("expert.")}
+    assert expert and all(torch.equal(v, before[k]) for k, v in expert.items())
+    critic = [float(row[1]) for row in csv.reader(next((tmp_path / "run").rglob("loss_critic.csv")).open())]
+    assert len(critic) == 1 and critic[0] > 0
+    opt = state["optimizer"]["state"]
+    assert opt, "the critic's optimiser moments exist: the critic was updated"

@@ -6,6 +6,7 @@ defaults:
 
 task: ShellGameTouch
 num_envs: 8
+batch_steps: 8          # steps of every scene per collected batch
 workers: [1, 2]
 expert_frames: 8000
 policy_frames: 1600

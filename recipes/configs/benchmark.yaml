@@ -9,6 +9,7 @@ table: main
 runs_dir: runs/benchmark
 results_dir: results
 progress: false
+only: null                   # a list of method names: run just those rows (the others are kept as they are)
 
 presets:
   cpu:                       # 2 CPU cores

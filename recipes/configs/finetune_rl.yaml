@@ -15,6 +15,7 @@ epochs: 4
 minibatch: 64
 lr_actor: 1e-5
 lr_critic: 1e-3
+critic_warmup: 3           # iterations that fit only the critic before the actor moves (DPPO's burn-in)
 train_expert_only: true    # update the action expert (and the critic); the encoder and memory stay frozen
 dppo:
   finetune_steps: 2        # the last K of the DDIM steps are the Gaussian policy
