@@ -34,10 +34,10 @@ from tqdm import tqdm
 from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.sampling import GroupSampler
-from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy, make_collector
+from mvla_rl.evaluation.rollout import HELD_OUT_SEED, EvalConfig, evaluate_policy, make_collector
 from mvla_rl.rl import DPPOConfig, DPPOLoss, ValueHead
 from mvla_rl.training.checkpoint import load_checkpoint, save_checkpoint
-from mvla_rl.training.imitation import BatchBuilder, FrameTable
+from mvla_rl.training.imitation import VALIDATION_SEED, BatchBuilder, FrameTable
 
 REWARDS = ("success", "score", "shaped")
 
@@ -70,15 +70,13 @@ class DemoBatches:
         return self.build(*self.sampler.sample())
 
 
-def success(policy, cfg, exclude: set[int]) -> float:
+def success(policy, cfg, exclude: set[int], seed: int = HELD_OUT_SEED) -> float:
+    """Deterministic success on ``cfg.eval_episodes`` episodes of ``seed``'s layouts: the
+    test seeds for before / after, the validation seeds for the curve in between (what a
+    user watches to stop or tune a run must not be the test)."""
     policy.explore(None)
-    r = evaluate_policy(
-        policy,
-        cfg.task,
-        EvalConfig(episodes=cfg.eval_episodes, num_envs=cfg.eval_envs, video_episodes=0),
-        exclude,
-    )
-    return r["success"]
+    ecfg = EvalConfig(episodes=cfg.eval_episodes, num_envs=cfg.eval_envs, video_episodes=0, seed=seed)
+    return evaluate_policy(policy, cfg.task, ecfg, exclude)["success"]
 
 
 @hydra.main(config_path="configs", config_name="finetune_rl", version_base="1.3")
@@ -101,7 +99,7 @@ def main(cfg: DictConfig) -> None:
         [{"params": actor_params, "lr": cfg.lr_actor}, {"params": critic.parameters(), "lr": cfg.lr_critic}]
     )
     ckpt = out / "checkpoint.pt"
-    state = {"iteration": 0, "seconds": 0.0, "curve": []}
+    state = {"iteration": 0, "seconds": 0.0, "curve": [], "validation": []}
     demos = DemoBatches(policy, cfg) if dppo.bc_coef > 0 else None
     exclude: set[int] = demos.demo_seeds if demos is not None else set()
     if cfg.resume and ckpt.exists():
@@ -110,6 +108,7 @@ def main(cfg: DictConfig) -> None:
             demos.sampler.load_state_dict(state.pop("bc_sampler"))
     if not state["curve"]:
         state["curve"].append((0, 0.0, success(policy, cfg, exclude)))
+        state["validation"].append((0, 0.0, success(policy, cfg, exclude, VALIDATION_SEED)))
         print(f"before: success {state['curve'][0][2]:.1%} on {cfg.eval_episodes} held-out episodes")
     logger = CSVLogger(exp_name="finetune_rl", log_dir=str(out))
     size = policy.config.vision.image_size
@@ -169,9 +168,13 @@ def main(cfg: DictConfig) -> None:
             train_succ=f"{wins}/{episodes}",
         )
         minutes = (time.perf_counter() - t0) / 60
-        if (it + 1) % cfg.eval_every == 0 or it + 1 == cfg.iterations or minutes >= cfg.max_minutes:
+        last = it + 1 == cfg.iterations or minutes >= cfg.max_minutes
+        if (it + 1) % cfg.eval_every == 0 and not last:
+            state["validation"].append((it + 1, minutes, success(policy, cfg, exclude, VALIDATION_SEED)))
+            logger.log_scalar("val_success", state["validation"][-1][2], step=it)
+        if last:
             state["curve"].append((it + 1, minutes, success(policy, cfg, exclude)))
-            logger.log_scalar("eval_success", state["curve"][-1][2], step=it)
+            logger.log_scalar("test_success", state["curve"][-1][2], step=it)
         state.update(iteration=it + 1, seconds=time.perf_counter() - t0)
         extra = {"bc_sampler": demos.sampler.state_dict()} if demos is not None else {}
         save_checkpoint(ckpt, policy=policy, critic=critic, optimizer=opt, **state, **extra)
@@ -180,7 +183,7 @@ def main(cfg: DictConfig) -> None:
     collector.shutdown()
     policy.explore(None).eval().save_pretrained(out / "final")
     curve = np.array(state["curve"])
-    _plot(curve, out / "success_curve.png", cfg.task)
+    _plot(curve, np.array(state["validation"]), out / "success_curve.png", cfg.task)
     report = {
         cfg.task: {
             "before": float(curve[0, 2]),
@@ -197,15 +200,18 @@ def main(cfg: DictConfig) -> None:
     print(f"{cfg.task}: success {r['before']:.1%} -> {r['after']:.1%} in {r['minutes']:.1f} min ({results})")
 
 
-def _plot(curve: np.ndarray, path: Path, task: str) -> None:
+def _plot(test: np.ndarray, validation: np.ndarray, path: Path, task: str) -> None:
+    """Validation success through the run (a line) and the test seeds' before / after."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(4.5, 3))
-    ax.plot(curve[:, 1], curve[:, 2] * 100, marker="o")
-    ax.set(xlabel="minutes of RL fine-tuning", ylabel="held-out success (%)", title=task, ylim=(0, 100))
+    ax.plot(validation[:, 1], validation[:, 2] * 100, marker="o", label="validation seeds")
+    ax.plot(test[:, 1], test[:, 2] * 100, marker="*", markersize=10, ls="none", label="test seeds")
+    ax.set(xlabel="minutes of RL fine-tuning", ylabel="success (%)", title=task, ylim=(0, 100))
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

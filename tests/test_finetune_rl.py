@@ -47,10 +47,12 @@ def test_finetune_reports_before_and_after_regularises_with_demos_and_resumes(tm
     values = [float(row[1]) for row in csv.reader(bc[0].open())]
     assert len(values) == 2 and all(v > 0 for v in values)  # the demo loss entered every iteration
     first = torch.load(tmp_path / "run/checkpoint.pt", weights_only=False)
-    assert first["iteration"] == 2 and len(first["curve"]) == 3  # before + after each iteration
+    assert first["iteration"] == 2 and len(first["curve"]) == 2  # test seeds: before, after
+    assert [v[0] for v in first["validation"]] == [0, 1]  # validation: before, every iteration but the last
     run_recipe("finetune_rl.py", [*common, "iterations=3"])  # resumes at iteration 2
     resumed = torch.load(tmp_path / "run/checkpoint.pt", weights_only=False)
-    assert resumed["iteration"] == 3 and resumed["curve"][:3] == first["curve"]
+    assert resumed["iteration"] == 3 and resumed["curve"][:2] == first["curve"]
+    assert resumed["validation"][:2] == first["validation"]
     assert (tmp_path / "run/final/model.safetensors").exists()
     assert (tmp_path / "run/success_curve.png").exists()
 

@@ -33,7 +33,7 @@ class DPPOConfig:
     finetune_steps: int = 2  # the last K DDIM steps are the Gaussian policy
     min_std: float = 0.1  # exploration noise floor (normalised action units)
     act_steps: int = 1  # actions executed per chunk (open loop); 1: one MDP step per env step
-    clip_epsilon: float = 0.1
+    clip_epsilon: float = 0.01  # as DPPO (state tasks); PPO's usual 0.1 is too wide for a denoising chain
     critic_coef: float = 0.5
     bc_coef: float = 0.0  # weight of a behaviour-cloning regulariser on demo batches
     gamma: float = 0.99

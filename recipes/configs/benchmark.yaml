@@ -19,7 +19,8 @@ presets:
     eval_envs: 10
     train:
       steps: 2500
-      batch: 8               # 64 frames a step: memory use emerges after ~80k frames per task (diagnose_fit's memory probe)
+      batch: 8               # 64 frames a step: on ShellGameTouch alone memory use emerged after ~80k frames (diagnose_fit's
+                             # probe); the joint main table gives each task about that and did not learn it (README)
       window: 8
       lr: 5e-4
       warmup: 100

@@ -21,7 +21,7 @@ dppo:
   finetune_steps: 2        # the last K of the DDIM steps are the Gaussian policy
   min_std: 0.1
   act_steps: 1
-  clip_epsilon: 0.1
+  clip_epsilon: 0.01       # DPPO's PPO clip for the fine-tuned denoising steps (0.1 moved the policy too far per iteration)
   critic_coef: 0.5
   bc_coef: 0.0             # > 0: add bc_coef x the diffusion BC loss on demo batches (needs bc_dataset)
   gamma: 0.99
@@ -30,7 +30,7 @@ bc_dataset: null           # the demo dataset of the behaviour-cloning regularis
 bc_batch: 4                # demo groups per PPO minibatch
 bc_window: 8               # frames per group
 eval_every: 5
-eval_episodes: 50          # held-out seeds, before / during / after
+eval_episodes: 50          # per evaluation: test seeds before / after, validation seeds every eval_every iterations
 eval_envs: 10
 seed: 0
 resume: true
