@@ -48,6 +48,11 @@ presets:
           memoryvla_clip_aug: {policy: memoryvla, augment: {per: clip}}     # one draw per training row
           reactive_frame_aug: {policy: reactive, augment: {per: frame}}     # the paper's per-frame draws
           memoryvla_frame_aug: {policy: memoryvla, augment: {per: frame}}
+      remember:              # the other memory task alone (as table shell)
+        tasks: [RememberColor3]
+        methods:
+          memoryvla: {policy: memoryvla}
+          reactive: {policy: reactive}
       imagination:           # MemoryVLA++ vs MemoryVLA on the moving-object tasks
         tasks: [InterceptMedium, ConveyorPickMid]
         methods:
