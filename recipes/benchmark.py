@@ -72,12 +72,15 @@ def sb3_row(
     return row
 
 
-def run_of(spec: dict, base: dict, table_dir: Path) -> dict:
-    """A method's training settings: the preset's, with the method's own on top."""
+def recipe_of(spec: dict, base: dict, adapted: Path) -> dict:
+    """A method's recipe: the SB3 spec as is, or the training settings (the preset's, with
+    the method's own on top; MemoryVLA++ without a world model gets ``adapted``'s)."""
+    if spec.get("kind") == "sb3_ppo":
+        return spec
     run = {**base, **{k: v for k, v in spec.items() if k != "overrides"}}
     run["overrides"] = merge(base.get("overrides", {}), spec.get("overrides", {}))
     if run.get("policy") == "memoryvla_pp" and not run.get("world_model"):
-        run["world_model"] = str(table_dir / "world_model" / "checkpoint.pt")  # adapted first
+        run["world_model"] = str(adapted)  # adapted on this table's demos first
     return run
 
 
@@ -88,7 +91,7 @@ def set_aside_if_stale(out: Path, recipe: dict) -> None:
     if not ckpt.exists():
         return
     try:
-        stored = torch.load(ckpt, map_location="cpu", weights_only=False).get("recipe")
+        stored = torch.load(ckpt, map_location="cpu", weights_only=False, mmap=True).get("recipe")
     except Exception as e:  # a damaged checkpoint is not resumable either
         stored = f"unreadable ({e})"
     if stored == recipe:
@@ -192,23 +195,21 @@ def main(cfg: DictConfig) -> None:
         if old.get("preset") == cfg.preset:
             results["methods"] = old["methods"]
     base = OmegaConf.to_container(p.train, resolve=True)
-    runs = {name: run_of(spec, base, root / cfg.table) for name, spec in specs.items()}
+    adapted = root / cfg.table / "world_model" / "checkpoint.pt"
+    recipes = {name: recipe_of(spec, base, adapted) for name, spec in specs.items()}
     for name, spec in specs.items():
         if name not in only:
             continue
-        run = runs[name]
-        adapt = run.get("policy") == "memoryvla_pp" and run["world_model"] == str(
-            root / cfg.table / "world_model" / "checkpoint.pt"
-        )
-        recipe = spec if spec.get("kind") == "sb3_ppo" else run
+        run = recipes[name]
+        adapt = run.get("world_model") == str(adapted)
         kept = results["methods"].get(name)
-        if kept and set(kept["tasks"]) >= set(tasks) and kept.get("recipe") == recipe:
+        if kept and set(kept["tasks"]) >= set(tasks) and kept.get("recipe") == run:
             print(f"{name}: kept from {out_json}")
             continue
         if spec.get("kind") == "sb3_ppo":
             results["methods"][name] = sb3_row(
                 spec, tasks, root / cfg.table / name, p.eval_episodes, demo_seeds, p.image_size
-            ) | {"recipe": recipe}
+            ) | {"recipe": run}
             results["commit"] = commit()
             write_json(out_json, results)
             continue
@@ -231,7 +232,7 @@ def main(cfg: DictConfig) -> None:
             "train_minutes": summary["train_minutes"],
             "steps": summary["steps"],
             "tasks": {},
-            "recipe": recipe,
+            "recipe": run,
         }
         for task in tasks:
             r = evaluate_policy(policy, task, ecfg, demo_seeds)
@@ -248,8 +249,7 @@ def main(cfg: DictConfig) -> None:
         n: results["methods"][n] for n in order + sorted(set(results["methods"]) - set(order))
     }
     write_json(out_json, results)
-    current = {n: (s if s.get("kind") == "sb3_ppo" else runs[n]) for n, s in specs.items()}
-    stale = {n for n, m in results["methods"].items() if m.get("recipe") != current.get(n)}
+    stale = {n for n, m in results["methods"].items() if m.get("recipe") != recipes.get(n)}
     table_md = markdown(results, tasks, stale)
     Path(out_json.with_suffix(".md")).write_text(table_md)
     bar_chart(results, tasks, out_json.with_suffix(".png"))

@@ -9,7 +9,7 @@ from the stored states; TorchRL's GAE gives advantages at the environment level;
 epochs of clipped PPO update the action expert (and, optionally, the whole policy). The
 first ``critic_warmup`` iterations fit only the critic: advantages from a random critic
 would move the actor at random.
-Success on held-out seeds before, during and after; a checkpoint each iteration
+Success on the test seeds before and after, on validation seeds in between; a checkpoint each iteration
 (``resume`` continues); a success curve. Execution is open loop, one action per chunk,
 so one env step is one MDP step (the same execution for the before/after evaluation).
 """
