@@ -65,6 +65,10 @@ class MemoryConfig:
     merged_timestep: Literal["earliest", "mean"] = "earliest"
     timestep_encoding: bool = True
     write: Literal["fused", "raw"] = "fused"  # the paper writes the fused tokens
+    # training in sequence mode: entries written within a window keep their gradient, so a
+    # decision's loss reaches the encoding of the frames it recalls (truncated BPTT over
+    # the window; the window's final state is still detached). The paper detaches them.
+    backprop_writes: bool = False
 
 
 @dataclass

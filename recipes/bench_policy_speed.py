@@ -1,13 +1,16 @@
 """Policy call latency on the default config: reactive vs memory, side by side.
 
     python recipes/bench_policy_speed.py [image_size=32 out=results/bench_policy_speed_32px.json]
+    python recipes/bench_policy_speed.py +overrides.cognition.width=512 ...   # a larger config
 
 (1) reactive vs MemoryVLA at batch 1 and 8 (a full bank of L = 16 entries);
 (2) MemoryVLA at episode step 1000 vs step 16 (the bank is bounded, so the same cost);
 (3) for contrast, the same network fed the last 16 frames instead of a memory bank
 (the encoder runs on 16 frames and the expert attends to all their perceptual tokens);
 (4) MemoryVLA++ (imagination on) with the world model run every call and every 4th;
-(5) the memory module and the world model alone, for their shares of a call.
+(5) the memory module and the world model alone, for their shares of a call;
+(6) the floating-point operations of each (``torch.utils.flop_counter``: matmuls,
+attention, convolutions), so the compute floor of each ratio, free of the machine's noise.
 Rounds alternate between the variants; the median round is kept. Writes JSON.
 """
 
@@ -20,8 +23,9 @@ from pathlib import Path
 
 import hydra
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tensordict import NonTensorStack, TensorDict
+from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from mvla_rl import MemoryVLAPolicy, PolicyConfig
 from mvla_rl.data.atomic import write_json
@@ -81,6 +85,25 @@ def memory_step(policy: MemoryVLAPolicy, td: TensorDict):
     return lambda: policy.memory.step(p, c, memory, is_init)
 
 
+def _cpu_attention_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+    return sdpa_flop_count(query_shape, key_shape, value_shape)
+
+
+def megaflops(fn) -> float:
+    """The floating-point operations of one ``fn()``, in millions. ``FlopCounterMode``
+    has no formula for the CPU attention kernel (given here, as for the GPU ones) nor for
+    the fused fast path of ``nn.TransformerEncoderLayer`` in inference (off while counting)."""
+    cpu_attention = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_attention_flops}
+    fastpath = torch.backends.mha.get_fastpath_enabled()
+    torch.backends.mha.set_fastpath_enabled(False)
+    try:
+        with FlopCounterMode(display=False, custom_mapping=cpu_attention) as counter:
+            fn()
+    finally:
+        torch.backends.mha.set_fastpath_enabled(fastpath)
+    return counter.get_total_flops() / 1e6
+
+
 def timed(fn, calls: int) -> float:
     fn()
     start = time.perf_counter()
@@ -93,18 +116,21 @@ def timed(fn, calls: int) -> float:
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(0)
-    vision = {"image_size": cfg.image_size}
+    shared = OmegaConf.to_container(cfg.overrides, resolve=True)
+    shared["vision"] = {**shared.get("vision", {}), "image_size": cfg.image_size}
+    refresh4 = {**shared, "imagination": {**shared.get("imagination", {}), "refresh": 4}}
     policies = {
-        "reactive": MemoryVLAPolicy(PolicyConfig.reactive(vision=vision)).eval(),
-        "memoryvla": MemoryVLAPolicy(PolicyConfig.memoryvla(vision=vision)).eval(),
-        "memoryvla_pp": MemoryVLAPolicy(PolicyConfig.memoryvla_pp(vision=vision)).eval(),
-        "memoryvla_pp_refresh4": MemoryVLAPolicy(
-            PolicyConfig.memoryvla_pp(vision=vision, imagination={"refresh": 4})
-        ).eval(),
+        "reactive": MemoryVLAPolicy(PolicyConfig.reactive(**shared)).eval(),
+        "memoryvla": MemoryVLAPolicy(PolicyConfig.memoryvla(**shared)).eval(),
+        "memoryvla_pp": MemoryVLAPolicy(PolicyConfig.memoryvla_pp(**shared)).eval(),
+        "memoryvla_pp_refresh4": MemoryVLAPolicy(PolicyConfig.memoryvla_pp(**refresh4)).eval(),
     }
+    for policy in policies.values():  # inference only (and FlopCounterMode's module hooks trip on
+        policy.requires_grad_(False)  # views of parameters that require grad)
     results: dict = {
         "threads": cfg.threads,
         "image_size": cfg.image_size,
+        "overrides": shared,
         "perceptual_tokens": policies["memoryvla"].memory.shapes["perceptual"][0],
         "parameters": {k: p.num_parameters() for k, p in policies.items()},
     }
@@ -130,6 +156,8 @@ def main(cfg: DictConfig) -> None:
         }
         rounds: dict[str, list[float]] = {k: [] for k in [*cases, *parts, "history16"]}
         with torch.no_grad():
+            flops = {name: megaflops(lambda p=pol, t=td: call(p, t)) for name, (pol, td) in cases.items()}
+            flops.update({name: megaflops(fn) for name, fn in parts.items()})
             for _ in range(cfg.repeats):
                 for name, (policy, td) in cases.items():
                     rounds[name].append(timed(lambda p=policy, t=td: call(p, t), cfg.calls))
@@ -144,6 +172,9 @@ def main(cfg: DictConfig) -> None:
         ms = {k: statistics.median(v) for k, v in rounds.items()}
         row = {
             "latency_ms": ms,
+            "megaflops": flops,
+            "memory_over_reactive_flops": flops["memoryvla_step16"] / flops["reactive"],
+            "pp_over_memoryvla_flops": flops["memoryvla_pp"] / flops["memoryvla_step16"],
             "calls_per_s": {k: 1e3 / v for k, v in ms.items()},
             "actions_per_s": {k: batch * 1e3 / v for k, v in ms.items()},
             "memory_over_reactive": ms["memoryvla_step16"] / ms["reactive"],
@@ -157,9 +188,11 @@ def main(cfg: DictConfig) -> None:
         results[f"batch{batch}"] = row
         print(
             f"batch {batch}: reactive {ms['reactive']:.1f} ms | memory {ms['memoryvla_step16']:.1f} ms "
-            f"({row['memory_over_reactive']:.3f}x) | step 1000 vs 16: {row['step1000_over_step16']:.3f}x | "
+            f"({row['memory_over_reactive']:.3f}x; FLOPs {row['memory_over_reactive_flops']:.3f}x) | "
+            f"step 1000 vs 16: {row['step1000_over_step16']:.3f}x | "
             f"last-16-frames network {ms['history16']:.1f} ms ({row['history16_over_reactive']:.2f}x) | "
-            f"MemoryVLA++ {ms['memoryvla_pp']:.1f} ms ({row['pp_over_memoryvla']:.2f}x of MemoryVLA), "
+            f"MemoryVLA++ {ms['memoryvla_pp']:.1f} ms ({row['pp_over_memoryvla']:.2f}x of MemoryVLA; "
+            f"FLOPs {row['pp_over_memoryvla_flops']:.2f}x), "
             f"refresh 4: {ms['memoryvla_pp_refresh4']:.1f} ms ({row['pp_refresh4_over_memoryvla']:.2f}x) | "
             f"memory module alone {ms['memory_module']:.1f} ms ({row['memory_module_share']:.1%} of a "
             f"MemoryVLA call) | world model alone {ms['world_model']:.1f} ms "

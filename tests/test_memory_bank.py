@@ -7,7 +7,7 @@ from tensordict import TensorDict
 
 from mvla_rl.config import MemoryConfig
 from mvla_rl.memory import PerceptualCognitiveMemory, bank
-from mvla_rl.memory.retrieval import MemoryStream
+from mvla_rl.memory.retrieval import MemoryStream, RetrievalLayer
 
 
 def _entries(vectors: list[list[float]]) -> torch.Tensor:
@@ -60,6 +60,27 @@ def test_capacity_is_never_exceeded_and_times_stay_ordered():
         assert (valid.sum(-1) == min(step + 1, cap)).all()
         assert (times[:, 1:] > times[:, :-1])[valid[:, 1:]].all()  # strictly in time order
         assert (times <= step).all()
+
+
+def test_retrieval_attention_matches_torch_multihead_attention():
+    # the layer runs nn.MultiheadAttention's parameters through SDPA directly: same outputs,
+    # same padding semantics, same head-averaged weights
+    torch.manual_seed(0)
+    layer = RetrievalLayer(16, heads=4).eval()
+    q, k, v = torch.randn(3, 5, 16), torch.randn(3, 12, 16), torch.randn(3, 12, 16)
+    padding = torch.zeros(3, 12, dtype=torch.bool)
+    padding[1, 6:] = True
+    for ignore in (None, padding):
+        h, reference_weights = layer.attn(q, k, v, key_padding_mask=ignore, need_weights=True)
+        reference = layer.norm1(q + h)
+        reference = layer.norm2(reference + layer.ffn(reference))
+        fast, none = layer(q, k, v, ignore)
+        out, weights = layer(q, k, v, ignore, need_weights=True)
+        assert none is None
+        torch.testing.assert_close(fast, reference)
+        torch.testing.assert_close(out, reference)
+        torch.testing.assert_close(weights, reference_weights)
+    assert weights[1, :, 6:].abs().max() == 0  # padded keys get no attention
 
 
 def test_empty_bank_retrieves_the_current_tokens():
@@ -118,3 +139,20 @@ def test_written_entries_are_detached():
     out = mem(td)
     assert out["vla_features", "perceptual_mem"].requires_grad
     assert not out["next", "memory", "perceptual"].requires_grad
+
+
+def test_backprop_writes_lets_a_later_loss_reach_the_recalled_frame():
+    # two steps in time order: the second step's output depends on the first frame only
+    # through the bank, so the first frame gets a gradient exactly when writes keep it
+    for backprop in (False, True):
+        torch.manual_seed(0)
+        cfg = MemoryConfig(length=2, backprop_writes=backprop)
+        mem = PerceptualCognitiveMemory(cfg, n_tokens=2, perceptual_width=4, cognitive_width=4)
+        p = torch.randn(1, 2, 2, 4, requires_grad=True)
+        c = torch.randn(1, 2, 4)
+        is_init = torch.tensor([[True, False]])
+        pm, cm, final = mem.sequence(p, c, is_init, mem.empty((1,)))
+        (pm[:, 1].sum() + cm[:, 1].sum()).backward()
+        first_frame = p.grad[0, 0].abs().sum()
+        assert (first_frame > 0) == backprop
+        assert p.grad[0, 1].abs().sum() > 0

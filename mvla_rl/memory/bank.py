@@ -27,8 +27,10 @@ def write(
     t: Tensor,
     consolidation: str = "merge",
     merged_timestep: str = "earliest",
+    detach: bool = True,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Append ``new [B, N, D]`` written at step ``t [B]``; consolidate where full.
+    ``detach``: the written entry carries no gradient (no backpropagation through time).
 
     Not full: the entry goes to the first free slot. Full (L entries), ``merge``: of the
     L + 1 entries, the most similar adjacent pair is averaged into the earlier slot and
@@ -38,7 +40,7 @@ def write(
     if consolidation not in ("merge", "fifo"):
         raise ValueError(f"unknown consolidation {consolidation!r}: use 'merge' or 'fifo'")
     b, cap = valid.shape
-    new = new.detach().to(entries.dtype)
+    new = (new.detach() if detach else new).to(entries.dtype)
     t = t.to(times.dtype).view(b, 1)
     slots = torch.arange(cap, device=valid.device).expand(b, cap)
     count = valid.sum(-1, keepdim=True)

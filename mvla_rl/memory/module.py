@@ -4,7 +4,8 @@ Like ``LSTMModule``: the bank is read at the root (``"memory"``) and written to
 ``("next", "memory")``; ``primer()`` declares it for ``TensorDictPrimer``; ``is_init``
 clears it per environment. Step mode processes one step of a batch ``[*B]``; under
 ``torchrl.modules.set_recurrent_mode(True)`` a ``[B, T]`` TensorDict is processed in
-time order (entries detached when written: no backpropagation through time).
+time order (entries detached when written: no backpropagation through time, unless
+``backprop_writes``).
 """
 
 from __future__ import annotations
@@ -122,6 +123,7 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
                 step.view(-1),
                 self.cfg.consolidation,
                 self.cfg.merged_timestep,
+                detach=not self.cfg.backprop_writes,
             )
             out[s] = fused
             new_state[s] = entries if s == "perceptual" else entries[:, :, 0]

@@ -5,16 +5,24 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 
 def sinusoidal(t: Tensor, dim: int, max_period: float = 10000.0) -> Tensor:
     """Sinusoidal embedding of (possibly fractional) steps ``t [...] -> [..., dim]``."""
+    return _sinusoidal(t, _frequencies(dim, max_period, t.device), dim)
+
+
+def _frequencies(dim: int, max_period: float, device: torch.device | str | None = None) -> Tensor:
     half = dim // 2
-    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    return torch.exp(-math.log(max_period) * torch.arange(half, device=device, dtype=torch.float32) / half)
+
+
+def _sinusoidal(t: Tensor, freqs: Tensor, dim: int) -> Tensor:
     args = t.float()[..., None] * freqs
     emb = torch.cat([torch.cos(args), torch.sin(args)], -1)
-    return torch.nn.functional.pad(emb, (0, dim % 2))
+    return F.pad(emb, (0, dim % 2)) if dim % 2 else emb
 
 
 class TimestepEncoder(nn.Module):
@@ -24,27 +32,56 @@ class TimestepEncoder(nn.Module):
         super().__init__()
         self.width = width
         self.mlp = nn.Sequential(nn.Linear(width, width), nn.SiLU(), nn.Linear(width, width))
+        self.register_buffer("freqs", _frequencies(width, 10000.0), persistent=False)
 
     def forward(self, t: Tensor) -> Tensor:
-        return self.mlp(sinusoidal(t, self.width))
+        return self.mlp(_sinusoidal(t, self.freqs, self.width))
 
 
 class RetrievalLayer(nn.Module):
     """Cross-attention (query: current tokens; key: memory + TE; value: memory),
-    residual + LayerNorm, FFN (D -> 4D -> D, GELU), residual + LayerNorm."""
+    residual + LayerNorm, FFN (D -> 4D -> D, GELU), residual + LayerNorm.
+
+    The attention keeps ``nn.MultiheadAttention``'s parameters (``attn.in_proj_*``,
+    ``attn.out_proj``) but runs them through ``scaled_dot_product_attention`` directly:
+    on a CPU at batch 1 the module's per-call checks and reshapes cost more than its
+    arithmetic, and a policy call runs four of these layers.
+    """
 
     def __init__(self, width: int, heads: int):
         super().__init__()
+        self.heads = heads
         self.attn = nn.MultiheadAttention(width, heads, batch_first=True)
         self.norm1 = nn.LayerNorm(width)
         self.ffn = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width))
         self.norm2 = nn.LayerNorm(width)
 
+    def _heads(self, x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+        """[B, N, D] -> projected, split into heads [B, H, N, D / H]."""
+        b, n, d = x.shape
+        return F.linear(x, weight, bias).view(b, n, self.heads, d // self.heads).transpose(1, 2)
+
     def forward(
         self, q: Tensor, k: Tensor, v: Tensor, ignore: Tensor | None, need_weights: bool = False
     ) -> tuple[Tensor, Tensor | None]:
-        """Returns the updated queries and, if asked, the head-averaged attention [B, Nq, Nk]."""
-        h, weights = self.attn(q, k, v, key_padding_mask=ignore, need_weights=need_weights)
+        """``ignore [B, Nk]`` (True: padding) as ``key_padding_mask``. Returns the updated
+        queries and, if asked, the head-averaged attention [B, Nq, Nk]."""
+        b, n, d = q.shape
+        w, bias = self.attn.in_proj_weight, self.attn.in_proj_bias
+        qh = self._heads(q, w[:d], bias[:d])
+        kh = self._heads(k, w[d : 2 * d], bias[d : 2 * d])
+        vh = self._heads(v, w[2 * d :], bias[2 * d :])
+        keep = None if ignore is None else ~ignore[:, None, None, :]
+        weights = None
+        if need_weights:
+            scores = (qh @ kh.transpose(-1, -2)) / math.sqrt(d // self.heads)
+            if keep is not None:
+                scores = scores.masked_fill(~keep, float("-inf"))
+            attention = scores.softmax(-1)
+            h, weights = attention @ vh, attention.mean(1)
+        else:
+            h = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=keep)
+        h = self.attn.out_proj(h.transpose(1, 2).reshape(b, n, d))
         q = self.norm1(q + h)
         return self.norm2(q + self.ffn(q)), weights
 

@@ -53,6 +53,7 @@ presets:
         methods:
           memoryvla: {policy: memoryvla}
           reactive: {policy: reactive}
+          memoryvla_bptt: {policy: memoryvla, overrides: {memory: {backprop_writes: true}}}   # writes keep their gradient
       imagination:           # MemoryVLA++ vs MemoryVLA on the moving-object tasks
         tasks: [InterceptMedium, ConveyorPickMid]
         methods:
