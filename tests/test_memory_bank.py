@@ -151,7 +151,7 @@ def test_backprop_writes_lets_a_later_loss_reach_the_recalled_frame():
         p = torch.randn(1, 2, 2, 4, requires_grad=True)
         c = torch.randn(1, 2, 4)
         is_init = torch.tensor([[True, False]])
-        pm, cm, final = mem.sequence(p, c, is_init, mem.empty((1,)))
+        pm, cm, _ = mem.sequence(p, c, is_init, mem.empty((1,)))
         (pm[:, 1].sum() + cm[:, 1].sum()).backward()
         first_frame = p.grad[0, 0].abs().sum()
         assert (first_frame > 0) == backprop
