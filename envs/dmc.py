@@ -5,9 +5,11 @@
 multisampling), ``("observation", "state")`` (the body's own positions and velocities,
 not the target), ``privileged`` (the simulator state, for oracles and critics),
 ``language_instruction``, ``success`` and ``score``. An episode succeeds, and ends, when
-the task's reward reaches 1 (the tip / mass inside the target); it is truncated after
-``max_steps`` control steps; ``score`` is 100 on success. The reward stays dm-control's
-own.
+the tip / mass is inside the target at the end of a control step (``target_distance``:
+the geometry inside which the task's own reward term is 1; a reward threshold would not
+do: point_mass's reward also charges for any control, and TorchRL sums the rewards of the
+skipped frames); it is truncated after ``max_steps`` control steps; ``score`` is 100 on
+success. The reward stays dm-control's own.
 """
 
 from __future__ import annotations
@@ -51,6 +53,25 @@ DMC_TASKS = {  # name: (domain, task, privileged keys, robot-state keys, instruc
 DMC_MAX_STEPS = 100  # control steps per episode (frame skip 2)
 
 
+def target_distance(domain: str, physics) -> tuple[float, float]:
+    """(distance from the tip / mass to the target centre, the distance within which it is
+    inside the target) of a dm-control ``physics``."""
+    size = physics.named.model.geom_size
+    if domain == "reacher":
+        return float(physics.finger_to_target_dist()), float(size[["target", "finger"], 0].sum())
+    if domain == "point_mass":
+        return float(physics.mass_to_target_dist()), float(size["target", 0])
+    raise KeyError(f"no target geometry for the dm-control domain {domain!r}")
+
+
+def suite_physics(env):
+    """The physics of a (TorchRL-wrapped) dm-control suite env."""
+    suite_env = env._env
+    while not hasattr(suite_env, "physics"):
+        suite_env = suite_env._env
+    return suite_env.physics
+
+
 class EpisodeSeed(Transform):
     """Episode seeds for dm-control: the next of ``episode_seeds`` (one per reset) reseeds
     the task before the base env resets, so an episode's layout is a function of its
@@ -77,11 +98,15 @@ class EpisodeSeed(Transform):
 
 
 class TaskOutcome(Transform):
-    """Instruction, success (reward >= 1 ends the episode) and score (100 on success)."""
+    """Instruction, success (inside the target: it ends the episode) and score (100 on success)."""
 
-    def __init__(self, instruction: str):
+    def __init__(self, domain: str, instruction: str):
         super().__init__(in_keys=["reward"], out_keys=["success", "score", "language_instruction"])
-        self.instruction = instruction
+        self.domain, self.instruction = domain, instruction
+
+    def reached(self) -> bool:
+        distance, radius = target_distance(self.domain, suite_physics(self.parent.base_env))
+        return distance <= radius
 
     def _stamp(self, td: TensorDictBase, success: torch.Tensor) -> TensorDictBase:
         td.set("success", success)
@@ -96,7 +121,8 @@ class TaskOutcome(Transform):
         )
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        success = next_tensordict.get("reward") >= 1.0
+        reward = next_tensordict.get("reward")
+        success = torch.full(reward.shape, self.reached(), dtype=torch.bool, device=reward.device)
         next_tensordict.set("terminated", next_tensordict.get("terminated") | success)
         next_tensordict.set("done", next_tensordict.get("done") | success)
         return self._stamp(next_tensordict, success)
@@ -146,7 +172,7 @@ def make_dmc(
             PermuteTransform((-1, -3, -2), in_keys=["pixels"]),
             RenameTransform(["pixels"], [("observation", "image")]),
             EpisodeSeed(episode_seeds),
-            TaskOutcome(instruction),
+            TaskOutcome(domain, instruction),
             StepCounter(max_steps),
         ),
     )

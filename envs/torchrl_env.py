@@ -74,6 +74,7 @@ class MvlaEnv(EnvBase):
         }
         if wrist_camera:
             self._latest["wrist_image"] = np.zeros((n, size, size, 3), np.uint8)
+        self._terminated, self._truncated = np.zeros(n, bool), np.zeros(n, bool)
 
     def _make_specs(self) -> None:
         b, n = self.batch_size, self.image_size
@@ -166,21 +167,30 @@ class MvlaEnv(EnvBase):
         # scenes that were not reset keep their cached observation: TorchRL only reads
         # the entries of the scenes it asked to reset
         self._refresh(indices)
+        self._terminated[indices] = self._truncated[indices] = False
         flag = np.zeros(n, bool)
         return self._pack({"done": flag, "terminated": flag, "truncated": flag})
 
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
+        """Step every scene, or only those a ``"_step"`` mask [*B] names (TorchRL's partial
+        steps, as ``MultiAction`` sends once some scenes are done inside a macro action):
+        the others keep their observation and done flags and get no reward."""
+        n = len(self.sims)
         actions = check_action(tensordict.get("action").cpu().numpy(), tuple(self.batch_size))
-        actions = actions.reshape(len(self.sims), ACTION_DIM)
-        results = [sim.step(a) for sim, a in zip(self.sims, actions, strict=True)]
-        reward, terminated, truncated = (np.array(col) for col in zip(*results, strict=True))
-        self._refresh(np.arange(len(self.sims)))
+        actions = actions.reshape(n, ACTION_DIM)
+        partial = tensordict.get("_step", None)
+        active = np.ones(n, bool) if partial is None else partial.reshape(n).cpu().numpy()
+        indices = np.flatnonzero(active)
+        reward = np.zeros(n, np.float32)
+        for i in indices:
+            reward[i], self._terminated[i], self._truncated[i] = self.sims[i].step(actions[i])
+        self._refresh(indices)
         return self._pack(
             {
-                "reward": reward.astype(np.float32),
-                "terminated": terminated,
-                "truncated": truncated,
-                "done": terminated | truncated,
+                "reward": reward,
+                "terminated": self._terminated.copy(),
+                "truncated": self._truncated.copy(),
+                "done": self._terminated | self._truncated,
             }
         )
 

@@ -144,12 +144,13 @@ class ActionConfig:
 
 @dataclass
 class ExecutionConfig:
-    """How chunks become actions: CogACT adaptive ensemble, or open loop."""
+    """How chunks become actions: CogACT adaptive ensemble, open loop, or the chunk's first
+    ``open_loop_steps`` actions as one macro action the env executes (``chunk``)."""
 
-    mode: Literal["ensemble", "open_loop"] = "ensemble"
+    mode: Literal["ensemble", "open_loop", "chunk"] = "ensemble"
     ensemble_chunks: int = 2  # K
     ensemble_alpha: float = 0.1
-    open_loop_steps: int = 8
+    open_loop_steps: int = 8  # actions per chunk executed (open_loop and chunk)
     binarize_gripper: bool = True
 
 

@@ -25,7 +25,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 from torchrl.data import Composite, Unbounded
-from torchrl.envs import CatFrames, InitTracker, TensorDictPrimer, Transform
+from torchrl.envs import CatFrames, InitTracker, MultiAction, TensorDictPrimer, Transform
 from torchrl.modules import LSTMModule, set_recurrent_mode
 
 from mvla_rl.action import ActionNormalizer, ChunkExecutor, DiffusionActionExpert
@@ -273,8 +273,9 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         if not torch.isfinite(action).all():
             raise FloatingPointError("the policy produced non-finite actions (are the weights corrupt?)")
         tensordict.set(CHUNK_KEY, chunk.reshape(*batch, *chunk.shape[1:]))
-        tensordict.set("action", action.reshape(*batch, -1))
-        tensordict.set(("next", "execution"), new_exec.reshape(batch))
+        tensordict.set("action", action.reshape(*batch, *action.shape[1:]))
+        if self.executor.state_keys:
+            tensordict.set(("next", "execution"), new_exec.reshape(batch))
         return tensordict
 
     def record_memory_attention(self, on: bool = True) -> MemoryVLAPolicy:
@@ -409,8 +410,17 @@ class MemoryVLAPolicy(TensorDictModuleBase):
 
     def env_transforms(self) -> list[Transform]:
         """Append these to an env so that rollouts and collectors carry the policy's state
-        (and, with ``vision.history = k > 1``, stack each camera's last k frames)."""
-        out: list[Transform] = [InitTracker(), TensorDictPrimer(self.state_spec(), expand_specs=True)]
+        (and, with ``vision.history = k > 1``, stack each camera's last k frames). In
+        ``chunk`` execution a ``MultiAction`` comes first: it runs the macro action's k
+        steps in the env (rewards summed, the rest skipped once an env is done), and the
+        transforms after it see one step per policy call."""
+        out: list[Transform] = []
+        if self.config.execution.mode == "chunk":
+            out.append(MultiAction(reward_aggregation="sum"))
+        out.append(InitTracker())
+        spec = self.state_spec()
+        if spec.keys():
+            out.append(TensorDictPrimer(spec, expand_specs=True))
         k = self.config.vision.history
         if k > 1:
             out.append(CatFrames(N=k, dim=-3, in_keys=list(self.image_keys)))

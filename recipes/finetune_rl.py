@@ -10,8 +10,9 @@ epochs of clipped PPO update the action expert (and, optionally, the whole polic
 first ``critic_warmup`` iterations fit only the critic: advantages from a random critic
 would move the actor at random.
 Success on the test seeds before and after, on validation seeds in between; a checkpoint each iteration
-(``resume`` continues); a success curve. Execution is open loop, one action per chunk,
-so one env step is one MDP step (the same execution for the before/after evaluation).
+(``resume`` continues); a success curve. One MDP step is one policy call: the first
+``dppo.act_steps`` actions of its chunk run in the env as one macro action (DPPO's action
+chunking; rewards summed), in the rollouts and in the before/after evaluation alike.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import hydra
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
@@ -35,7 +37,7 @@ from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.sampling import GroupSampler
 from mvla_rl.evaluation.rollout import HELD_OUT_SEED, EvalConfig, evaluate_policy, make_collector
-from mvla_rl.rl import DPPOConfig, DPPOLoss, ValueHead
+from mvla_rl.rl import TOKENS_KEY, DPPOConfig, DPPOLoss, ValueHead
 from mvla_rl.training.checkpoint import load_checkpoint, save_checkpoint
 from mvla_rl.training.imitation import VALIDATION_SEED, BatchBuilder, FrameTable
 
@@ -84,17 +86,18 @@ def main(cfg: DictConfig) -> None:
     if cfg.reward not in REWARDS:
         raise ValueError(f"unknown reward {cfg.reward!r}: use one of {REWARDS}")
     dppo = DPPOConfig(**OmegaConf.to_container(cfg.dppo, resolve=True))
-    if dppo.act_steps != 1:
-        raise ValueError(
-            "finetune_rl runs one action per chunk (dppo.act_steps=1): one env step, one MDP step"
-        )
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out_dir)
-    execution = {"mode": "open_loop", "open_loop_steps": 1}
+    # one MDP step = one policy call: the chunk's first act_steps actions run in the env
+    # as one macro action (TorchRL MultiAction), rewards summed over them
+    execution = {"mode": "chunk", "open_loop_steps": dppo.act_steps}
     policy = MemoryVLAPolicy.from_pretrained(cfg.policy, config_overrides={"execution": execution}, seed=None)
     critic = ValueHead(policy.encoder.perceptual_width, policy.encoder.cognitive_width)
     loss_fn = DPPOLoss(policy, critic, dppo)
-    actor_params = list(policy.expert.parameters()) if cfg.train_expert_only else list(policy.parameters())
+    if cfg.train_expert_only:  # no gradient into the frozen encoder and memory
+        policy.requires_grad_(False)
+        policy.expert.requires_grad_(True)
+    actor_params = [p for p in policy.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(
         [{"params": actor_params, "lr": cfg.lr_actor}, {"params": critic.parameters(), "lr": cfg.lr_critic}]
     )
@@ -126,8 +129,12 @@ def main(cfg: DictConfig) -> None:
         batch = next(batches)
         with torch.no_grad():
             flat, nxt = batch.reshape(-1), batch["next"].reshape(-1)
-            value = loss_fn.value(flat).view(*batch.shape, 1)
+            p, c = loss_fn.tokens(flat)
+            value = critic(p, c).view(*batch.shape, 1)
             next_value = loss_fn.value(nxt).view(*batch.shape, 1)
+            if cfg.train_expert_only:  # frozen encoder and memory: the tokens are fixed this iteration
+                tokens = TensorDict({"p": p, "c": c}, batch_size=[flat.numel()])
+                batch.set(TOKENS_KEY, tokens.reshape(batch.shape))
             adv, target = generalized_advantage_estimate(
                 dppo.gamma,
                 dppo.lmbda,

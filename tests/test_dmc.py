@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import pytest
 import torch
-from tensordict import TensorDict
-from torchrl.envs.utils import check_env_specs
+from torchrl.envs.utils import check_env_specs, step_mdp
 
 import envs  # noqa: F401  (MUJOCO_GL before torchrl imports mujoco)
-from envs.dmc import DMC_TASKS, TaskOutcome, make_dmc
+from envs.dmc import DMC_TASKS, make_dmc, suite_physics, target_distance
 
 
 @pytest.mark.parametrize("task", sorted(DMC_TASKS))
@@ -22,20 +21,29 @@ def test_dmc_tasks_pass_the_spec_checks_and_give_vla_keys(task):
     assert traj["language_instruction"][0] == DMC_TASKS[task][-1]
 
 
-def test_reaching_the_target_is_success_and_ends_the_episode():
-    t = TaskOutcome("reach")
-    nxt = TensorDict(
-        {
-            "reward": torch.tensor([[1.0], [0.3]]),
-            "terminated": torch.zeros(2, 1, dtype=torch.bool),
-            "done": torch.zeros(2, 1, dtype=torch.bool),
-        },
-        [2],
-    )
-    out = t._step(TensorDict({}, [2]), nxt)
-    assert out["success"].squeeze(-1).tolist() == [True, False]
-    assert out["terminated"].squeeze(-1).tolist() == [True, False]
-    assert out["score"].squeeze(-1).tolist() == [100.0, 0.0]
+@pytest.mark.parametrize("task", sorted(DMC_TASKS))
+def test_reaching_the_target_is_success_and_ends_the_episode(task):
+    """Inside the target is success, whatever the reward: point_mass's reward is below 1
+    whenever the control is not exactly zero (here 0.98), and a frame-skipped step sums the
+    frames' rewards (one frame per step here, so that the sum cannot reach 1 instead)."""
+    env = make_dmc(task, image_size=32, seed=0, frame_skip=1)
+    physics = suite_physics(env.base_env)
+    domain = DMC_TASKS[task][0]
+    zero = torch.zeros(env.action_spec.shape)
+    td = env.reset()
+    distance, radius = target_distance(domain, physics)
+    assert distance > radius  # a layout starts outside the target
+    td = env.step(td.set("action", zero))
+    out = td["next"]
+    assert not out["success"].item() and not out["terminated"].item() and out["score"].item() == 0.0
+    tip = "finger" if domain == "reacher" else "pointmass"
+    physics.named.model.geom_pos["target", :2] = physics.named.data.geom_xpos[tip, :2]  # target under the tip
+    out = env.step(step_mdp(td).set("action", torch.full_like(zero, 0.3)))["next"]
+    assert target_distance(domain, physics)[0] <= target_distance(domain, physics)[1]
+    assert out["success"].item() and out["terminated"].item() and out["done"].item()
+    if domain == "point_mass":
+        assert out["reward"].item() < 1.0  # the control cost
+    assert out["score"].item() == 100.0
 
 
 def test_oracle_state_env_sees_what_the_pixel_env_calls_privileged_and_demos_record(tmp_path):

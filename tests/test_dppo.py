@@ -5,10 +5,11 @@ from __future__ import annotations
 import math
 
 import torch
+from tensordict import TensorDict
 from torchrl.envs import Compose, TransformedEnv
 
 import envs
-from mvla_rl.rl import CHAIN_KEY, DPPOConfig, DPPOLoss, ValueHead, chain_log_prob, sample_chain
+from mvla_rl.rl import CHAIN_KEY, TOKENS_KEY, DPPOConfig, DPPOLoss, ValueHead, chain_log_prob, sample_chain
 from tests.policy_utils import tiny_policy
 
 CFG = DPPOConfig(finetune_steps=2, min_std=0.2, act_steps=2)
@@ -55,6 +56,9 @@ def test_ppo_step_raises_the_log_prob_of_advantaged_chains():
     td.set("value_target", torch.ones(4, 1))
     out = loss_fn(td)
     assert out["clip_fraction"] == 0 and abs(float(out["approx_kl"])) < 1e-5
+    cached = loss_fn(td.clone().set(TOKENS_KEY, TensorDict({"p": p, "c": c}, [4])))
+    torch.testing.assert_close(cached["loss_objective"], out["loss_objective"])  # stored tokens, same loss
+    torch.testing.assert_close(cached["loss_critic"], out["loss_critic"])
     # a small step (first order): the clean-chunk DiT moves the last DDIM mean one for one
     opt = torch.optim.SGD(list(policy.parameters()) + list(critic.parameters()), lr=1e-4)
     before_v = critic(p, c).detach()

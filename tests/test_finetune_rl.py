@@ -33,6 +33,7 @@ def test_finetune_reports_before_and_after_regularises_with_demos_and_resumes(tm
         "eval_envs=2",
         "critic_warmup=0",
         "dppo.bc_coef=0.5",
+        "dppo.act_steps=2",  # two actions per call: a macro action through MultiAction
         f"bc_dataset={demos}",
         "bc_batch=1",
         "bc_window=2",

@@ -87,6 +87,24 @@ def test_collector_carries_the_memory_and_restarts_it_at_each_reset():
     assert batch["execution", "valid"].sum(-1).tolist() == [0, 1, 2, 2, 0, 1, 2, 2, 0, 1]
 
 
+def test_chunk_execution_sends_the_chunk_head_to_the_env_as_one_macro_action():
+    policy = tiny_policy(execution={"mode": "chunk", "open_loop_steps": 3})
+    env = TransformedEnv(envs.make("ShellGameTouch", image_size=32), Compose(*policy.env_transforms()))
+    collector = Collector(
+        env, policy, frames_per_batch=4, total_frames=4, auto_register_policy_transforms=False
+    )
+    batch = next(iter(collector))
+    collector.shutdown()
+    chunk = batch["vla_action", "chunk"]
+    assert batch["action"].shape == (4, 3, 7)
+    torch.testing.assert_close(batch["action"][..., :6], chunk[:, :3, :6])
+    assert set(batch["action"][..., 6].unique().tolist()) <= {-1.0, 1.0}  # the gripper, binarised
+    step = envs.task_class("ShellGameTouch").layout().slices["step"]
+    assert batch["next", "privileged"][:, step].squeeze(-1).tolist() == [3, 6, 9, 12]  # 3 env steps a call
+    assert batch["memory", "step"].squeeze(-1).tolist() == [0, 1, 2, 3]  # one bank write a call
+    assert "execution" not in batch.keys()  # nothing to carry between calls
+
+
 def test_rollout_check_specs_and_step_mdp_keep_the_state():
     policy = tiny_policy()
     env = _env(policy, max_steps=20)

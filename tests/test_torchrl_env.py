@@ -6,9 +6,12 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data.vla import validate_vla_tensordict
-from torchrl.envs.utils import check_env_specs
+from torchrl.envs import TransformedEnv
+from torchrl.envs.transforms import MultiAction
+from torchrl.envs.utils import check_env_specs, step_mdp
 
 import envs
+from envs.base import Outcome
 
 
 @pytest.mark.parametrize("task", envs.TASKS)
@@ -78,3 +81,34 @@ def test_parallel_env_carries_instructions():
         assert all("cup" in s for row in text for s in row)
     finally:
         env.close()
+
+
+def test_partial_step_moves_only_the_named_scenes():
+    """MultiAction's ``_step`` mask (scenes done inside a macro action): the others wait."""
+    env = envs.make("ShellGameTouch", num_envs=3, num_workers=0, seed=0)
+    step = envs.task_class("ShellGameTouch").layout().slices["step"]
+    td = env.reset()
+    td["action"] = torch.zeros(3, 7)
+    td["_step"] = torch.tensor([True, False, True])
+    out = env.step(td)["next"]
+    assert out["privileged"][:, step].squeeze(-1).tolist() == [1, 0, 1]
+    assert torch.equal(out["observation", "image"][1], td["observation", "image"][1])
+    assert out["reward"][1].item() == 0.0 and not out["done"][1].item()
+
+
+def test_multi_action_runs_a_macro_action_and_stops_a_finished_scene():
+    base = envs.make("ShellGameTouch", num_envs=2, num_workers=0, seed=0)
+    step = envs.task_class("ShellGameTouch").layout().slices["step"]
+    env = TransformedEnv(base, MultiAction(reward_aggregation="sum"))
+    td = env.reset()
+    td["action"] = torch.zeros(2, 4, 7)
+    td = env.step(td)
+    assert td["next", "privileged"][:, step].squeeze(-1).tolist() == [4, 4]  # four env steps, one call
+    base.sims[0].outcome = Outcome(success=True)  # scene 0 ends at its next step
+    td = step_mdp(td)
+    td["action"] = torch.zeros(2, 4, 7)
+    out = env.step(td)["next"]
+    # scene 0 is done after its first step (no reward: its outcome was already final) and
+    # skips the chunk's other three actions; scene 1 runs all four
+    assert out["privileged"][:, step].squeeze(-1).tolist() == [5, 8]
+    assert out["done"].squeeze(-1).tolist() == [True, False]

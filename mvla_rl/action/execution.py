@@ -4,7 +4,10 @@
 current step take each chunk's entry for this step, weight by exp(alpha * cos(pred_i,
 newest)), normalise, average; the gripper is binarised. ``open_loop``: run the first k
 actions of a chunk, then ask for a new one. State lives under ``"execution"``: read at
-the root, written to ``("next", "execution")``, cleared on ``is_init``.
+the root, written to ``("next", "execution")``, cleared on ``is_init``. ``chunk``: the
+first k actions are one macro action ``action`` [*B, k, A] that the env executes in one
+step through TorchRL's ``MultiAction`` transform (rewards summed): a policy call per k
+env steps and no execution state, the MDP of DPPO's action chunking.
 """
 
 from __future__ import annotations
@@ -17,41 +20,50 @@ from torchrl.data import Composite, Unbounded
 
 from mvla_rl.config import ExecutionConfig
 
+MODES = ("ensemble", "open_loop", "chunk")
+
 
 class ChunkExecutor:
     def __init__(self, cfg: ExecutionConfig, chunk: int, action_dim: int):
-        if cfg.mode not in ("ensemble", "open_loop"):
-            raise ValueError(f"unknown execution mode {cfg.mode!r}: use 'ensemble' or 'open_loop'")
-        if cfg.mode == "open_loop" and not 1 <= cfg.open_loop_steps <= chunk:
+        if cfg.mode not in MODES:
+            raise ValueError(f"unknown execution mode {cfg.mode!r}: use one of {MODES}")
+        if cfg.mode != "ensemble" and not 1 <= cfg.open_loop_steps <= chunk:
             raise ValueError(f"open_loop_steps must be in 1..{chunk}, got {cfg.open_loop_steps}")
         self.cfg, self.chunk, self.action_dim = cfg, chunk, action_dim
 
-    def primer(self) -> Composite:
+    def _spec(self) -> dict[str, Unbounded]:
         a, t = self.action_dim, self.chunk
         if self.cfg.mode == "ensemble":
             k = self.cfg.ensemble_chunks
-            spec = {
+            return {
                 "chunks": Unbounded((k, t, a)),
                 "age": Unbounded((k,), dtype=torch.int64),
                 "valid": Unbounded((k,), dtype=torch.bool),
             }
-        else:
-            spec = {
+        if self.cfg.mode == "open_loop":
+            return {
                 "queue": Unbounded((self.cfg.open_loop_steps, a)),
                 "left": Unbounded((1,), dtype=torch.int64),
             }
-        return Composite(execution=Composite(spec))
+        return {}  # chunk: the env executes the whole macro action, nothing to carry
+
+    def primer(self) -> Composite:
+        spec = self._spec()
+        return Composite(execution=Composite(spec)) if spec else Composite()
 
     @property
     def state_keys(self) -> list[tuple[str, str]]:
-        return [("execution", k) for k in self.primer()["execution"].keys()]
+        return [("execution", k) for k in self._spec()]
 
     def empty(self, batch: tuple[int, ...], device: torch.device | str = "cpu") -> TensorDict:
-        return self.primer()["execution"].zero().expand(*batch).clone().to(device)
+        spec = self._spec()
+        if not spec:
+            return TensorDict({}, batch_size=batch, device=device)
+        return Composite(spec).zero().expand(*batch).clone().to(device)
 
     def needs_chunk(self, state: TensorDictBase, is_init: Tensor) -> Tensor:
         """[B] bool: which environments need a new chunk this step."""
-        if self.cfg.mode == "ensemble":
+        if self.cfg.mode != "open_loop":
             return torch.ones(state.batch_size, dtype=torch.bool, device=is_init.device)
         return (state["left"].squeeze(-1) <= 0) | is_init
 
@@ -59,7 +71,10 @@ class ChunkExecutor:
         self, state: TensorDictBase, chunk: Tensor, is_init: Tensor, need: Tensor
     ) -> tuple[Tensor, TensorDict]:
         """Flat batch: state [B], chunk [B, T, A] (unnormalised), is_init/need [B] -> action [B, A]
-        (the gripper, the last dim, binarised to -1 / +1 in both modes when ``binarize_gripper``)."""
+        ([B, k, A] in ``chunk`` mode; the gripper, the last dim, binarised to -1 / +1 in every
+        mode when ``binarize_gripper``)."""
+        if self.cfg.mode == "chunk":
+            return self._gripper(chunk[:, : self.cfg.open_loop_steps]), state
         if self.cfg.mode == "open_loop":
             k = self.cfg.open_loop_steps
             queue = torch.where(need[:, None, None], chunk[:, :k], state["queue"])
@@ -80,4 +95,4 @@ class ChunkExecutor:
     def _gripper(self, action: Tensor) -> Tensor:
         if not self.cfg.binarize_gripper:
             return action
-        return torch.cat([action[:, :-1], torch.where(action[:, -1:] > 0, 1.0, -1.0)], -1)
+        return torch.cat([action[..., :-1], torch.where(action[..., -1:] > 0, 1.0, -1.0)], -1)

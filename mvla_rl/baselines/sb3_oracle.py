@@ -1,9 +1,13 @@
 """A stable-baselines3 oracle for dm-control tasks: SAC on the simulator state.
 
 ``StateEnv`` is a gymnasium view of the same task, frame skip and episode rules as
-``envs.dmc.make_dmc`` (success at reward 1 ends the episode), observing the state
-vector in the order of that env's ``privileged`` key, so the trained oracle acts in
-the pixel env from ``privileged`` (``OracleExpert``) while demos record the pixels.
+``envs.dmc.make_dmc`` (reaching the target is success and ends the episode), observing
+the state vector in the order of that env's ``privileged`` key, so the trained oracle
+acts in the pixel env from ``privileged`` (``OracleExpert``) while demos record the
+pixels. The oracle learns from a shaped reward by default (1 on success minus the
+distance to the target at every step): the tasks' own rewards are sparse (reacher's is 1
+inside the target, 0 elsewhere), and an oracle only has to be good, not to be a fair
+RL baseline.
 """
 
 from __future__ import annotations
@@ -17,16 +21,29 @@ from stable_baselines3 import SAC
 from tensordict.nn import TensorDictModule
 from torch import nn
 
+from envs.dmc import target_distance
 from mvla_rl.baselines.sb3_ppo import WallClock
+
+REWARDS = ("shaped", "task")
 
 
 class StateEnv(gym.Env):
-    def __init__(self, task: str, frame_skip: int = 2, max_steps: int | None = None, seed: int | None = None):
+    def __init__(
+        self,
+        task: str,
+        frame_skip: int = 2,
+        max_steps: int | None = None,
+        seed: int | None = None,
+        reward: str = "shaped",
+    ):
         from dm_control import suite
 
         from envs.dmc import DMC_MAX_STEPS, DMC_TASKS
 
+        if reward not in REWARDS:
+            raise ValueError(f"unknown oracle reward {reward!r}: use one of {REWARDS}")
         domain, name, self.keys, _, _ = DMC_TASKS[task]
+        self.domain, self.reward = domain, reward
         self.env = suite.load(domain, name, task_kwargs={"random": seed})
         self.frame_skip, self.max_steps = frame_skip, max_steps or DMC_MAX_STEPS
         spec = self.env.action_spec()
@@ -50,13 +67,20 @@ class StateEnv(gym.Env):
             ts = self.env.step(action)
             reward += float(ts.reward or 0.0)
         self.t += 1
-        success = float(ts.reward or 0.0) >= 1.0
+        distance, radius = target_distance(self.domain, self.env.physics)
+        success = distance <= radius
+        if self.reward == "shaped":
+            reward = float(success) - distance
         return self._obs(ts), reward, success, self.t >= self.max_steps and not success, {"success": success}
 
 
-def train_oracle(task: str, steps: int, path: Path, minutes: float = 0.0, seed: int = 0) -> Path:
-    """SAC on the state for ``steps`` env steps (or ``minutes``); saved to ``path`` (.zip)."""
-    model = SAC("MlpPolicy", StateEnv(task, seed=seed), learning_starts=500, seed=seed, verbose=0)
+def train_oracle(
+    task: str, steps: int, path: Path, minutes: float = 0.0, seed: int = 0, reward: str = "shaped"
+) -> Path:
+    """SAC on the state for ``steps`` env steps (or ``minutes``) with ``reward`` (shaped:
+    1 on success minus the distance to the target; task: dm-control's); saved to ``path``."""
+    env = StateEnv(task, seed=seed, reward=reward)
+    model = SAC("MlpPolicy", env, learning_starts=500, seed=seed, verbose=0)
     callback = WallClock(minutes * 60) if minutes else None
     model.learn(total_timesteps=steps, callback=callback)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -25,6 +25,7 @@ from torch import Tensor, nn
 from torchrl.objectives import LossModule
 
 CHAIN_KEY = "dppo"
+TOKENS_KEY = "dppo_tokens"
 _LOG_2PI = float(torch.log(torch.tensor(2 * torch.pi)))
 
 
@@ -32,7 +33,7 @@ _LOG_2PI = float(torch.log(torch.tensor(2 * torch.pi)))
 class DPPOConfig:
     finetune_steps: int = 2  # the last K DDIM steps are the Gaussian policy
     min_std: float = 0.1  # exploration noise floor (normalised action units)
-    act_steps: int = 1  # actions executed per chunk (open loop); 1: one MDP step per env step
+    act_steps: int = 1  # actions of a chunk executed per policy call (one MDP step, a macro action)
     clip_epsilon: float = 0.01  # as DPPO (state tasks); PPO's usual 0.1 is too wide for a denoising chain
     critic_coef: float = 0.5
     bc_coef: float = 0.0  # weight of a behaviour-cloning regulariser on demo batches
@@ -131,7 +132,13 @@ class DPPOLoss(LossModule):
         self.policy, self.critic, self.cfg = policy, critic, cfg
 
     def tokens(self, td: TensorDictBase) -> tuple[Tensor, Tensor]:
-        """p_bar, c~ of a flat batch from its stored recurrent state (no episode replay)."""
+        """p_bar, c~ of a flat batch from its stored recurrent state (no episode replay), or
+        the tokens stored under ``"dppo_tokens"`` (``p``, ``c``): with the encoder and the
+        memory frozen they cannot change within an iteration, so a recipe computes them once
+        instead of once per minibatch and epoch."""
+        cached = td.get(TOKENS_KEY, None)
+        if cached is not None:
+            return cached["p"], cached["c"]
         return self.policy.temporal_tokens(td)
 
     def value(self, td: TensorDictBase) -> Tensor:

@@ -7,7 +7,8 @@ defaults:
 tasks: [reacher-easy, point_mass-easy]
 oracle_steps: 30000        # SAC env steps on the state
 oracle_minutes: 0          # or a wall-clock budget per oracle (0: none)
-oracle_dir: data/oracles
+oracle_reward: shaped      # shaped (1 on success - distance to the target) | task (dm-control's)
+oracle_dir: data/oracles_${oracle_reward}   # a saved oracle is reused: one folder per reward
 eval_episodes: 20          # held-out seeds, in the pixel env
 eval_envs: 4
 episodes: 50               # demos per task

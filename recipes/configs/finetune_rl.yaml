@@ -8,7 +8,7 @@ policy: runs/imitation/memoryvla/final
 task: ShellGameTouch
 reward: success            # success (sparse, the env's) | score (step-wise score gain / 100) | shaped (both)
 num_envs: 8
-steps_per_env: 32          # frames per iteration = num_envs * steps_per_env
+steps_per_env: 32          # policy calls per iteration = num_envs * steps_per_env
 iterations: 100
 max_minutes: 30
 epochs: 4
@@ -20,7 +20,7 @@ train_expert_only: true    # update the action expert (and the critic); the enco
 dppo:
   finetune_steps: 2        # the last K of the DDIM steps are the Gaussian policy
   min_std: 0.1
-  act_steps: 1
+  act_steps: 1              # actions of each chunk executed per policy call (one MDP step; rewards summed)
   clip_epsilon: 0.01       # DPPO's PPO clip for the fine-tuned denoising steps (0.1 moved the policy too far per iteration)
   critic_coef: 0.5
   bc_coef: 0.0             # > 0: add bc_coef x the diffusion BC loss on demo batches (needs bc_dataset)
