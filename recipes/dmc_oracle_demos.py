@@ -33,9 +33,8 @@ def main(cfg: DictConfig) -> None:
     for task in cfg.tasks:
         path = oracle_dir / f"{task}.zip"
         if not path.exists():
-            train_oracle(
-                task, cfg.oracle_steps, path, minutes=cfg.oracle_minutes, seed=cfg.seed, reward=cfg.oracle_reward
-            )
+            minutes, reward = cfg.oracle_minutes, cfg.oracle_reward
+            train_oracle(task, cfg.oracle_steps, path, minutes=minutes, seed=cfg.seed, reward=reward)
         r = evaluate_policy(
             OracleExpert(path),
             task,
