@@ -64,12 +64,12 @@ def target_distance(domain: str, physics) -> tuple[float, float]:
     raise KeyError(f"no target geometry for the dm-control domain {domain!r}")
 
 
-def suite_physics(env):
-    """The physics of a (TorchRL-wrapped) dm-control suite env."""
-    suite_env = env._env
-    while not hasattr(suite_env, "physics"):
-        suite_env = suite_env._env
-    return suite_env.physics
+def suite_env(wrapper):
+    """The dm-control suite env (its ``task`` and ``physics``) inside a TorchRL wrapper."""
+    env = wrapper._env
+    while not hasattr(env, "task"):
+        env = env._env
+    return env
 
 
 class EpisodeSeed(Transform):
@@ -87,10 +87,7 @@ class EpisodeSeed(Transform):
         if seed is None and self.queue:
             seed = self.queue.pop(0)
         if seed is not None:  # the task draws the layout from its RandomState at reset
-            suite_env = self.parent.base_env._env
-            while not hasattr(suite_env, "task"):
-                suite_env = suite_env._env
-            suite_env.task._random = np.random.RandomState(int(seed) % 2**32)
+            suite_env(self.parent.base_env).task._random = np.random.RandomState(int(seed) % 2**32)
         return tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -105,7 +102,7 @@ class TaskOutcome(Transform):
         self.domain, self.instruction = domain, instruction
 
     def reached(self) -> bool:
-        distance, radius = target_distance(self.domain, suite_physics(self.parent.base_env))
+        distance, radius = target_distance(self.domain, suite_env(self.parent.base_env).physics)
         return distance <= radius
 
     def _stamp(self, td: TensorDictBase, success: torch.Tensor) -> TensorDictBase:

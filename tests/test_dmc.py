@@ -7,7 +7,7 @@ import torch
 from torchrl.envs.utils import check_env_specs, step_mdp
 
 import envs  # noqa: F401  (MUJOCO_GL before torchrl imports mujoco)
-from envs.dmc import DMC_TASKS, make_dmc, suite_physics, target_distance
+from envs.dmc import DMC_TASKS, make_dmc, suite_env, target_distance
 
 
 @pytest.mark.parametrize("task", sorted(DMC_TASKS))
@@ -27,7 +27,7 @@ def test_reaching_the_target_is_success_and_ends_the_episode(task):
     whenever the control is not exactly zero (here 0.98), and a frame-skipped step sums the
     frames' rewards (one frame per step here, so that the sum cannot reach 1 instead)."""
     env = make_dmc(task, image_size=32, seed=0, frame_skip=1)
-    physics = suite_physics(env.base_env)
+    physics = suite_env(env.base_env).physics
     domain = DMC_TASKS[task][0]
     zero = torch.zeros(env.action_spec.shape)
     td = env.reset()
