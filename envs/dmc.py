@@ -2,7 +2,8 @@
 
 ``make_dmc("reacher-easy")`` gives a TorchRL env with the keys of the MuJoCo suite:
 ``("observation", "image")`` uint8 [3, H, W] (rendered fast: no shadow map, no
-multisampling), ``("observation", "state")`` (the body's own positions and velocities,
+multisampling, one frame per step whatever the frame skip, none for a step that sets
+``SKIP_RENDER_KEY``, as ``MacroAction`` does inside a macro action), ``("observation", "state")`` (the body's own positions and velocities,
 not the target), ``privileged`` (the simulator state, for oracles and critics),
 ``language_instruction``, ``success`` and ``score``. An episode succeeds, and ends, when
 the tip / mass is inside the target at the end of a control step (``target_distance``:
@@ -14,8 +15,10 @@ success. The reward stays dm-control's own.
 
 from __future__ import annotations
 
+import dm_env
 import numpy as np
 import torch
+from dm_control.suite.wrappers import pixels
 from tensordict import NonTensorData, TensorDictBase
 from torchrl.data import Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import (
@@ -30,7 +33,9 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
-from envs.torchrl_env import SEED_KEY
+from envs.torchrl_env import SEED_KEY, SKIP_RENDER_KEY
+
+IMAGE_KEY = ("observation", "image")
 
 DMC_TASKS = {  # name: (domain, task, privileged keys, robot-state keys, instruction)
     "reacher-easy": (
@@ -62,6 +67,113 @@ def target_distance(domain: str, physics) -> tuple[float, float]:
     if domain == "point_mass":
         return float(physics.mass_to_target_dist()), float(size["target", 0])
     raise KeyError(f"no target geometry for the dm-control domain {domain!r}")
+
+
+class ActionRepeat(dm_env.Environment):
+    """A dm-control env that holds each action for ``repeat`` control steps: rewards
+    summed, discounts multiplied, stopping at the episode's last step (as TorchRL's
+    ``frame_skip``); attributes (``task``, ``physics``) are the wrapped env's."""
+
+    def __init__(self, env: dm_env.Environment, repeat: int):
+        if repeat < 1:
+            raise ValueError(f"frame_skip must be >= 1, got {repeat}")
+        self._env, self.repeat = env, repeat
+
+    def reset(self) -> dm_env.TimeStep:
+        return self._env.reset()
+
+    def step(self, action) -> dm_env.TimeStep:
+        reward, discount = 0.0, 1.0
+        for _ in range(self.repeat):
+            step = self._env.step(action)
+            reward += step.reward or 0.0
+            discount *= 1.0 if step.discount is None else step.discount
+            if step.last():
+                break
+        return step._replace(reward=reward, discount=discount)
+
+    def observation_spec(self):
+        return self._env.observation_spec()
+
+    def action_spec(self):
+        return self._env.action_spec()
+
+    def reward_spec(self):
+        return self._env.reward_spec()
+
+    def discount_spec(self):
+        return self._env.discount_spec()
+
+    def __getattr__(self, name: str):
+        return getattr(self._env, name)
+
+
+class Frames(pixels.Wrapper):
+    """dm-control's pixels wrapper that can leave a step unrendered: while ``skip`` is
+    set, a step repeats the last frame (an env inside a macro action whose frame nobody
+    reads; ``SkipRender`` renders it after all if the episode ends there)."""
+
+    skip = False
+    _frame = None
+
+    def _add_pixel_observation(self, time_step: dm_env.TimeStep) -> dm_env.TimeStep:
+        if self.skip and self._frame is not None:
+            observation = type(time_step.observation)(time_step.observation)
+            observation[self._observation_key] = self._frame
+            return time_step._replace(observation=observation)
+        time_step = super()._add_pixel_observation(time_step)
+        self._frame = time_step.observation[self._observation_key]
+        return time_step
+
+    def render(self) -> torch.Tensor:
+        """The current frame, uint8 [3, H, W]."""
+        self._frame = self._env.physics.render(**self._render_kwargs)
+        return torch.from_numpy(self._frame.copy()).permute(2, 0, 1)
+
+
+class SkipRender(Transform):
+    """Reads ``SKIP_RENDER_KEY`` (bool [*B, 1], a state key: false at reset and after
+    each step) before a step: set, the step's frame is not rendered (``Frames.skip``)
+    unless the step ends the episode. ``MacroAction`` sets it on all but the last step
+    of a macro action, whose frames the policy never sees."""
+
+    def __init__(self, frames: Frames):
+        super().__init__()
+        self.frames = frames
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        skip = tensordict.get(SKIP_RENDER_KEY, None)
+        self.frames.skip = bool(skip.all()) if skip is not None else False
+        return tensordict
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if self.frames.skip and next_tensordict.get("done").any():
+            next_tensordict.set(IMAGE_KEY, self.frames.render().to(next_tensordict.device))
+        self.frames.skip = False
+        return next_tensordict.set(SKIP_RENDER_KEY, self._false(next_tensordict))
+
+    def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase | None:
+        self.frames.skip = False
+        return tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset.set(SKIP_RENDER_KEY, self._false(tensordict_reset))
+
+    @staticmethod
+    def _false(td: TensorDictBase) -> torch.Tensor:
+        return torch.zeros((*td.batch_size, 1), dtype=torch.bool, device=td.device)
+
+    def _flag_spec(self, spec: Composite) -> Categorical:
+        return Categorical(2, (*spec.shape, 1), dtype=torch.bool, device=spec.device)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec[SKIP_RENDER_KEY] = self._flag_spec(observation_spec)
+        return observation_spec
+
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        state = input_spec["full_state_spec"]
+        state[SKIP_RENDER_KEY] = self._flag_spec(state)
+        return input_spec
 
 
 def suite_env(wrapper):
@@ -148,18 +260,19 @@ def make_dmc(
     domain, name, state_keys, robot_keys, instruction = DMC_TASKS[task]
     from dm_control import suite
 
-    # DMControlEnv would hand render_kwargs to the task constructor (TorchRL 0.15), so the
-    # suite env is loaded here and wrapped by DMControlWrapper, DMControlEnv's base class
     raw = suite.load(domain, name, task_kwargs={"random": seed})
-    base = DMControlWrapper(
-        raw,
-        from_pixels=True,
+    quality = raw.physics.model.vis.quality  # read when the render context is made: set first
+    quality.shadowsize, quality.offsamples = 0, 0  # the suite's defaults cost ~13 ms a frame
+
+    # the frame skip sits below the pixels wrapper so that one frame is rendered per step
+    # (TorchRL's frame_skip would render every skipped one); DMControlEnv would hand
+    # render_kwargs to the task constructor (TorchRL 0.15), so the wrapper is built here
+    frames = Frames(
+        ActionRepeat(raw, frame_skip),
         pixels_only=False,
-        frame_skip=frame_skip,
-        render_kwargs={"width": image_size, "height": image_size},
+        render_kwargs={"width": image_size, "height": image_size, "camera_id": 0},
     )
-    quality = base._env.physics.model.vis.quality  # the suite's defaults cost ~28 ms a frame
-    quality.shadowsize, quality.offsamples = 0, 0
+    base = DMControlWrapper(frames)
     env = TransformedEnv(
         base,
         Compose(
@@ -167,10 +280,11 @@ def make_dmc(
             CatTensors(list(robot_keys), ("observation", "state"), del_keys=False, sort=False),
             CatTensors(list(state_keys), "privileged", del_keys=True, sort=False),
             PermuteTransform((-1, -3, -2), in_keys=["pixels"]),
-            RenameTransform(["pixels"], [("observation", "image")]),
+            RenameTransform(["pixels"], [IMAGE_KEY]),
             EpisodeSeed(episode_seeds),
             TaskOutcome(domain, instruction),
             StepCounter(max_steps),
+            SkipRender(frames),
         ),
     )
     return env

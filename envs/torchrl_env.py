@@ -30,6 +30,7 @@ from envs.robot import ACTION_DIM, STATE_DIM
 from envs.scene import build_model, check_image_size, make_renderer
 
 SEED_KEY = "episode_seed"
+SKIP_RENDER_KEY = "skip_render"  # true: this step's frame is not needed (inside a macro action)
 
 
 class MvlaEnv(EnvBase):

@@ -25,10 +25,10 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 from torchrl.data import Composite, Unbounded
-from torchrl.envs import CatFrames, InitTracker, MultiAction, TensorDictPrimer, Transform
+from torchrl.envs import CatFrames, InitTracker, TensorDictPrimer, Transform
 from torchrl.modules import LSTMModule, set_recurrent_mode
 
-from mvla_rl.action import ActionNormalizer, ChunkExecutor, DiffusionActionExpert
+from mvla_rl.action import ActionNormalizer, ChunkExecutor, DiffusionActionExpert, MacroAction
 from mvla_rl.config import PolicyConfig
 from mvla_rl.encoders import VisionLanguageCognition
 from mvla_rl.imagination.cache import FEATURES_KEY, FRAMES_KEY
@@ -411,12 +411,13 @@ class MemoryVLAPolicy(TensorDictModuleBase):
     def env_transforms(self) -> list[Transform]:
         """Append these to an env so that rollouts and collectors carry the policy's state
         (and, with ``vision.history = k > 1``, stack each camera's last k frames). In
-        ``chunk`` execution a ``MultiAction`` comes first: it runs the macro action's k
-        steps in the env (rewards summed, the rest skipped once an env is done), and the
+        ``chunk`` execution a ``MacroAction`` (TorchRL's ``MultiAction``) comes first: it
+        runs the macro action's k steps in the env (rewards summed, the rest skipped once
+        an env is done; the frames of all but the last not rendered where the env can), and the
         transforms after it see one step per policy call."""
         out: list[Transform] = []
         if self.config.execution.mode == "chunk":
-            out.append(MultiAction(reward_aggregation="sum"))
+            out.append(MacroAction())
         out.append(InitTracker())
         spec = self.state_spec()
         if spec.keys():

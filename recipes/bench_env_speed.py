@@ -6,8 +6,10 @@ For each task: (1) the bare loop, ``mj_step`` + render of the same scene driven 
 the same random actions, with no task logic (the limit on this machine); (2) the TorchRL env
 with one scene; (3) one process stepping ``batch`` scenes; (4) ``ParallelEnv`` with
 ``workers`` processes of ``batch`` scenes each. Measurements alternate and the best
-of ``repeats`` is kept. Then demo-collection frames per second. Prints a table and
-writes JSON.
+of ``repeats`` is kept. Then demo-collection frames per second. For each dm-control
+task: ``make_dmc`` beside the suite env under TorchRL's wrapper as it comes (the suite's
+shadow map and multisampling, TorchRL's ``frame_skip``, which renders every skipped
+control step). Prints a table and writes JSON.
 """
 
 from __future__ import annotations
@@ -75,6 +77,31 @@ def step_loop_rate(env, steps: int, scenes: int) -> float:
     return steps * scenes / (time.perf_counter() - start)
 
 
+def dmc_rates(task: str, image_size: int, steps: int, repeats: int, frame_skip: int = 2) -> dict:
+    """Steps/s of ``make_dmc`` and of the same suite task under TorchRL's dm-control
+    wrapper with its defaults, measured alternately, best of ``repeats``."""
+    from dm_control import suite
+    from torchrl.envs import DMControlWrapper
+
+    from envs.dmc import DMC_TASKS, make_dmc
+
+    domain, name = DMC_TASKS[task][:2]
+    fast = make_dmc(task, image_size=image_size, max_steps=10**6, frame_skip=frame_skip)
+    default = DMControlWrapper(
+        suite.load(domain, name),
+        from_pixels=True,
+        pixels_only=False,
+        frame_skip=frame_skip,
+        render_kwargs={"width": image_size, "height": image_size},
+    )
+    best = {"make_dmc": 0.0, "torchrl_default": 0.0}
+    for _ in range(repeats):
+        best["make_dmc"] = max(best["make_dmc"], step_loop_rate(fast, steps, 1))
+        best["torchrl_default"] = max(best["torchrl_default"], step_loop_rate(default, steps, 1))
+    best["speedup"] = best["make_dmc"] / best["torchrl_default"]
+    return best
+
+
 def collection_rate(task: str, episodes: int, workers: int, image_size: int) -> float:
     out = Path(tempfile.mkdtemp())
     try:
@@ -122,6 +149,15 @@ def main(cfg: DictConfig) -> None:
             f"{best['batched_loop_vs_bare']:.0%}), "
             f"ParallelEnv {cfg.workers}x{cfg.batch} {best['parallel']:6.0f} "
             f"({best['parallel_per_core']:.0f}/core) | collect {best['collect_fps']:5.0f} frames/s  [steps/s]"
+        )
+    results["dmc"] = {"frame_skip": cfg.dmc_frame_skip, "tasks": {}}
+    for task in cfg.dmc_tasks:
+        rates = dmc_rates(task, cfg.image_size, cfg.dmc_steps, cfg.repeats, cfg.dmc_frame_skip)
+        results["dmc"]["tasks"][task] = rates
+        print(
+            f"{task:18s} make_dmc {rates['make_dmc']:6.0f} | TorchRL wrapper, suite defaults "
+            f"{rates['torchrl_default']:6.0f} | {rates['speedup']:.1f}x  [steps/s, frame skip "
+            f"{cfg.dmc_frame_skip}]"
         )
     write_json(Path(cfg.out), results)
     print(f"wrote {cfg.out}")

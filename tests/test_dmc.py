@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import pytest
 import torch
 from torchrl.envs.utils import check_env_specs, step_mdp
@@ -44,6 +46,55 @@ def test_reaching_the_target_is_success_and_ends_the_episode(task):
     if domain == "point_mass":
         assert out["reward"].item() < 1.0  # the control cost
     assert out["score"].item() == 100.0
+
+
+def test_a_step_renders_one_fast_frame_after_all_its_skipped_control_steps(monkeypatch):
+    """The frame skip runs below the renderer: 3 control steps, then one frame of the
+    final state, drawn by a context made without a shadow map or multisampling (a
+    suite default costs ~13 ms a frame in software GL; TorchRL's own frame_skip would
+    also render each skipped step)."""
+    env = make_dmc("reacher-easy", image_size=16, frame_skip=3, seed=0)
+    physics = suite_env(env.base_env).physics
+    context = physics.contexts.mujoco.ptr
+    assert (context.shadowSize, context.offSamples) == (0, 0)
+    td = env.reset()
+    frames, render = [], physics.render
+    monkeypatch.setattr(physics, "render", lambda *a, **k: frames.append(render(*a, **k)) or frames[-1])
+    start = physics.data.time
+    out = env.step(td.set("action", torch.full(env.action_spec.shape, 0.5)))["next"]
+    assert len(frames) == 1
+    assert physics.data.time == pytest.approx(start + 3 * suite_env(env.base_env).control_timestep())
+    expected = torch.from_numpy(render(16, 16, camera_id=0).copy()).permute(2, 0, 1)
+    assert torch.equal(out["observation", "image"], expected)
+
+
+def test_a_macro_action_renders_its_last_frame_and_the_frame_that_ends_an_episode():
+    """``MacroAction`` marks every step of a macro action but the last; the dm-control env
+    then renders one frame per macro action, of the final state, except that a scene
+    whose episode ends inside one (here truncated after 2 of the 3 steps) renders its
+    final frame there."""
+    from torchrl.envs import SerialEnv, TransformedEnv
+
+    from mvla_rl.action import MacroAction
+
+    factories = [functools.partial(make_dmc, "reacher-easy", 16, n, seed=0) for n in (2, 100)]
+    env = TransformedEnv(SerialEnv(2, factories), MacroAction())
+    td = env.reset()
+    scenes = [suite_env(e.base_env) for e in env.base_env._envs]
+    frames = [[], []]
+    for scene, out in zip(scenes, frames):
+        render = scene.physics.render
+        scene.physics.render = lambda *a, _r=render, _o=out, **k: _o.append(_r(*a, **k)) or _o[-1]
+    macro = torch.full((2, 3, env.base_env.action_spec.shape[-1]), 0.5)
+    out = env.step(td.set("action", macro))["next"]
+    assert [len(f) for f in frames] == [1, 1]
+    assert out["truncated"][:, 0].tolist() == [True, False]
+    step = scenes[0].control_timestep() * 2  # frame skip 2
+    assert [scene.physics.data.time for scene in scenes] == pytest.approx([2 * step, 3 * step])
+    for i, scene in enumerate(scenes):
+        now = torch.from_numpy(scene.physics.render(16, 16, camera_id=0).copy()).permute(2, 0, 1)
+        assert torch.equal(out["observation", "image"][i], now)
+    assert not out["skip_render"].any()  # the next step renders unless told otherwise
 
 
 def test_oracle_state_env_sees_what_the_pixel_env_calls_privileged_and_demos_record(tmp_path):

@@ -7,7 +7,8 @@ actions of a chunk, then ask for a new one. State lives under ``"execution"``: r
 the root, written to ``("next", "execution")``, cleared on ``is_init``. ``chunk``: the
 first k actions are one macro action ``action`` [*B, k, A] that the env executes in one
 step through TorchRL's ``MultiAction`` transform (rewards summed): a policy call per k
-env steps and no execution state, the MDP of DPPO's action chunking.
+env steps and no execution state, the MDP of DPPO's action chunking (``MacroAction``
+also tells the env which of those steps' frames nobody will see).
 """
 
 from __future__ import annotations
@@ -17,7 +18,9 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 from torchrl.data import Composite, Unbounded
+from torchrl.envs import MultiAction
 
+from envs.torchrl_env import SKIP_RENDER_KEY
 from mvla_rl.config import ExecutionConfig
 
 MODES = ("ensemble", "open_loop", "chunk")
@@ -96,3 +99,18 @@ class ChunkExecutor:
         if not self.cfg.binarize_gripper:
             return action
         return torch.cat([action[..., :-1], torch.where(action[..., -1:] > 0, 1.0, -1.0)], -1)
+
+
+class MacroAction(MultiAction):
+    """TorchRL's ``MultiAction`` (rewards summed) that also sets ``SKIP_RENDER_KEY`` on
+    every step of a macro action but the last: the policy sees only the last step's
+    observation, so an env that declares the key (the dm-control ones) need not render
+    the others; envs that do not declare it never receive it."""
+
+    def __init__(self):
+        super().__init__(reward_aggregation="sum")
+
+    def _write_chunk_action(self, td, index, global_idx, active, *, actions):
+        td = super()._write_chunk_action(td, index, global_idx, active, actions=actions)
+        skip = torch.full((*td.shape, 1), index < len(actions) - 1, device=td.device)
+        return td.set(SKIP_RENDER_KEY, skip)

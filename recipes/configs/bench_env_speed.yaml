@@ -11,6 +11,9 @@ batch: 16              # scenes stepped in one process
 workers: 2             # ParallelEnv workers
 repeats: 3             # best of N, measured alternately so that noise hits all alike
 collect_episodes: 64   # demo-collection frames/s with `workers` processes (start-up included)
+dmc_tasks: [reacher-easy, point_mass-easy]
+dmc_steps: 300         # env steps per dm-control measurement (one scene)
+dmc_frame_skip: 2
 out: results/bench_env_speed.json
 
 hydra:
