@@ -3,13 +3,14 @@
 ``make_dmc("reacher-easy")`` gives a TorchRL env with the keys of the MuJoCo suite:
 ``("observation", "image")`` uint8 [3, H, W] (rendered fast: no shadow map, no
 multisampling, one frame per step whatever the frame skip, none for a step that sets
-``SKIP_RENDER_KEY``, as ``MacroAction`` does inside a macro action), ``("observation", "state")`` (the body's own positions and velocities,
-not the target), ``privileged`` (the simulator state, for oracles and critics),
-``language_instruction``, ``success`` and ``score``. An episode succeeds, and ends, when
-the tip / mass is inside the target at the end of a control step (``target_distance``:
-the geometry inside which the task's own reward term is 1; a reward threshold would not
-do: point_mass's reward also charges for any control, and TorchRL sums the rewards of the
-skipped frames); it is truncated after ``max_steps`` control steps; ``score`` is 100 on
+``SKIP_RENDER_KEY``, as ``MacroAction`` does inside a macro action),
+``("observation", "state")`` (the body's own positions and velocities, not the target),
+``privileged`` (the simulator state, for oracles and critics), ``language_instruction``,
+``success`` and ``score``. An episode succeeds, and ends, when the tip / mass is inside
+the target at the end of a control step (``target_distance``: the geometry inside which
+the task's own reward term is 1; a reward threshold would not do: point_mass's reward
+also charges for any control, and a frame-skipped step sums the skipped frames'
+rewards); it is truncated after ``max_steps`` control steps; ``score`` is 100 on
 success. The reward stays dm-control's own.
 """
 

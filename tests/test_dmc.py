@@ -82,7 +82,7 @@ def test_a_macro_action_renders_its_last_frame_and_the_frame_that_ends_an_episod
     td = env.reset()
     scenes = [suite_env(e.base_env) for e in env.base_env._envs]
     frames = [[], []]
-    for scene, out in zip(scenes, frames):
+    for scene, out in zip(scenes, frames, strict=True):
         render = scene.physics.render
         scene.physics.render = lambda *a, _r=render, _o=out, **k: _o.append(_r(*a, **k)) or _o[-1]
     macro = torch.full((2, 3, env.base_env.action_spec.shape[-1]), 0.5)
