@@ -9,7 +9,8 @@ with one scene; (3) one process stepping ``batch`` scenes; (4) ``ParallelEnv`` w
 of ``repeats`` is kept. Then demo-collection frames per second. For each dm-control
 task: ``make_dmc`` beside the suite env under TorchRL's wrapper as it comes (the suite's
 shadow map and multisampling, TorchRL's ``frame_skip``, which renders every skipped
-control step). Prints a table and writes JSON.
+control step), and macro actions with and without rendering only their last frame.
+Prints a table and writes JSON.
 """
 
 from __future__ import annotations
@@ -77,16 +78,36 @@ def step_loop_rate(env, steps: int, scenes: int) -> float:
     return steps * scenes / (time.perf_counter() - start)
 
 
-def dmc_rates(task: str, image_size: int, steps: int, repeats: int, frame_skip: int = 2) -> dict:
+def macro_loop_rate(env, calls: int, k: int) -> float:
+    """Env steps/s of a loop of macro actions of ``k`` random actions each."""
+    env.set_seed(0)
+    td = env.reset()
+    actions = env.base_env.action_spec.rand(torch.Size([calls, k]))
+    start = time.perf_counter()
+    for t in range(calls):
+        td.set("action", actions[t])
+        _, td = env.step_and_maybe_reset(td)
+    return calls * k / (time.perf_counter() - start)
+
+
+def dmc_rates(
+    task: str, image_size: int, steps: int, repeats: int, frame_skip: int = 2, macro: int = 8
+) -> dict:
     """Steps/s of ``make_dmc`` and of the same suite task under TorchRL's dm-control
-    wrapper with its defaults, measured alternately, best of ``repeats``."""
+    wrapper with its defaults; then of macro actions of ``macro`` steps through
+    ``MacroAction`` (only the last frame rendered) and through TorchRL's ``MultiAction``
+    (every frame rendered). Measured alternately, best of ``repeats``."""
     from dm_control import suite
-    from torchrl.envs import DMControlWrapper
+    from torchrl.envs import DMControlWrapper, MultiAction, TransformedEnv
 
     from envs.dmc import DMC_TASKS, make_dmc
+    from mvla_rl.action import MacroAction
 
     domain, name = DMC_TASKS[task][:2]
-    fast = make_dmc(task, image_size=image_size, max_steps=10**6, frame_skip=frame_skip)
+
+    def dmc():
+        return make_dmc(task, image_size=image_size, max_steps=10**6, frame_skip=frame_skip)
+
     default = DMControlWrapper(
         suite.load(domain, name),
         from_pixels=True,
@@ -94,11 +115,18 @@ def dmc_rates(task: str, image_size: int, steps: int, repeats: int, frame_skip: 
         frame_skip=frame_skip,
         render_kwargs={"width": image_size, "height": image_size},
     )
-    best = {"make_dmc": 0.0, "torchrl_default": 0.0}
+    fast = dmc()
+    skipping = TransformedEnv(dmc(), MacroAction())
+    rendering = TransformedEnv(dmc(), MultiAction(reward_aggregation="sum"))
+    best = dict.fromkeys(("make_dmc", "torchrl_default", "macro_skip_render", "macro_render_all"), 0.0)
     for _ in range(repeats):
         best["make_dmc"] = max(best["make_dmc"], step_loop_rate(fast, steps, 1))
         best["torchrl_default"] = max(best["torchrl_default"], step_loop_rate(default, steps, 1))
+        calls = steps // macro
+        best["macro_skip_render"] = max(best["macro_skip_render"], macro_loop_rate(skipping, calls, macro))
+        best["macro_render_all"] = max(best["macro_render_all"], macro_loop_rate(rendering, calls, macro))
     best["speedup"] = best["make_dmc"] / best["torchrl_default"]
+    best["macro_speedup"] = best["macro_skip_render"] / best["macro_render_all"]
     return best
 
 
@@ -150,13 +178,15 @@ def main(cfg: DictConfig) -> None:
             f"ParallelEnv {cfg.workers}x{cfg.batch} {best['parallel']:6.0f} "
             f"({best['parallel_per_core']:.0f}/core) | collect {best['collect_fps']:5.0f} frames/s  [steps/s]"
         )
-    results["dmc"] = {"frame_skip": cfg.dmc_frame_skip, "tasks": {}}
+    results["dmc"] = {"frame_skip": cfg.dmc_frame_skip, "macro": cfg.dmc_macro, "tasks": {}}
     for task in cfg.dmc_tasks:
-        rates = dmc_rates(task, cfg.image_size, cfg.dmc_steps, cfg.repeats, cfg.dmc_frame_skip)
+        rates = dmc_rates(task, cfg.image_size, cfg.dmc_steps, cfg.repeats, cfg.dmc_frame_skip, cfg.dmc_macro)
         results["dmc"]["tasks"][task] = rates
         print(
             f"{task:18s} make_dmc {rates['make_dmc']:6.0f} | TorchRL wrapper, suite defaults "
-            f"{rates['torchrl_default']:6.0f} | {rates['speedup']:.1f}x  [steps/s, frame skip "
+            f"{rates['torchrl_default']:6.0f} ({rates['speedup']:.1f}x) | macro actions of "
+            f"{cfg.dmc_macro}: last frame only {rates['macro_skip_render']:6.0f}, every frame "
+            f"{rates['macro_render_all']:6.0f} ({rates['macro_speedup']:.1f}x)  [env steps/s, frame skip "
             f"{cfg.dmc_frame_skip}]"
         )
     write_json(Path(cfg.out), results)

@@ -14,6 +14,7 @@ collect_episodes: 64   # demo-collection frames/s with `workers` processes (star
 dmc_tasks: [reacher-easy, point_mass-easy]
 dmc_steps: 300         # env steps per dm-control measurement (one scene)
 dmc_frame_skip: 2
+dmc_macro: 8           # actions per macro action (MacroAction vs TorchRL's MultiAction)
 out: results/bench_env_speed.json
 
 hydra:
