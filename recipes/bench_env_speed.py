@@ -65,29 +65,22 @@ def torchrl_rate(env, steps: int, scenes: int) -> float:
     return steps * scenes / (time.perf_counter() - start)
 
 
-def step_loop_rate(env, steps: int, scenes: int) -> float:
+def step_loop_rate(env, steps: int, scenes: int, macro: int = 1) -> float:
     """A ``step_and_maybe_reset`` loop with random actions, as a collector steps an env
-    (without ``rollout``'s stacking of the whole trajectory at the end)."""
+    (without ``rollout``'s stacking of the whole trajectory at the end); ``macro > 1``:
+    each step is a macro action of that many actions (an env with a ``MultiAction``),
+    counted as that many env steps."""
     env.set_seed(0)
     td = env.reset()
-    actions = env.action_spec.rand(torch.Size([steps]))
+    if macro > 1:
+        actions = env.base_env.action_spec.rand(torch.Size([steps, macro]))
+    else:
+        actions = env.action_spec.rand(torch.Size([steps]))
     start = time.perf_counter()
     for t in range(steps):
         td.set("action", actions[t])
         _, td = env.step_and_maybe_reset(td)
-    return steps * scenes / (time.perf_counter() - start)
-
-
-def macro_loop_rate(env, calls: int, k: int) -> float:
-    """Env steps/s of a loop of macro actions of ``k`` random actions each."""
-    env.set_seed(0)
-    td = env.reset()
-    actions = env.base_env.action_spec.rand(torch.Size([calls, k]))
-    start = time.perf_counter()
-    for t in range(calls):
-        td.set("action", actions[t])
-        _, td = env.step_and_maybe_reset(td)
-    return calls * k / (time.perf_counter() - start)
+    return steps * scenes * macro / (time.perf_counter() - start)
 
 
 def dmc_rates(
@@ -123,8 +116,8 @@ def dmc_rates(
         best["make_dmc"] = max(best["make_dmc"], step_loop_rate(fast, steps, 1))
         best["torchrl_default"] = max(best["torchrl_default"], step_loop_rate(default, steps, 1))
         calls = steps // macro
-        best["macro_skip_render"] = max(best["macro_skip_render"], macro_loop_rate(skipping, calls, macro))
-        best["macro_render_all"] = max(best["macro_render_all"], macro_loop_rate(rendering, calls, macro))
+        best["macro_skip_render"] = max(best["macro_skip_render"], step_loop_rate(skipping, calls, 1, macro))
+        best["macro_render_all"] = max(best["macro_render_all"], step_loop_rate(rendering, calls, 1, macro))
     best["speedup"] = best["make_dmc"] / best["torchrl_default"]
     best["macro_speedup"] = best["macro_skip_render"] / best["macro_render_all"]
     return best
