@@ -37,23 +37,9 @@ from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.sampling import GroupSampler
 from mvla_rl.evaluation.rollout import HELD_OUT_SEED, EvalConfig, evaluate_policy, make_collector
-from mvla_rl.rl import TOKENS_KEY, DPPOConfig, DPPOLoss, ValueHead
+from mvla_rl.rl import REWARDS, TOKENS_KEY, DPPOConfig, DPPOLoss, ValueHead, rl_reward
 from mvla_rl.training.checkpoint import load_checkpoint, save_checkpoint
 from mvla_rl.training.imitation import VALIDATION_SEED, BatchBuilder, FrameTable
-
-REWARDS = ("success", "score", "shaped")
-
-
-def reward_of(batch, kind: str) -> torch.Tensor:
-    """success: the env's sparse reward (1 on success); score: the step-wise score's gain /
-    100; shaped: both."""
-    sparse = batch["next", "reward"]
-    gain = (batch["next", "score"] - batch["score"]) / 100.0 if "score" in batch.keys() else None
-    if kind == "success":
-        return sparse
-    if gain is None:
-        raise KeyError("the score reward needs 'score' in the observation")
-    return gain if kind == "score" else sparse + gain
 
 
 class DemoBatches:
@@ -140,7 +126,7 @@ def main(cfg: DictConfig) -> None:
                 dppo.lmbda,
                 value,
                 next_value,
-                reward_of(batch, cfg.reward),
+                rl_reward(batch, cfg.reward),
                 batch["next", "done"],
                 batch["next", "terminated"],
             )

@@ -10,6 +10,7 @@ from torchrl.envs.utils import check_env_specs, step_mdp
 
 import envs  # noqa: F401  (MUJOCO_GL before torchrl imports mujoco)
 from envs.dmc import DMC_TASKS, make_dmc, suite_env, target_distance
+from mvla_rl.rl import rl_reward
 
 
 @pytest.mark.parametrize("task", sorted(DMC_TASKS))
@@ -46,6 +47,31 @@ def test_reaching_the_target_is_success_and_ends_the_episode(task):
     if domain == "point_mass":
         assert out["reward"].item() < 1.0  # the control cost
     assert out["score"].item() == 100.0
+
+
+def test_the_rl_success_reward_is_zero_beside_the_point_mass_target_where_its_own_reward_pays():
+    """point_mass's own reward is dense: beside the target (1.5 radii from its centre) it
+    pays about half a point per step. Success ends the episode, so RL on that reward
+    learns to hover there; the fine-tuning reward ``success`` is the success flag."""
+    env = make_dmc("point_mass-easy", image_size=32, seed=0, frame_skip=1)
+    physics = suite_env(env.base_env).physics
+    zero = torch.zeros(env.action_spec.shape)
+    td = env.reset()
+    radius = target_distance("point_mass", physics)[1]
+    physics.named.model.geom_pos["target", :2] = physics.named.data.geom_xpos["pointmass", :2] + [
+        1.5 * radius,
+        0,
+    ]
+    td = env.step(td.set("action", zero))
+    assert not td["next", "success"].item() and td["next", "reward"].item() > 0.3
+    assert rl_reward(td, "success").item() == 0.0
+    assert rl_reward(td, "env").item() == td["next", "reward"].item()
+    physics.named.model.geom_pos["target", :2] = physics.named.data.geom_xpos["pointmass", :2]
+    td = env.step(step_mdp(td).set("action", zero))
+    assert td["next", "success"].item() and rl_reward(td, "success").item() == 1.0
+    assert rl_reward(td, "shaped").item() == 2.0  # success + the score's gain of 100 / 100
+    with pytest.raises(ValueError, match="unknown reward 'dense'"):
+        rl_reward(td, "dense")
 
 
 def test_a_step_renders_one_fast_frame_after_all_its_skipped_control_steps(monkeypatch):

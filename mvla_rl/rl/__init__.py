@@ -9,5 +9,16 @@ from mvla_rl.rl.dppo import (
     chain_log_prob,
     sample_chain,
 )
+from mvla_rl.rl.rewards import REWARDS, rl_reward
 
-__all__ = ["CHAIN_KEY", "TOKENS_KEY", "DPPOConfig", "DPPOLoss", "ValueHead", "chain_log_prob", "sample_chain"]
+__all__ = [
+    "CHAIN_KEY",
+    "REWARDS",
+    "TOKENS_KEY",
+    "DPPOConfig",
+    "DPPOLoss",
+    "ValueHead",
+    "chain_log_prob",
+    "rl_reward",
+    "sample_chain",
+]

@@ -6,7 +6,7 @@ defaults:
 
 policy: runs/imitation/memoryvla/final
 task: ShellGameTouch
-reward: success            # success (sparse, the env's) | score (step-wise score gain / 100) | shaped (both)
+reward: success            # success (sparse: the success flag) | env (the env's own reward; dm-control's can be dense) | score (step-wise score gain / 100) | shaped (success + score)
 num_envs: 8
 steps_per_env: 32          # policy calls per iteration = num_envs * steps_per_env
 iterations: 100
