@@ -26,15 +26,25 @@ OmegaConf.register_new_resolver(
 )
 
 
+def sac_steps(oracle_steps: int | DictConfig, task: str) -> int:
+    """A task's SAC budget: ``oracle_steps`` is one number for every task or one per task."""
+    if isinstance(oracle_steps, int):
+        return oracle_steps
+    if task not in oracle_steps:
+        raise KeyError(f"oracle_steps has no entry for {task!r}: add one or give a single number")
+    return int(oracle_steps[task])
+
+
 @hydra.main(config_path="configs", config_name="dmc_oracle_demos", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     oracle_dir = Path(cfg.oracle_dir)
+    budgets = {task: sac_steps(cfg.oracle_steps, task) for task in cfg.tasks}  # fail before any training
     report = {}
     for task in cfg.tasks:
         path = oracle_dir / f"{task}.zip"
         if not path.exists():
             minutes, reward = cfg.oracle_minutes, cfg.oracle_reward
-            train_oracle(task, cfg.oracle_steps, path, minutes=minutes, seed=cfg.seed, reward=reward)
+            train_oracle(task, budgets[task], path, minutes=minutes, seed=cfg.seed, reward=reward)
         r = evaluate_policy(
             OracleExpert(path),
             task,

@@ -11,6 +11,7 @@ from torchrl.envs.utils import check_env_specs, step_mdp
 import envs  # noqa: F401  (MUJOCO_GL before torchrl imports mujoco)
 from envs.dmc import DMC_TASKS, make_dmc, suite_env, target_distance
 from mvla_rl.rl import rl_reward
+from tests.recipe_runner import run_recipe
 
 
 @pytest.mark.parametrize("task", sorted(DMC_TASKS))
@@ -150,3 +151,13 @@ def test_oracle_state_env_sees_what_the_pixel_env_calls_privileged_and_demos_rec
     frames = DemoDataset(data).frames
     assert frames["observation", "image"].shape[1:] == (3, 32, 32) and frames["action"].shape[-1] == 2
     assert frames["language_instruction"][0] == DMC_TASKS["reacher-easy"][-1]
+
+
+def test_the_oracle_recipe_refuses_a_task_without_a_sac_budget_before_training(tmp_path):
+    err = run_recipe(
+        "dmc_oracle_demos.py",
+        ["tasks=[reacher-easy]", "~oracle_steps.reacher-easy", f"oracle_dir={tmp_path}"],
+        check=False,
+    )
+    assert "oracle_steps has no entry for 'reacher-easy'" in err
+    assert not any(tmp_path.iterdir())  # nothing trained or written

@@ -5,7 +5,9 @@ defaults:
   - override hydra/hydra_logging: disabled
 
 tasks: [reacher-easy, point_mass-easy]
-oracle_steps: 30000        # SAC env steps on the state
+oracle_steps:              # SAC env steps on the state, per task (or one number for all)
+  reacher-easy: 30000      # 70% of held-out episodes (README)
+  point_mass-easy: 100000  # 100%; at 30,000 it reached 10%
 oracle_minutes: 0          # or a wall-clock budget per oracle (0: none)
 oracle_reward: shaped      # shaped (1 on success - distance to the target) | task (dm-control's)
 oracle_dir: data/oracles_${oracle_reward}   # a saved oracle is reused: one folder per reward
