@@ -59,10 +59,8 @@ def test_the_rl_success_reward_is_zero_beside_the_point_mass_target_where_its_ow
     zero = torch.zeros(env.action_spec.shape)
     td = env.reset()
     radius = target_distance("point_mass", physics)[1]
-    physics.named.model.geom_pos["target", :2] = physics.named.data.geom_xpos["pointmass", :2] + [
-        1.5 * radius,
-        0,
-    ]
+    mass = physics.named.data.geom_xpos["pointmass", :2]
+    physics.named.model.geom_pos["target", :2] = mass + [1.5 * radius, 0]
     td = env.step(td.set("action", zero))
     assert not td["next", "success"].item() and td["next", "reward"].item() > 0.3
     assert rl_reward(td, "success").item() == 0.0
