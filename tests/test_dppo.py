@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.envs import Compose, TransformedEnv
@@ -91,3 +92,36 @@ def test_exploring_rollout_stores_the_chain_and_the_memory_it_was_taken_with():
     torch.testing.assert_close(again, flat[CHAIN_KEY, "log_prob"], rtol=1e-4, atol=1e-3)
     policy.explore(None)
     assert CHAIN_KEY not in policy.out_keys
+
+
+def test_the_ppo_ratio_is_dppos_per_entry_mean_and_the_joint_one_on_request():
+    """A joint log-ratio of 0.02 over the 2 x 7 executed entries: inside the 0.01 clip per
+    entry (ratio exp(0.02 / 14)), outside it jointly (ratio exp(0.02)); the KL is the joint
+    one under both."""
+    policy = tiny_policy(False)
+    from tests.policy_utils import obs
+
+    images = torch.randint(
+        0, 256, (2, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(0)
+    )
+    td = obs(images, ["touch the cup"] * 2, [True] * 2)
+    with torch.no_grad():
+        p, c = policy.temporal_tokens(td)
+        _, chain = sample_chain(policy.expert, p, c, CFG, torch.Generator().manual_seed(2))
+        exact = chain_log_prob(policy.expert, p, c, chain, CFG)
+    chain["log_prob"] = exact - 0.02
+    td.set(CHAIN_KEY, chain)
+    td.set("advantage", torch.tensor([[1.0], [-2.0]]))
+    td.set("value_target", torch.zeros(2, 1))
+    kl = math.exp(0.02) - 1 - 0.02
+    for kind, ratio, clipped in (("mean", math.exp(0.02 / 14), 0.0), ("sum", math.exp(0.02), 1.0)):
+        cfg = DPPOConfig(finetune_steps=2, min_std=0.2, act_steps=2, log_ratio=kind)
+        with torch.no_grad():
+            out = DPPOLoss(policy, ValueHead(16, 32), cfg)(td)
+        assert float(out["clip_fraction"]) == clipped
+        assert abs(float(out["approx_kl"]) - kl) < 1e-5
+        # -mean(min(r A, clip(r) A)) over the rows' advantages 1 and -2
+        objective = -(min(ratio, 1.01) * 1.0 + ratio * -2.0) / 2
+        assert abs(float(out["loss_objective"]) - objective) < 1e-5
+    with pytest.raises(ValueError, match="log_ratio"):
+        DPPOConfig(log_ratio="max")

@@ -9,7 +9,11 @@ its log-probability under the current weights from the same observation and the 
 recurrent state (the memory bank and imagination latents are stored with the batch,
 so the update sees exactly the memory the actions were taken with, without replaying
 the episode). Only the executed part of the chunk (the first ``act_steps`` actions)
-enters the log-probability: the other entries never reach the environment.
+enters the log-probability: the other entries never reach the environment. PPO's ratio
+is DPPO's: the log-ratio averaged over those entries (``log_ratio="mean"``), so that the
+0.01 clip bounds the change per action entry; their joint ratio (``"sum"``) makes the
+same clip act_steps x A times tighter (16 for 8 actions of 2 dimensions)
+and clipped most samples in our runs (clip fraction 0.83-0.88).
 
 Keys under ``"dppo"`` ([*B] per env step): ``x`` and ``x_next`` [K, T, A] (the chain,
 normalised action units), ``log_prob`` [K].
@@ -26,6 +30,7 @@ from torchrl.objectives import LossModule
 
 CHAIN_KEY = "dppo"
 TOKENS_KEY = "dppo_tokens"
+LOG_RATIOS = ("mean", "sum")
 _LOG_2PI = float(torch.log(torch.tensor(2 * torch.pi)))
 
 
@@ -35,10 +40,15 @@ class DPPOConfig:
     min_std: float = 0.1  # exploration noise floor (normalised action units)
     act_steps: int = 1  # actions of a chunk executed per policy call (one MDP step, a macro action)
     clip_epsilon: float = 0.01  # as DPPO (state tasks); PPO's usual 0.1 is too wide for a denoising chain
+    log_ratio: str = "mean"  # PPO's log-ratio over the executed entries: "mean" (DPPO) | "sum" (joint)
     critic_coef: float = 0.5
     bc_coef: float = 0.0  # weight of a behaviour-cloning regulariser on demo batches
     gamma: float = 0.99
     lmbda: float = 0.95
+
+    def __post_init__(self):
+        if self.log_ratio not in LOG_RATIOS:
+            raise ValueError(f"dppo.log_ratio must be one of {LOG_RATIOS}, got {self.log_ratio!r}")
 
 
 def _timesteps(expert) -> Tensor:
@@ -123,7 +133,8 @@ class DPPOLoss(LossModule):
     ``forward(batch [N])`` reads the observation, ``is_init`` and the recurrent state the
     action was taken with (``memory``, ``imagination``), the chain (``"dppo"``),
     ``advantage`` [N, 1] and ``value_target`` [N, 1]. Each of the K denoising steps is a
-    PPO decision sharing its env step's advantage (as in DPPO). Returns a TensorDict of
+    PPO decision sharing its env step's advantage (as in DPPO). ``approx_kl`` estimates the
+    KL of the joint chain density whichever ``log_ratio`` the clip uses. Returns a TensorDict of
     ``loss_objective``, ``loss_critic`` and diagnostics (``clip_fraction``, ``approx_kl``).
     """
 
@@ -149,7 +160,10 @@ class DPPOLoss(LossModule):
         p, c = self.tokens(batch)
         chain = batch.get(CHAIN_KEY)
         new = chain_log_prob(self.policy.expert, p, c, chain, self.cfg)
-        log_ratio = new - chain["log_prob"]
+        joint = new - chain["log_prob"]
+        x = chain["x"]
+        entries = min(self.cfg.act_steps, x.shape[-2]) * x.shape[-1]
+        log_ratio = joint / entries if self.cfg.log_ratio == "mean" else joint
         ratio = log_ratio.exp()
         adv = batch.get("advantage").reshape(-1, 1)
         eps = self.cfg.clip_epsilon
@@ -158,7 +172,7 @@ class DPPOLoss(LossModule):
         critic = (value - batch.get("value_target").reshape_as(value)).pow(2).mean()
         with torch.no_grad():
             clip_fraction = ((ratio - 1).abs() > eps).float().mean()
-            approx_kl = ((ratio - 1) - log_ratio).mean()
+            approx_kl = (joint.exp() - 1 - joint).mean()  # of the chain's joint density, either way
         return TensorDict(
             {
                 "loss_objective": objective,

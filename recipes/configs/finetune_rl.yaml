@@ -22,6 +22,7 @@ dppo:
   min_std: 0.1
   act_steps: 1              # actions of each chunk executed per policy call (one MDP step; rewards summed)
   clip_epsilon: 0.01       # DPPO's PPO clip for the fine-tuned denoising steps (0.1 moved the policy too far per iteration)
+  log_ratio: mean          # PPO's log-ratio over the executed action entries: mean (DPPO's; the clip is per entry) | sum (the joint ratio; 16x tighter for 8 x 2 entries)
   critic_coef: 0.5
   bc_coef: 0.0             # > 0: add bc_coef x the diffusion BC loss on demo batches (needs bc_dataset)
   gamma: 0.99
