@@ -1,16 +1,18 @@
-"""Data-parallel training with 2 CPU processes (gloo): ranks stay identical, and match
-one process with the doubled batch."""
+"""Data-parallel training with 2 CPU processes (gloo), DDP and FSDP: ranks stay identical
+(or hold the shards of one model), and match one process with the doubled batch."""
 
 from __future__ import annotations
 
 import os
 import socket
 
+import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 from tensordict import NonTensorStack, TensorDict
 
+from mvla_rl.training import distributed
 from mvla_rl.training.distributed import ImitationLoss
 from tests.policy_utils import tiny_policy
 
@@ -74,13 +76,32 @@ def _ddp_worker(rank: int, world: int, port: int, out: str) -> None:
     dist.destroy_process_group()
 
 
-def _train_worker(rank: int, world: int, port: int, data: str, out: str) -> None:
+def _fsdp_worker(rank: int, world: int, port: int, out: str) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    torch.set_num_threads(1)
+    policy = _policy()
+    loss = distributed.wrap(ImitationLoss(policy), torch.device("cpu"), parallel="fsdp")
+    shards = [p for p in policy.parameters() if p.dim() > 0]
+    local = sum(p.to_local().numel() for p in shards)
+    _steps(loss, _batch()[2 * rank : 2 * rank + 2])
+    full = {k: distributed.full_value(v).detach().clone() for k, v in policy.state_dict().items()}
+    with distributed.gathered(loss):  # the full parameters, as the EMA update sees them
+        whole = {k: v.detach().clone() for k, v in policy.named_parameters()}
+    torch.save(
+        {"full": full, "whole": whole, "local": local, "total": sum(p.numel() for p in shards)},
+        os.path.join(out, f"rank{rank}.pt"),
+    )
+    dist.destroy_process_group()
+
+
+def _train_worker(rank: int, world: int, port: int, data: str, out: str, kw: dict) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world))
     torch.set_num_threads(1)
     from mvla_rl.training.imitation import train
     from tests.test_imitation import _cfg
 
-    train(_cfg(data, out, steps=STEPS, sampler="group", checkpoint_every=STEPS))
+    train(_cfg(data, out, **{"steps": STEPS, "sampler": "group", "checkpoint_every": STEPS, **kw}))
 
 
 def test_ddp_ranks_match_one_process_with_the_doubled_batch(tmp_path):
@@ -106,7 +127,7 @@ def test_torchrun_style_training_keeps_ranks_identical(tmp_path):
             False,
         )
     )
-    mp.spawn(_train_worker, args=(2, _port(), data, str(tmp_path / "run")), nprocs=2, join=True)
+    mp.spawn(_train_worker, args=(2, _port(), data, str(tmp_path / "run"), {}), nprocs=2, join=True)
     a = torch.load(tmp_path / "run/checkpoint.pt", weights_only=False)
     b = torch.load(tmp_path / "run/checkpoint.rank1.pt", weights_only=False)
     assert a["step"] == b["step"] == STEPS
@@ -114,3 +135,55 @@ def test_torchrun_style_training_keeps_ranks_identical(tmp_path):
         torch.testing.assert_close(a["model"][k], b["model"][k], rtol=0, atol=0, msg=k)
     assert not torch.equal(a["sampler"]["generator"], b["sampler"]["generator"])  # own shards / draws
     assert (tmp_path / "run/final/model.safetensors").exists()
+
+
+def test_fsdp_ranks_hold_shards_of_the_model_one_process_trains_with_the_doubled_batch(tmp_path):
+    mp.spawn(_fsdp_worker, args=(2, _port(), str(tmp_path)), nprocs=2, join=True)
+    r0, r1 = torch.load(tmp_path / "rank0.pt"), torch.load(tmp_path / "rank1.pt")
+    assert r0["local"] + r1["local"] == r0["total"] and 0 < r0["local"] < r0["total"]  # sharded
+    single = _policy()
+    _steps(ImitationLoss(single), _batch())
+    start = _policy().state_dict()
+    moved = 0
+    for k, v in single.state_dict().items():
+        torch.testing.assert_close(r0["full"][k], r1["full"][k], rtol=0, atol=0, msg=k)
+        torch.testing.assert_close(r0["full"][k], v, rtol=1e-4, atol=1e-5, msg=k)  # = the doubled batch
+        moved += int(not torch.equal(v, start[k]))
+    for k, v in single.named_parameters():
+        torch.testing.assert_close(r0["whole"][k], v.detach(), rtol=1e-4, atol=1e-5, msg=k)
+    assert moved > 10
+
+
+def test_fsdp_training_resumes_from_its_sharded_checkpoints(tmp_path):
+    from mvla_rl.data import DemoConfig, collect_demos
+
+    data = str(
+        collect_demos(
+            DemoConfig(tasks=["ShellGameTouch"], episodes=4, image_size=32, out_dir=str(tmp_path / "d")),
+            False,
+        )
+    )
+    run = str(tmp_path / "run")
+    mp.spawn(_train_worker, args=(2, _port(), data, run, {"parallel": "fsdp"}), nprocs=2, join=True)
+    a = torch.load(tmp_path / "run/checkpoint.pt", weights_only=False)
+    b = torch.load(tmp_path / "run/checkpoint.rank1.pt", weights_only=False)
+    assert a["step"] == b["step"] == STEPS
+    key = next(k for k, v in a["model"].items() if v.dim() > 0 and v.shape[0] > 1)
+    assert a["model"][key].to_local().shape[0] < a["model"][key].shape[0]  # each rank its shard
+    torch.testing.assert_close(a["ema"], b["ema"], rtol=0, atol=0)  # the full EMA copy, identical
+    assert (tmp_path / "run/final/model.safetensors").exists()
+    kw = {"parallel": "fsdp", "steps": STEPS + 2, "checkpoint_every": STEPS + 2}
+    mp.spawn(_train_worker, args=(2, _port(), data, run, kw), nprocs=2, join=True)
+    again = torch.load(tmp_path / "run/checkpoint.pt", weights_only=False)
+    assert again["step"] == STEPS + 2
+    assert not torch.equal(again["model"][key].to_local(), a["model"][key].to_local())  # trained on
+
+
+def test_fsdp_without_ema_is_refused_before_training(tmp_path):
+    from mvla_rl.training.imitation import train
+    from tests.test_imitation import _cfg
+
+    with pytest.raises(ValueError, match="needs ema"):
+        train(_cfg(str(tmp_path / "none"), tmp_path / "run", parallel="fsdp", ema=0.0))
+    with pytest.raises(ValueError, match="unknown parallel"):
+        train(_cfg(str(tmp_path / "none"), tmp_path / "run", parallel="zero"))

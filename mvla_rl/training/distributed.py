@@ -1,21 +1,32 @@
-"""Data-parallel training under ``torchrun`` (DDP; gloo on CPU, NCCL on GPUs).
+"""Data-parallel training under ``torchrun`` (DDP or FSDP; gloo on CPU, NCCL on GPUs).
 
 ``torchrun --nproc_per_node N recipes/train_imitation.py ...`` sets ``RANK`` /
 ``WORLD_SIZE``; every rank then trains on its own shard of episodes (episode id modulo
-the world size) and DDP averages the gradients, so N ranks with batch B step like one
+the world size) and the gradients are averaged, so N ranks with batch B step like one
 process with batch N*B. The loss is wrapped as a module (``ImitationLoss``, the
-TorchRL ``LossModule`` pattern) because DDP synchronises gradients through a module's
-``forward``.
+TorchRL ``LossModule`` pattern) because DDP and FSDP act through a module's ``forward``.
+
+``parallel="fsdp"`` shards the loss module with FSDP2 (``fully_shard``) as one unit:
+parameters, gradients and optimiser state are split over the ranks (each holds 1/N of
+them) and the parameters are gathered for each forward / backward, for backbones whose
+optimiser state does not fit one device. ``gathered`` materialises the full parameters
+on every rank (a collective) for what needs them whole, such as the EMA update.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import torch
 import torch.distributed as dist
 from tensordict import TensorDictBase
 from torch import Tensor, nn
+from torch.distributed.fsdp import FSDPModule, fully_shard
+from torch.distributed.tensor import DTensor
+
+PARALLEL = ("ddp", "fsdp")
 
 
 class ImitationLoss(nn.Module):
@@ -42,15 +53,42 @@ def setup(device: torch.device) -> tuple[int, int]:
     return rank, size
 
 
-def wrap(loss: nn.Module, device: torch.device, find_unused_parameters: bool = False) -> nn.Module:
-    """DDP around the loss module when running with several ranks, else the module itself.
-    ``find_unused_parameters``: for losses that use a part of the model only in some steps."""
+def wrap(
+    loss: nn.Module, device: torch.device, find_unused_parameters: bool = False, parallel: str = "ddp"
+) -> nn.Module:
+    """DDP around the loss module, or FSDP2 sharding of it in place (``parallel="fsdp"``),
+    when running with several ranks; else the module itself. Make the optimiser after
+    this call: FSDP replaces the parameters by their shards (DTensors).
+    ``find_unused_parameters``: DDP, for losses that use a part of the model only in some steps."""
+    if parallel not in PARALLEL:
+        raise ValueError(f"unknown parallel {parallel!r}: use one of {PARALLEL}")
     if not (dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
         return loss
+    if parallel == "fsdp":
+        return fully_shard(loss)
     ids = [device.index or 0] if device.type == "cuda" else None
     return nn.parallel.DistributedDataParallel(
         loss, device_ids=ids, find_unused_parameters=find_unused_parameters
     )
+
+
+@contextmanager
+def gathered(module: nn.Module) -> Iterator[None]:
+    """The full parameters of an FSDP-sharded ``module`` on every rank inside the block
+    (all ranks must enter it); a no-op for any other module."""
+    if not isinstance(module, FSDPModule):
+        yield
+        return
+    module.unshard()
+    try:
+        yield
+    finally:
+        module.reshard()
+
+
+def full_value(x: Tensor) -> Tensor:
+    """A DTensor's full value (a collective), any other tensor as it is."""
+    return x.full_tensor() if isinstance(x, DTensor) else x
 
 
 def shard(episode: Tensor, rank: int, size: int) -> Tensor:

@@ -105,6 +105,7 @@ class TrainConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     bf16: bool = True  # autocast on GPU only
     compile: bool = False
+    parallel: str = "ddp"  # under torchrun: ddp | fsdp (FSDP2 sharding of the policy; needs ema > 0)
     device: str = "auto"
     seed: int = 0
     checkpoint_every: int = 200
@@ -286,6 +287,13 @@ def train(cfg: TrainConfig) -> dict:
     device = torch.device(
         ("cuda" if torch.cuda.is_available() else "cpu") if cfg.device == "auto" else cfg.device
     )
+    if cfg.parallel not in distributed.PARALLEL:
+        raise ValueError(f"unknown parallel {cfg.parallel!r}: use one of {distributed.PARALLEL}")
+    if cfg.parallel == "fsdp" and not cfg.ema:
+        raise ValueError(
+            "parallel=fsdp needs ema > 0: the EMA copy is the full policy that rank 0 validates "
+            "and saves while the trained one is sharded over the ranks"
+        )
     rank, size = distributed.setup(device)
     if size > 1 and device.type == "cuda":
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
@@ -302,14 +310,18 @@ def train(cfg: TrainConfig) -> dict:
     build = BatchBuilder(table, pcfg, augment, cfg.keyframe_weight)
     frames = distributed.shard(table.episode, rank, size)  # this rank's episodes (all of them alone)
     sampler = SAMPLERS[cfg.sampler](table.episode[frames], cfg.batch, cfg.window, cfg.seed + rank)
-    params = [p for p in policy.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
-    ema = (
+    ema = (  # made before FSDP shards the policy: a full copy
         AveragedModel(policy, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema), use_buffers=True)
         if cfg.ema
         else None
     )
+    if cfg.compile:
+        policy.encoder.compile()
+        policy.expert.compile()
+    loss_fn = distributed.wrap(ImitationLoss(policy), device, parallel=cfg.parallel)
+    params = [p for p in policy.parameters() if p.requires_grad]  # FSDP's shards after wrap
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
     ckpt = out / ("checkpoint.pt" if rank == 0 else f"checkpoint.rank{rank}.pt")
     start, elapsed, best, carry = 0, 0.0, -1.0, None
     targets = {"model": policy, "optimizer": opt, "scheduler": sched}  # what a checkpoint restores
@@ -323,10 +335,6 @@ def train(cfg: TrainConfig) -> dict:
         carry = TensorDict(carry, batch_size=[cfg.batch]).to(device) if carry is not None else None
     if size > 1 and start == 0:
         torch.manual_seed(cfg.seed + rank)  # each rank its own augmentation and diffusion draws
-    if cfg.compile:
-        policy.encoder.compile()
-        policy.expert.compile()
-    loss_fn = distributed.wrap(ImitationLoss(policy), device)
     logger = make_logger(cfg.logger, out, "imitation") if rank == 0 else None
     final_policy = ema.module if ema is not None else policy
 
@@ -360,13 +368,15 @@ def train(cfg: TrainConfig) -> dict:
         opt.step()
         sched.step()
         if ema is not None:
-            ema.update_parameters(policy)
+            with distributed.gathered(loss_fn):
+                ema.update_parameters(policy)
         if cfg.sampler == "stream" and final is not None:
             carry = final.detach()
         seconds = elapsed + time.perf_counter() - t0
+        norm = float(distributed.full_value(grad_norm)) if step % 10 == 0 else 0.0  # all ranks (FSDP)
         if step % 10 == 0 and logger is not None:
             logger.log_scalar("loss", loss.item(), step=step)
-            logger.log_scalar("grad_norm", float(grad_norm), step=step)
+            logger.log_scalar("grad_norm", norm, step=step)
             logger.log_scalar("lr", sched.get_last_lr()[0], step=step)
             bar.set_postfix(
                 loss=f"{loss.item():.4f}", steps_s=f"{(step + 1 - start) / (time.perf_counter() - t0):.2f}"

@@ -31,6 +31,7 @@ augment:
   hue: 0.05
 bf16: true                 # on GPU
 compile: false
+parallel: ddp              # under torchrun: ddp | fsdp (FSDP2: parameters, gradients and optimiser state sharded over the ranks; needs ema > 0)
 device: auto
 seed: 0
 checkpoint_every: 200
