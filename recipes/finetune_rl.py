@@ -105,9 +105,12 @@ def main(cfg: DictConfig) -> None:
     t0 = time.perf_counter() - state["seconds"]
     bar = tqdm(range(state["iteration"], cfg.iterations), initial=state["iteration"], total=cfg.iterations)
     policy.explore(dppo)
-    # one in-process collector for the whole run: it steps the same policy object, so every
-    # update is used at once; episodes continue across iterations (GAE bootstraps the cut)
-    collector = make_collector(policy, cfg.task, cfg.num_envs, 0, [], size, fpb, -1)
+    # one collector for the whole run; episodes continue across iterations (GAE bootstraps
+    # the cut). In process (workers < 2) it steps the same policy object, so every update is
+    # used at once; with workers >= 2 (a MultiSyncCollector) the weights are sent after each
+    # update, and as each batch's chain holds the log-probabilities of the weights that
+    # acted, PPO's ratio stays exact if a worker acted with the previous update's
+    collector = make_collector(policy.eval(), cfg.task, cfg.num_envs, cfg.workers, [], size, fpb, -1)
     collector.set_seed(cfg.seed + state["iteration"])
     batches = iter(collector)
     for it in bar:
@@ -149,6 +152,7 @@ def main(cfg: DictConfig) -> None:
                 torch.nn.utils.clip_grad_norm_(actor_params + list(critic.parameters()), 1.0)
                 opt.step()
                 stats.append({k: float(v.detach()) for k, v in losses.items()})
+        collector.update_policy_weights_()  # the workers act with the updated expert
         mean = {k: float(np.mean([s[k] for s in stats])) for k in stats[0]}
         for k, v in mean.items():
             logger.log_scalar(k, v, step=it)

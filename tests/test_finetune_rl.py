@@ -85,3 +85,35 @@ def test_critic_warmup_leaves_the_actor_untouched(tmp_path):
     assert len(critic) == 1 and critic[0] > 0
     opt = state["optimizer"]["state"]
     assert opt, "the critic's optimiser moments exist: the critic was updated"
+
+
+def test_finetune_collects_with_two_worker_processes_and_moves_their_weights(tmp_path):
+    policy = tiny_policy(True)
+    policy.normalizer.low.fill_(-1.0)
+    policy.normalizer.high.fill_(1.0)
+    policy.save_pretrained(tmp_path / "policy")
+    args = [
+        f"policy={tmp_path / 'policy'}",
+        "task=ShellGameTouch",
+        "num_envs=2",
+        "workers=2",
+        "steps_per_env=4",
+        "epochs=1",
+        "minibatch=4",
+        "eval_every=5",
+        "eval_episodes=1",
+        "eval_envs=1",
+        "iterations=2",
+        "critic_warmup=0",
+        "lr_actor=1e-2",
+        f"out_dir={tmp_path / 'run'}",
+        f"results={tmp_path / 'rl.json'}",
+    ]
+    run_recipe("finetune_rl.py", args)
+    state = torch.load(tmp_path / "run/checkpoint.pt", weights_only=False)
+    assert state["iteration"] == 2
+    ends = list((tmp_path / "run").rglob("train_success.csv"))
+    assert len(ends) == 1 and len(list(csv.reader(ends[0].open()))) == 2  # two batches from the workers
+    before = tiny_policy(True).state_dict()
+    moved = [k for k, v in state["policy"].items() if k.startswith("expert.") and not torch.equal(v, before[k])]
+    assert moved  # the actor was updated from the workers' batches

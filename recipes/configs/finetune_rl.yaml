@@ -8,6 +8,7 @@ policy: runs/imitation/memoryvla/final
 task: ShellGameTouch
 reward: success            # success (sparse: the success flag) | env (the env's own reward; dm-control's can be dense) | score (step-wise score gain / 100) | shaped (success + score)
 num_envs: 8
+workers: 0                 # rollout processes: 0 = one in-process Collector; >= 2 = a MultiSyncCollector (num_envs / workers scenes each)
 steps_per_env: 32          # policy calls per iteration = num_envs * steps_per_env
 iterations: 100
 max_minutes: 30
