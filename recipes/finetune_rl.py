@@ -110,12 +110,16 @@ def main(cfg: DictConfig) -> None:
     # used at once; with workers >= 2 (a MultiSyncCollector) the weights are sent after each
     # update, and as each batch's chain holds the log-probabilities of the weights that
     # acted, PPO's ratio stays exact if a worker acted with the previous update's
-    collector = make_collector(policy.eval(), cfg.task, cfg.num_envs, cfg.workers, [], size, fpb, -1)
+    collector = make_collector(
+        policy.eval(), cfg.task, cfg.num_envs, cfg.workers, [], size, fpb, -1, cat_results="stack"
+    )
     collector.set_seed(cfg.seed + state["iteration"])
     batches = iter(collector)
     for it in bar:
         policy.explore(dppo).eval()
         batch = next(batches)
+        if batch.ndim == 3:  # [workers, scenes per worker, T]: the scenes in worker order
+            batch = batch.flatten(0, 1)
         with torch.no_grad():
             flat, nxt = batch.reshape(-1), batch["next"].reshape(-1)
             p, c = loss_fn.tokens(flat)

@@ -115,5 +115,5 @@ def test_finetune_collects_with_two_worker_processes_and_moves_their_weights(tmp
     ends = list((tmp_path / "run").rglob("train_success.csv"))
     assert len(ends) == 1 and len(list(csv.reader(ends[0].open()))) == 2  # two batches from the workers
     before = tiny_policy(True).state_dict()
-    moved = [k for k, v in state["policy"].items() if k.startswith("expert.") and not torch.equal(v, before[k])]
-    assert moved  # the actor was updated from the workers' batches
+    expert = [k for k in state["policy"] if k.startswith("expert.")]
+    assert any(not torch.equal(state["policy"][k], before[k]) for k in expert)  # updated from their batches

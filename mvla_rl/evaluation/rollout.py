@@ -102,13 +102,16 @@ def make_collector(
     threads: int | None = None,
     backend: str = "processes",
     ray_address: str | None = None,
+    cat_results: int | str = 0,
 ):
     """A ``Collector`` over ``num_envs`` scenes in this process (``workers`` < 2), or over
     ``workers`` workers of ``num_envs / workers`` scenes each: a ``MultiSyncCollector`` of
     processes (``threads`` torch threads per worker) or, ``backend="ray"``, a synchronous
     ``RayCollector`` of Ray actors (one CPU each). Either way a batch holds the scenes in
     order, worker ``w``'s after worker ``w - 1``'s. Scene ``i`` plays ``seeds[i::num_envs]``;
-    a ``MemoryVLAPolicy``'s env transforms are added to every env."""
+    a ``MemoryVLAPolicy``'s env transforms are added to every env. ``cat_results="stack"``:
+    the processes' batches stacked [workers, num_envs / workers, T] instead of concatenated,
+    for outputs TorchRL cannot preallocate (an exploring policy's chain)."""
     if backend not in ("processes", "ray"):
         raise ValueError(f"unknown collector backend {backend!r}: use 'processes' or 'ray'")
     transforms = None
@@ -146,7 +149,7 @@ def make_collector(
         policy,
         frames_per_batch=frames_per_batch,
         total_frames=total_frames,
-        cat_results=0,
+        cat_results=cat_results,
         num_sub_threads=threads or 1,
         auto_register_policy_transforms=False,
     )
