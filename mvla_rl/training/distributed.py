@@ -65,6 +65,8 @@ def wrap(
     if not (dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
         return loss
     if parallel == "fsdp":
+        if device.type == "cuda":  # FSDP's device mesh takes the current device
+            torch.cuda.set_device(device)
         return fully_shard(loss)
     ids = [device.index or 0] if device.type == "cuda" else None
     return nn.parallel.DistributedDataParallel(
