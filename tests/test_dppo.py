@@ -11,7 +11,7 @@ from torchrl.envs import Compose, TransformedEnv
 
 import envs
 from mvla_rl.rl import CHAIN_KEY, TOKENS_KEY, DPPOConfig, DPPOLoss, ValueHead, chain_log_prob, sample_chain
-from tests.policy_utils import tiny_policy
+from tests.policy_utils import obs, tiny_policy
 
 CFG = DPPOConfig(finetune_steps=2, min_std=0.2, act_steps=2)
 
@@ -19,6 +19,19 @@ CFG = DPPOConfig(finetune_steps=2, min_std=0.2, act_steps=2)
 def _tokens(b: int = 3):
     g = torch.Generator().manual_seed(0)
     return torch.randn(b, 5, 16, generator=g), torch.randn(b, 32, generator=g)
+
+
+def _sampled(policy, b: int):
+    """b fixed first frames, their tokens p, c and a sampled chain, set in the TensorDict."""
+    images = torch.randint(
+        0, 256, (b, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(0)
+    )
+    td = obs(images, ["touch the cup"] * b, [True] * b)
+    with torch.no_grad():
+        p, c = policy.temporal_tokens(td)
+        _, chain = sample_chain(policy.expert, p, c, CFG, torch.Generator().manual_seed(2))
+    td.set(CHAIN_KEY, chain)
+    return td, p, c, chain
 
 
 def test_chain_log_prob_is_exact_and_recomputes_to_the_sampled_value():
@@ -43,16 +56,7 @@ def test_ppo_step_raises_the_log_prob_of_advantaged_chains():
     policy = tiny_policy(False).train()
     critic = ValueHead(16, 32)
     loss_fn = DPPOLoss(policy, critic, CFG)
-    images = torch.randint(
-        0, 256, (4, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(0)
-    )
-    from tests.policy_utils import obs
-
-    td = obs(images, ["touch the cup"] * 4, [True] * 4)
-    with torch.no_grad():
-        p, c = policy.temporal_tokens(td)
-        _, chain = sample_chain(policy.expert, p, c, CFG, torch.Generator().manual_seed(2))
-    td.set(CHAIN_KEY, chain)
+    td, p, c, chain = _sampled(policy, 4)
     td.set("advantage", torch.tensor([[1.0], [1.0], [-1.0], [-1.0]]))
     td.set("value_target", torch.ones(4, 1))
     out = loss_fn(td)
@@ -99,18 +103,10 @@ def test_the_ppo_ratio_is_dppos_per_entry_mean_and_the_joint_one_on_request():
     entry (ratio exp(0.02 / 14)), outside it jointly (ratio exp(0.02)); the KL is the joint
     one under both."""
     policy = tiny_policy(False)
-    from tests.policy_utils import obs
-
-    images = torch.randint(
-        0, 256, (2, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(0)
-    )
-    td = obs(images, ["touch the cup"] * 2, [True] * 2)
+    td, p, c, chain = _sampled(policy, 2)
     with torch.no_grad():
-        p, c = policy.temporal_tokens(td)
-        _, chain = sample_chain(policy.expert, p, c, CFG, torch.Generator().manual_seed(2))
         exact = chain_log_prob(policy.expert, p, c, chain, CFG)
-    chain["log_prob"] = exact - 0.02
-    td.set(CHAIN_KEY, chain)
+    td.set((CHAIN_KEY, "log_prob"), exact - 0.02)
     td.set("advantage", torch.tensor([[1.0], [-2.0]]))
     td.set("value_target", torch.zeros(2, 1))
     kl = math.exp(0.02) - 1 - 0.02

@@ -53,6 +53,11 @@ def setup(device: torch.device) -> tuple[int, int]:
     return rank, size
 
 
+def check_parallel(parallel: str) -> None:
+    if parallel not in PARALLEL:
+        raise ValueError(f"unknown parallel {parallel!r}: use one of {PARALLEL}")
+
+
 def wrap(
     loss: nn.Module, device: torch.device, find_unused_parameters: bool = False, parallel: str = "ddp"
 ) -> nn.Module:
@@ -60,8 +65,7 @@ def wrap(
     when running with several ranks; else the module itself. Make the optimiser after
     this call: FSDP replaces the parameters by their shards (DTensors).
     ``find_unused_parameters``: DDP, for losses that use a part of the model only in some steps."""
-    if parallel not in PARALLEL:
-        raise ValueError(f"unknown parallel {parallel!r}: use one of {PARALLEL}")
+    check_parallel(parallel)
     if not (dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
         return loss
     if parallel == "fsdp":

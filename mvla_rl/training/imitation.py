@@ -287,8 +287,7 @@ def train(cfg: TrainConfig) -> dict:
     device = torch.device(
         ("cuda" if torch.cuda.is_available() else "cpu") if cfg.device == "auto" else cfg.device
     )
-    if cfg.parallel not in distributed.PARALLEL:
-        raise ValueError(f"unknown parallel {cfg.parallel!r}: use one of {distributed.PARALLEL}")
+    distributed.check_parallel(cfg.parallel)  # before any data is read
     if cfg.parallel == "fsdp" and not cfg.ema:
         raise ValueError(
             "parallel=fsdp needs ema > 0: the EMA copy is the full policy that rank 0 validates "
@@ -373,14 +372,16 @@ def train(cfg: TrainConfig) -> dict:
         if cfg.sampler == "stream" and final is not None:
             carry = final.detach()
         seconds = elapsed + time.perf_counter() - t0
-        norm = float(distributed.full_value(grad_norm)) if step % 10 == 0 else 0.0  # all ranks (FSDP)
-        if step % 10 == 0 and logger is not None:
-            logger.log_scalar("loss", loss.item(), step=step)
-            logger.log_scalar("grad_norm", norm, step=step)
-            logger.log_scalar("lr", sched.get_last_lr()[0], step=step)
-            bar.set_postfix(
-                loss=f"{loss.item():.4f}", steps_s=f"{(step + 1 - start) / (time.perf_counter() - t0):.2f}"
-            )
+        if step % 10 == 0:
+            norm = float(distributed.full_value(grad_norm))  # on every rank: a collective under FSDP
+            if logger is not None:
+                logger.log_scalar("loss", loss.item(), step=step)
+                logger.log_scalar("grad_norm", norm, step=step)
+                logger.log_scalar("lr", sched.get_last_lr()[0], step=step)
+                bar.set_postfix(
+                    loss=f"{loss.item():.4f}",
+                    steps_s=f"{(step + 1 - start) / (time.perf_counter() - t0):.2f}",
+                )
         done = step + 1 == cfg.steps or bool(cfg.max_minutes and seconds >= cfg.max_minutes * 60)
         if size > 1 and cfg.max_minutes:  # every rank stops at the same step
             flag = torch.tensor([float(done)], device=device)
