@@ -29,6 +29,7 @@ from mvla_rl.data.atomic import write_json
 from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
 from mvla_rl.imagination.world_model import WorldModelConfig
 from mvla_rl.training.augment import AugmentConfig
+from mvla_rl.training.checkpoint import with_defaults
 from mvla_rl.training.imitation import TrainConfig, train, training_identity
 from mvla_rl.training.world_model import WorldModelTrainConfig, adapt_world_model
 
@@ -92,6 +93,7 @@ def set_aside_if_stale(out: Path, recipe: dict) -> None:
         return
     try:
         stored = torch.load(ckpt, map_location="cpu", weights_only=False, mmap=True).get("recipe")
+        stored = with_defaults(stored, training_identity())
     except Exception as e:  # a damaged checkpoint is not resumable either
         stored = f"unreadable ({e})"
     if stored == recipe:

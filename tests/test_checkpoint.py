@@ -31,3 +31,17 @@ def test_damaged_checkpoint_is_a_clear_error(tmp_path):
     path.write_bytes(path.read_bytes()[:100])
     with pytest.raises(ValueError, match="corrupt"):
         load_checkpoint(path, model=torch.nn.Linear(2, 2))
+
+
+def test_a_setting_the_checkpoint_predates_counts_as_its_default(tmp_path):
+    model = torch.nn.Linear(2, 2)
+    path = save_checkpoint(tmp_path / "ckpt.pt", model=model, step=3, recipe={"lr": 0.1})
+    defaults = {"lr": 0.3, "parallel": "ddp"}
+    meta = load_checkpoint(path, {"lr": 0.1, "parallel": "ddp"}, defaults, model=torch.nn.Linear(2, 2))
+    assert meta["step"] == 3
+    with pytest.raises(ValueError, match=r"other settings \(parallel\)"):  # not the default: another run
+        load_checkpoint(path, {"lr": 0.1, "parallel": "fsdp"}, defaults, model=torch.nn.Linear(2, 2))
+    with pytest.raises(ValueError, match=r"other settings \(parallel\)"):  # no defaults: strict
+        load_checkpoint(path, {"lr": 0.1, "parallel": "ddp"}, model=torch.nn.Linear(2, 2))
+    with pytest.raises(ValueError, match=r"other settings \(lr\)"):  # a stored setting is never overridden
+        load_checkpoint(path, {"lr": 0.3, "parallel": "ddp"}, defaults, model=torch.nn.Linear(2, 2))

@@ -27,16 +27,22 @@ def save_checkpoint(path: str | Path, **state: Any) -> Path:
     return path
 
 
-def load_checkpoint(path: str | Path, recipe: dict[str, Any] | None = None, **targets: Any) -> dict[str, Any]:
+def load_checkpoint(
+    path: str | Path,
+    recipe: dict[str, Any] | None = None,
+    defaults: dict[str, Any] | None = None,
+    **targets: Any,
+) -> dict[str, Any]:
     """Load into ``targets`` (modules / optimisers by name) and restore the RNG; returns the
     other stored values. A truncated or foreign file is a clear error, and so is one saved
-    with another ``recipe`` (the settings a resumed run must share; see ``check_recipe``)."""
+    with another ``recipe`` (the settings a resumed run must share; see ``check_recipe``;
+    ``defaults`` fill the settings the stored recipe predates)."""
     try:
         data = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:  # torch raises several types for a damaged file
         raise ValueError(f"checkpoint {path} is corrupt: {e}") from e
     if recipe is not None:
-        check_recipe(path, data.get("recipe", recipe), recipe)
+        check_recipe(path, with_defaults(data.get("recipe", recipe), defaults), recipe)
     missing = [k for k in targets if k not in data]
     if missing:
         raise ValueError(f"checkpoint {path} has no {missing}")
@@ -46,6 +52,15 @@ def load_checkpoint(path: str | Path, recipe: dict[str, Any] | None = None, **ta
     torch.set_rng_state(rng["torch"])
     np.random.set_state(rng["numpy"])
     return data
+
+
+def with_defaults(stored: Any, defaults: dict[str, Any] | None) -> Any:
+    """A stored recipe with the settings it lacks at their ``defaults``: a setting added to a
+    recipe after a checkpoint was written does not make it another run's where the new run
+    keeps that setting's default (which is what the old code did). Top-level keys only."""
+    if not isinstance(stored, dict) or not defaults:
+        return stored
+    return {**{k: v for k, v in defaults.items() if k not in stored}, **stored}
 
 
 def check_recipe(path: str | Path, stored: dict[str, Any], recipe: dict[str, Any]) -> None:

@@ -241,9 +241,10 @@ _RESUMABLE = {
 }
 
 
-def training_identity(cfg: TrainConfig) -> dict[str, Any]:
-    """The settings a checkpoint was trained with that a resumed run must share."""
-    return {k: v for k, v in asdict(cfg).items() if k not in _RESUMABLE}
+def training_identity(cfg: TrainConfig | None = None) -> dict[str, Any]:
+    """The settings a checkpoint was trained with that a resumed run must share (of the
+    defaults without ``cfg``: what a checkpoint that predates a setting is read with)."""
+    return {k: v for k, v in asdict(cfg or TrainConfig()).items() if k not in _RESUMABLE}
 
 
 def lr_lambda(cfg: TrainConfig):
@@ -328,7 +329,7 @@ def train(cfg: TrainConfig) -> dict:
         targets["ema"] = ema
     recipe = training_identity(cfg)
     if cfg.resume and ckpt.exists():
-        meta = load_checkpoint(ckpt, recipe, **targets)
+        meta = load_checkpoint(ckpt, recipe, training_identity(), **targets)
         sampler.load_state_dict(meta["sampler"])
         start, elapsed, best, carry = meta["step"], meta["seconds"], meta["best"], meta["carry"]
         carry = TensorDict(carry, batch_size=[cfg.batch]).to(device) if carry is not None else None
