@@ -96,3 +96,16 @@ def test_ranks_stay_identical_under_data_parallelism(moving, tmp_path):
     torch.manual_seed(0)
     init = LatentVideoWorldModel(dataclasses.replace(WorldModelConfig(**MODEL), image_size=32)).state_dict()
     assert sum(not torch.equal(init[k], v) for k, v in a["model"].items()) > 10  # the steps did train
+
+
+def test_the_autoencoder_is_frozen_once_the_unet_trains(moving, tmp_path):
+    adapt_world_model(_cfg(moving, tmp_path / "vae", steps=2, vae_steps=2))
+    adapt_world_model(_cfg(moving, tmp_path / "both", steps=5, vae_steps=2))
+    a = torch.load(tmp_path / "vae/checkpoint.pt", weights_only=False)["model"]
+    b = torch.load(tmp_path / "both/checkpoint.pt", weights_only=False)["model"]
+    vae = [k for k in a if k.startswith("vae.")]
+    unet = [k for k in a if k.startswith("unet.")]
+    assert vae and unet
+    for k in vae:
+        torch.testing.assert_close(b[k], a[k], rtol=0, atol=0, msg=k)
+    assert sum(not torch.equal(a[k], b[k]) for k in unet) > 10  # stage 2 trained the UNet alone

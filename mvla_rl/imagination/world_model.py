@@ -212,8 +212,13 @@ class LatentVideoWorldModel(nn.Module):
         """x0-reconstruction loss: frames uint8 [B, P+1, 3, H, W] (see ``condition``), future
         uint8 [B, K, 3, H, W]."""
         with torch.no_grad():
-            zc = self.condition(frames)
-            z0 = self.encode(future) - self._current(zc)[:, None]
+            zc, zf = self.condition(frames), self.encode(future)
+        return self.latent_loss(zc, zf, instructions)
+
+    def latent_loss(self, zc: Tensor, future: Tensor, instructions: list[str]) -> Tensor:
+        """``loss`` on latents already encoded (the autoencoder frozen): zc [B, (P+1) C, h, w]
+        (see ``condition``), future [B, K, C, h, w]."""
+        z0 = future - self._current(zc)[:, None]
         noise = torch.randn_like(z0)
         tau = torch.randint(0, self.cfg.train_steps, (z0.shape[0],), device=z0.device)
         noisy = self.scheduler.add_noise(z0, noise, tau)

@@ -1,9 +1,11 @@
 """Adapting the latent video world model on demonstrations (the loop ``train_world_model.py`` runs).
 
-One step: a batch of training clips (a frame, its ``past_frames`` before it, its next K
-frames every ``stride`` steps); the autoencoder's reconstruction loss on the current and
-future frames, and after ``vae_steps`` also the UNet's x0-reconstruction loss on their
-latents (the autoencoder first, so that the UNet learns on latents that mean something).
+Two stages, as latent diffusion models are trained. For ``vae_steps`` the autoencoder alone
+learns to reconstruct the frames; then it is frozen, every dataset frame is encoded once,
+and the UNet alone learns the x0-reconstruction loss on those latents (a step is then a
+few UNet passes on 8 x 8 latents, no autoencoder: measured on this CPU, far cheaper than
+an autoencoder step at 64 px). One step reads a batch of training clips: a frame, its
+``past_frames`` before it, its next K frames every ``stride`` steps.
 
 Held-out clips (episode id % ``held_out_every`` == 0) give PSNR, SSIM and optical-flow
 end-point error of the imagined futures with 1 and with full denoising, beside the
@@ -43,7 +45,7 @@ class WorldModelTrainConfig:
     model: WorldModelConfig = field(default_factory=WorldModelConfig)  # image_size: the dataset's
     stride: int = 1  # steps between imagined frames
     steps: int = 600
-    vae_steps: int = 200  # autoencoder alone first, then the UNet too (the autoencoder loss kept)
+    vae_steps: int = 200  # the autoencoder alone first; then it is frozen and the UNet trains on its latents
     batch: int = 16  # clips per step and rank
     lr: float = 1e-3
     seed: int = 0
@@ -70,19 +72,30 @@ _RESUMABLE = {
 
 
 class WorldModelLoss(nn.Module):
-    """``forward(frames, future, instructions, video) -> loss``: the autoencoder loss on the
-    current and future frames, plus (``video``) the UNet's x0 loss. A module, so that DDP
+    """``forward(current, future, instructions) -> loss``. Stage 1 (``instructions`` None):
+    the autoencoder loss on uint8 frames, current [B, 3, H, W] and future [B, K, 3, H, W].
+    Stage 2: the UNet's x0 loss on the frozen autoencoder's latents, current the
+    conditioning [B, (P+1) C, h, w] and future [B, K, C, h, w]. A module, so that DDP
     synchronises its gradients."""
 
     def __init__(self, world_model: LatentVideoWorldModel):
         super().__init__()
         self.world_model = world_model
 
-    def forward(self, frames: Tensor, future: Tensor, instructions: list[str], video: bool) -> Tensor:
-        loss = self.world_model.vae_loss(torch.cat([frames[:, -1:], future], 1))
-        if video:
-            loss = loss + self.world_model.loss(frames, future, instructions)
-        return loss
+    def forward(self, current: Tensor, future: Tensor, instructions: list[str] | None = None) -> Tensor:
+        if instructions is None:
+            return self.world_model.vae_loss(torch.cat([current[:, None], future], 1))
+        return self.world_model.latent_loss(current, future, instructions)
+
+
+@torch.no_grad()
+def encode_frames(wm: LatentVideoWorldModel, images: Tensor, chunk: int = 256) -> Tensor:
+    """Latents [N, C, h, w] of uint8 frames [N, 3, H, W], in chunks (the frozen autoencoder's
+    posterior means: what stage 2 trains the UNet on, computed once)."""
+    wm.eval()
+    z = torch.cat([wm.encode(images[i : i + chunk]) for i in range(0, len(images), chunk)])
+    wm.train()
+    return z
 
 
 def _hwc(x: Tensor) -> np.ndarray:
@@ -174,12 +187,17 @@ def adapt_world_model(cfg: WorldModelTrainConfig) -> dict[str, Any]:
     )
     t0 = time.perf_counter()
     wm.train()
+    latents = None
     for it in bar:
         idx = torch.randint(0, len(train_cur), (cfg.batch,))
         cur = train_cur[idx]
-        loss = loss_fn(
-            images[history[cur]], images[train_fut[idx]], [texts[i] for i in cur], it >= cfg.vae_steps
-        )
+        if it < cfg.vae_steps:
+            loss = loss_fn(images[cur], images[train_fut[idx]])
+        else:
+            if latents is None:  # the autoencoder is trained (and from now on gets no gradient)
+                latents = encode_frames(wm, images)
+            cond = latents[history[cur]].flatten(1, 2)
+            loss = loss_fn(cond, latents[train_fut[idx]], [texts[i] for i in cur])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(wm.parameters(), 1.0)
