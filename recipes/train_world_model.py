@@ -30,7 +30,7 @@ def main(cfg: DictConfig) -> None:
     metrics = adapt_world_model(to_config(cfg))
     if "rank" in metrics:
         return
-    for name in ("world_model_1_step", "world_model_full", "copy_current_frame"):
+    for name in ("world_model_1_step", "world_model_full", "copy_current_frame", "true_future_latents"):
         m = metrics[name]
         print(f"{name:20s} PSNR {m['psnr']:6.2f}  SSIM {m['ssim']:.3f}  flow EPE {m['epe']:.3f} px")
     print(

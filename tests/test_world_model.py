@@ -35,7 +35,7 @@ def test_losses_train_and_imagination_has_the_right_shape():
     assert frames.shape == (2, 3, 3, 32, 32) and 0 <= frames.min() and frames.max() <= 1
 
 
-def test_imagination_is_the_current_frame_plus_the_decoded_change():
+def test_imagination_composites_the_current_frame_with_the_decoded_future():
     wm = _model().eval()
     frames = _frames(2, 2)
     with torch.no_grad():
@@ -47,8 +47,32 @@ def test_imagination_is_the_current_frame_plus_the_decoded_change():
         torch.nn.init.constant_(wm.unet.conv_out.bias, 0.5)
         z = wm.encode(frames[:, -1])[:, None]
         change = torch.full((2, 3, *z.shape[2:]), 0.5)
-        expected = (current[:, None] + wm.decode(z + change) - wm.decode(z)).clamp(0, 1)
+        future, decoded_now = wm.decode(z + change), wm.decode(z)
+        mask = ((future - decoded_now).abs().amax(2, keepdim=True) / 0.2).clamp(max=1)
+        expected = current[:, None] + mask * (future - current[:, None])
+        assert 0 < mask.mean() and (mask < 1).any() and (mask == 1).any()  # blended and switched pixels
         torch.testing.assert_close(wm.imagine(frames, ["a", "b"], steps=1), expected)
+        wm.cfg.change_threshold = 0.0
+        with pytest.raises(ValueError, match="change_threshold must be > 0"):
+            wm.imagine(frames, ["a", "b"], steps=1)
+
+
+def test_the_autoencoder_limit_is_the_true_future_decoded_as_a_change():
+    wm = _model().eval()
+    frames, future = _frames(2, 2), _frames(2, 3, seed=1)
+    current = frames[:, -1].float() / 255
+    with torch.no_grad():
+        still = wm.reconstruct_future(frames, frames[:, -1:].expand(-1, 3, -1, -1, -1))
+        torch.testing.assert_close(still, current[:, None].expand_as(still))  # no change: the frame itself
+        zc = wm.condition(frames)
+        change = wm.encode(future) - wm.encode(frames[:, -1])[:, None]
+        torch.testing.assert_close(wm.reconstruct_future(frames, future), wm.apply_change(frames, zc, change))
+        assert not torch.allclose(wm.reconstruct_future(frames, future), still)
+        torch.manual_seed(3)
+        online = wm.loss(frames, future, ["a", "b"])
+        torch.manual_seed(3)
+        encoded = wm.latent_loss(wm.condition(frames), wm.encode(future), ["a", "b"])
+    assert online.item() == encoded.item() > 0  # stage 2's loss on stored latents is the same loss
 
 
 def test_features_are_multiscale_and_fixed_by_the_noise_seed():

@@ -9,11 +9,17 @@ to every noisy future latent (SVD's image conditioning, widened: one frame does 
 which way or how fast things move, two do);
 the instruction, embedded byte by byte and averaged, is the cross-attention context.
 It predicts x0 (the paper adapts the world model with an x0-reconstruction loss) of the
-*change* of the latents from the current frame's, and an imagined frame is the current
-frame plus the decoded change: predicting no change reproduces the current frame
-exactly, so what the UNet learns is motion, and the autoencoder's reconstruction error
-cancels where nothing moves (decoding the future latents directly lost 0.3 dB PSNR to
-the copy-the-frame baseline on the moving-object tasks, mostly in the static scene).
+*change* of the latents from the current frame's, so what the UNet learns is motion. An
+imagined frame composites the current frame with the decoded future: each pixel is the
+decoded future's where the decoded change there, |decode(z + dz) - decode(z)|, reaches
+``change_threshold``, the current frame's where it is nil, and blended in between (the
+previous frame composited with generated pixels through a change mask, as in Finn et
+al.'s CDNA video prediction, here with the mask read from the decoded change). Predicting
+no change reproduces the current frame exactly, and the autoencoder's blur stays out of
+the static scene. Decoding the future latents directly lost 0.3 dB PSNR to the
+copy-the-frame baseline on the moving-object tasks, mostly in the static scene; adding
+the decoded change to the current frame, ``current + decode(z + dz) - decode(z)``, left a
+colour-inverted ghost of the autoencoder's blur where things moved.
 
 ``features()`` runs partial denoising (1, 3 or 5 steps from seeded noise) and returns
 the multi-scale intermediate UNet features (mid block and every up block, read with
@@ -52,6 +58,7 @@ class WorldModelConfig:
     max_prompt_bytes: int = 96
     train_steps: int = 100
     past_frames: int = 1  # frames before the current one in the conditioning (0: the current alone)
+    change_threshold: float = 0.2  # decoded change (in [0, 1] colour) at which a pixel is the decoded future's
     pretrained: str | None = None  # a local SVD directory (unet/, vae/): its weights and sizes
 
 
@@ -257,12 +264,30 @@ class LatentVideoWorldModel(nn.Module):
         generator: torch.Generator | None = None,
     ) -> Tensor:
         """Imagined future frames float [B, K, 3, H, W] in [0, 1] after ``steps`` denoising
-        steps, from the last frames uint8 [B, P+1, 3, H, W]: the current frame plus the
-        decoded change, decode(z + dz) - decode(z)."""
+        steps, from the last frames uint8 [B, P+1, 3, H, W]: the current frame composited
+        with the decoded future (see ``apply_change``)."""
         change, zc = self._denoise(frames, instructions, steps, generator)
+        return self.apply_change(frames, zc, change)
+
+    def apply_change(self, frames: Tensor, zc: Tensor, change: Tensor) -> Tensor:
+        """The current frame where a latent change [B, K, C, h, w] decodes to nothing, the
+        decoded future where it decodes to at least ``change_threshold`` (in any colour
+        channel), linearly blended in between: float [B, K, 3, H, W] in [0, 1] (frames uint8
+        [B, P+1, 3, H, W], zc their ``condition``)."""
+        if self.cfg.change_threshold <= 0:
+            raise ValueError(f"change_threshold must be > 0, got {self.cfg.change_threshold}")
         z = self._current(zc)[:, None]
-        moved = self.decode(z + change) - self.decode(z)
-        return (frames[:, -1:].float() / 255 + moved).clamp(0, 1)
+        future, still = self.decode(z + change), self.decode(z)
+        mask = ((future - still).abs().amax(-3, keepdim=True) / self.cfg.change_threshold).clamp(max=1)
+        current = frames[:, -1:].float() / 255
+        return current + mask * (future - current)
+
+    @torch.no_grad()
+    def reconstruct_future(self, frames: Tensor, future: Tensor) -> Tensor:
+        """What a perfect UNet would imagine: ``imagine``'s output from the true future's
+        latents (future uint8 [B, K, 3, H, W]); the autoencoder's limit on the prediction."""
+        zc = self.condition(frames)
+        return self.apply_change(frames, zc, self.encode(future) - self._current(zc)[:, None])
 
     def features(
         self,

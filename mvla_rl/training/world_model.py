@@ -44,7 +44,7 @@ class WorldModelTrainConfig:
     dataset: str = "data/demo"
     model: WorldModelConfig = field(default_factory=WorldModelConfig)  # image_size: the dataset's
     stride: int = 1  # steps between imagined frames
-    steps: int = 600
+    steps: int = 1500
     vae_steps: int = 200  # the autoencoder alone first; then it is frozen and the UNet trains on its latents
     batch: int = 16  # clips per step and rank
     lr: float = 1e-3
@@ -117,12 +117,11 @@ def evaluate_world_model(
     seed: int,
 ) -> tuple[dict[str, dict[str, float]], np.ndarray]:
     """Mean MSE, PSNR (of the mean MSE), SSIM and flow EPE over the clips ``current [M]``,
-    ``future [M, K]`` for 1 and ``full_steps`` denoising steps and for copying the
-    current frame; and a figure (rows true / 1 step / full, for the first two clips)."""
-    buckets: dict[str, dict[str, list[float]]] = {
-        name: {"mse": [], "ssim": [], "epe": []}
-        for name in ("world_model_1_step", "world_model_full", "copy_current_frame")
-    }
+    ``future [M, K]`` for 1 and ``full_steps`` denoising steps, for copying the current
+    frame, and for the true future's latents decoded as an imagined change (the limit the
+    autoencoder sets); and a figure (rows true / 1 step / full, for the first two clips)."""
+    names = ("world_model_1_step", "world_model_full", "copy_current_frame", "true_future_latents")
+    buckets: dict[str, dict[str, list[float]]] = {name: {"mse": [], "ssim": [], "epe": []} for name in names}
     gen = torch.Generator().manual_seed(seed)
     rows = []
     wm.eval()
@@ -130,8 +129,9 @@ def evaluate_world_model(
         frames = images[history[i]][None]
         one = _hwc(wm.imagine(frames, [texts[i]], steps=1, generator=gen)[0])
         many = _hwc(wm.imagine(frames, [texts[i]], steps=full_steps, generator=gen)[0])
+        limit = _hwc(wm.reconstruct_future(frames, images[torch.as_tensor(f)][None])[0])
         true, cur = _hwc(images[torch.as_tensor(f)]), _hwc(images[i])
-        for name, pred in zip(buckets, (one, many, np.repeat(cur[None], len(true), 0)), strict=True):
+        for name, pred in zip(buckets, (one, many, np.repeat(cur[None], len(true), 0), limit), strict=True):
             buckets[name]["mse"].append(mse(true, pred))
             buckets[name]["ssim"].append(ssim(true, pred))
             buckets[name]["epe"].append(flow_epe(cur, true, pred))

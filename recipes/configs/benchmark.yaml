@@ -29,7 +29,7 @@ presets:
       eval_episodes: 20
       overrides: {action: {chunk: 8}}   # the memory tasks' episodes are 6-16 steps long
       augment: {enabled: false}   # with the paper's augmentation the memory is not learned (table shell)
-    world_model: {steps: 600}  # fields of WorldModelTrainConfig, for the MemoryVLA++ methods
+    world_model: {steps: 1500}  # fields of WorldModelTrainConfig, for the MemoryVLA++ methods
     tables:
       main:
         tasks: [ShellGameTouch, RememberColor3]

@@ -9,6 +9,7 @@ dataset: data/demo
 model:                  # mvla_rl.imagination.world_model.WorldModelConfig; image_size is the dataset's
   horizon: 4            # K imagined frames
   past_frames: 1        # frames before the current one it reads (0: the current frame alone)
+  change_threshold: 0.2 # decoded change at which an imagined pixel is the decoded future's
   latent_channels: 4    # the sizes must match the policy's ImaginationConfig to load into MemoryVLA++
   vae_channels: [16, 32, 32, 32]
   unet_channels: [32, 64]
@@ -16,7 +17,7 @@ model:                  # mvla_rl.imagination.world_model.WorldModelConfig; imag
   max_prompt_bytes: 96
   train_steps: 100      # diffusion steps of the noise schedule
 stride: 1
-steps: 600
+steps: 1500
 vae_steps: 200          # autoencoder first, then the video UNet on its latents (with the VAE loss kept)
 batch: 16               # per rank
 lr: 1e-3
