@@ -50,7 +50,8 @@ def test_recipe_reports_metrics_beside_the_copy_baseline(moving, tmp_path):
     stdout = run_recipe(
         "train_world_model.py", [*args, "model.vae_channels=[8,16,16]", "model.unet_channels=[32,32]"]
     )
-    assert "copy_current_frame" in stdout and "true_future_latents" in stdout and "imagined_futures.png" in stdout
+    for name in ("copy_current_frame", "true_future_latents", "imagined_futures.png"):
+        assert name in stdout
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["steps"] == 3 and metrics["horizon"] == 2 and metrics["held_out_clips"] == 2
     for name in ("world_model_1_step", "world_model_full", "copy_current_frame", "true_future_latents"):

@@ -58,7 +58,7 @@ class WorldModelConfig:
     max_prompt_bytes: int = 96
     train_steps: int = 100
     past_frames: int = 1  # frames before the current one in the conditioning (0: the current alone)
-    change_threshold: float = 0.2  # decoded change (in [0, 1] colour) at which a pixel is the decoded future's
+    change_threshold: float = 0.2  # decoded change (0-1 colour) from which a pixel is the decoded future
     pretrained: str | None = None  # a local SVD directory (unet/, vae/): its weights and sizes
 
 
