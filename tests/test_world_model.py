@@ -52,9 +52,8 @@ def test_imagination_composites_the_current_frame_with_the_decoded_future():
         expected = current[:, None] + mask * (future - current[:, None])
         assert 0 < mask.mean() and (mask < 1).any() and (mask == 1).any()  # blended and switched pixels
         torch.testing.assert_close(wm.imagine(frames, ["a", "b"], steps=1), expected)
-        wm.cfg.change_threshold = 0.0
-        with pytest.raises(ValueError, match="change_threshold must be > 0"):
-            wm.imagine(frames, ["a", "b"], steps=1)
+    with pytest.raises(ValueError, match="change_threshold must be > 0"):
+        WorldModelConfig(change_threshold=0.0)
 
 
 def test_the_autoencoder_limit_is_the_true_future_decoded_as_a_change():

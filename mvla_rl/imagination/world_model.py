@@ -61,6 +61,10 @@ class WorldModelConfig:
     change_threshold: float = 0.2  # decoded change (0-1 colour) from which a pixel is the decoded future
     pretrained: str | None = None  # a local SVD directory (unet/, vae/): its weights and sizes
 
+    def __post_init__(self):
+        if self.change_threshold <= 0:
+            raise ValueError(f"change_threshold must be > 0, got {self.change_threshold}")
+
 
 def _load_svd(root: str, past_frames: int) -> tuple[nn.Module, UNetSpatioTemporalConditionModel]:
     """The autoencoder and UNet of a local Stable Video Diffusion directory (diffusers'
@@ -274,8 +278,6 @@ class LatentVideoWorldModel(nn.Module):
         decoded future where it decodes to at least ``change_threshold`` (in any colour
         channel), linearly blended in between: float [B, K, 3, H, W] in [0, 1] (frames uint8
         [B, P+1, 3, H, W], zc their ``condition``)."""
-        if self.cfg.change_threshold <= 0:
-            raise ValueError(f"change_threshold must be > 0, got {self.cfg.change_threshold}")
         z = self._current(zc)[:, None]
         future, still = self.decode(z + change), self.decode(z)
         mask = ((future - still).abs().amax(-3, keepdim=True) / self.cfg.change_threshold).clamp(max=1)

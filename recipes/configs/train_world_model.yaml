@@ -18,7 +18,7 @@ model:                  # mvla_rl.imagination.world_model.WorldModelConfig; imag
   train_steps: 100      # diffusion steps of the noise schedule
 stride: 1
 steps: 1500
-vae_steps: 200          # autoencoder first, then the video UNet on its latents (with the VAE loss kept)
+vae_steps: 200          # the autoencoder alone first; then it is frozen and the video UNet trains on its latents
 batch: 16               # per rank
 lr: 1e-3
 seed: 0
