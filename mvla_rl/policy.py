@@ -158,10 +158,9 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         k = self.config.vision.history
         if k == 1:
             return self.encoder(images, texts)
-        p, c = self.encoder(images, [t for t in texts for _ in range(k)])
-        b = len(texts)
-        p = (p.view(b, k, *p.shape[1:]) + self.frame_embedding).flatten(1, 2)
-        return p, c.view(b, k, -1)[:, -1]  # every frame's perceptual tokens, the newest's cognition
+        p, c = self.encoder(images, texts, frames=k)  # every frame's perceptual tokens, the newest's c
+        p = (p.view(len(texts), k, *p.shape[1:]) + self.frame_embedding).flatten(1, 2)
+        return p, c
 
     def _with_state(self, td: TensorDictBase, c: Tensor) -> Tensor:
         """c [B*, d_c] plus the MLP of the normalised robot state (proprio on), else c."""

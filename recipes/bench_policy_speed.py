@@ -6,7 +6,8 @@
 (1) reactive vs MemoryVLA at batch 1 and 8 (a full bank of L = 16 entries);
 (2) MemoryVLA at episode step 1000 vs step 16 (the bank is bounded, so the same cost);
 (3) for contrast, the same network fed the last 16 frames instead of a memory bank
-(the encoder runs on 16 frames and the expert attends to all their perceptual tokens);
+(the vision towers run on all 16 frames, the LM on the newest as in the policy, and the
+expert attends to all their perceptual tokens);
 (4) MemoryVLA++ (imagination on) with the world model run every call and every 4th;
 (5) the memory module and the world model alone, for their shares of a call;
 (6) the floating-point operations of each (``torch.utils.flop_counter``: matmuls,
@@ -63,10 +64,8 @@ def history_call(policy: MemoryVLAPolicy, frames: torch.Tensor, texts: list[str]
     """The reactive network fed the last k frames [B, k, 3, H, W]: perceptual tokens of all
     frames, the cognitive token of the newest, no memory bank."""
     b, k = frames.shape[:2]
-    p, c = policy.encoder([frames.flatten(0, 1)], [t for t in texts for _ in range(k)])
-    p = p.view(b, k * p.shape[1], p.shape[2])
-    c = c.view(b, k, -1)[:, -1]
-    return policy.expert.sample(p, c)
+    p, c = policy.encoder([frames.flatten(0, 1)], texts, frames=k)
+    return policy.expert.sample(p.view(b, k * p.shape[1], p.shape[2]), c)
 
 
 def call(policy: MemoryVLAPolicy, td: TensorDict) -> None:

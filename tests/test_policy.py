@@ -261,3 +261,25 @@ def test_cognitive_token_does_not_depend_on_the_other_prompts_in_the_batch():
     _, alone = policy.encode(obs(images[:1], [short], [True]))
     _, mixed = policy.encode(obs(images, [short, "touch the cup that hides the ball, then wait"], [True] * 2))
     torch.testing.assert_close(mixed[:1], alone, rtol=1e-5, atol=1e-5)
+
+
+def test_a_frame_stack_reads_every_frames_perceptual_tokens_and_the_newest_frames_cognition():
+    """With vision.history = k the LM runs on the newest frame of each row only (the
+    cognitive token is that frame's), the perceptual tokens come from all k frames."""
+    k = 3
+    policy = tiny_policy(with_memory=False, vision={"history": k})
+    frames = _images(1, b=2 * k)  # two rows of k frames, oldest first
+    texts = ["touch the red cup", "touch it"]
+    stacked = frames.view(2, k * 3, 32, 32)
+    p, c = policy.encode(obs(stacked, texts, [True] * 2))
+    p_frames, _ = policy.encoder([frames], [t for t in texts for _ in range(k)])
+    _, c_newest = policy.encoder([frames.view(2, k, 3, 32, 32)[:, -1]], texts)
+    torch.testing.assert_close(c, c_newest, rtol=1e-5, atol=1e-5)
+    expected = (p_frames.view(2, k, *p_frames.shape[1:]) + policy.frame_embedding).flatten(1, 2)
+    torch.testing.assert_close(p, expected, rtol=1e-5, atol=1e-5)
+    assert p.shape[1] == k * policy.encoder.tokens_per_view
+    older = stacked.clone()
+    older[:, :3] = 255 - older[:, :3]  # change the oldest frame only: c stays, p moves
+    p2, c2 = policy.encode(obs(older, texts, [True] * 2))
+    torch.testing.assert_close(c2, c, rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(p2, p)

@@ -60,9 +60,17 @@ class VisionLanguageCognition(nn.Module):
             b = _resize_grid(b, self.grid)
         return torch.cat([a, b], -1)
 
-    def forward(self, images: list[Tensor], instructions: list[str]) -> tuple[Tensor, Tensor]:
+    def forward(
+        self, images: list[Tensor], instructions: list[str], frames: int = 1
+    ) -> tuple[Tensor, Tensor]:
+        """``frames`` > 1: each camera batch holds that many consecutive frames per row
+        ([B * frames, 3, H, W], oldest first; a frame stack): p for every frame
+        [B * frames, ...], c [B, d_c] of the newest only, so the LM (most of the encoder's
+        arithmetic) runs once per row, not once per frame. ``instructions``: B strings."""
         raws = [self._raw(img) for img in images]
         p = torch.cat([self.perception(r, self.grid) for r in raws], 1)
+        if frames > 1:
+            raws = [r.view(-1, frames, *r.shape[1:])[:, -1] for r in raws]
         visual = torch.cat([_resize_grid(r, self.pool) if self.pool != self.grid else r for r in raws], 1)
         c = self.cognition(visual, [self.prompt.format(instruction=s) for s in instructions])
         return p, c
