@@ -67,37 +67,82 @@ def _pp_policy(refresh: int):
     return tiny_policy(imagination={"enabled": True, "refresh": refresh, "horizon": 2, "tokens": 4, **small})
 
 
-def test_imagination_is_recurrent_state_refreshed_every_n_calls_and_on_reset():
+def _roll(policy, frames: torch.Tensor, resets: list[list[bool]]):
+    """Step the policy over frames [T, B, 3, H, W] with the state carried; per call: the
+    carried state, and how many frames the world model encoded and rows its UNet ran."""
     from tests.policy_utils import obs
 
-    policy = _pp_policy(refresh=2)
-    calls, inputs = [], []
-    policy.imagination.world_model.unet.register_forward_hook(lambda m, a, o: calls.append(a[0].shape[0]))
     wm = policy.imagination.world_model
-    condition = wm.condition
-    wm.condition = lambda frames: inputs.append(frames) or condition(frames)  # what the world model reads
+    encoded, unet = [], []
+    encode = wm.encode
+    wm.encode = lambda x: encoded.append(x) or encode(x)
+    hook = wm.unet.register_forward_hook(lambda m, a, o: unet.append(a[0].shape[0]))
+    b = frames.shape[1]
+    texts = ["push", "pull"][:b]
+    td = obs(frames[0], texts, [True] * b)
+    td.update(policy.initial_state((b,)))
+    states, per_call = [], []
+    for i, reset in enumerate(resets):
+        td.set(("observation", "image"), frames[i])
+        td.set("is_init", torch.tensor(reset)[:, None])
+        n_enc, n_unet = len(encoded), len(unet)
+        out = policy(td.clone())
+        states.append(out["next", "imagination"])
+        per_call.append((sum(x.shape[0] for x in encoded[n_enc:]), sum(unet[n_unet:])))
+        td.update(out["next"].select("memory", "execution", "imagination"))
+    hook.remove()
+    wm.encode = encode
+    return states, per_call, texts
+
+
+def _imagined(policy, previous: torch.Tensor, current: torch.Tensor, text: str) -> torch.Tensor:
+    """The imagined latents of one frame from its pixels [3, H, W] (what training and the
+    feature cache compute), to compare with those the policy carried."""
+    with torch.no_grad():
+        return policy.imagination.imagine(torch.stack([previous, current])[None], [text])[0]
+
+
+def test_imagination_is_recurrent_state_refreshed_every_n_calls_and_on_reset():
+    policy = _pp_policy(refresh=2)
     frames = torch.randint(
         0, 256, (5, 2, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(0)
     )
-    td = obs(frames[0], ["push", "pull"], [True, True])
-    td.update(policy.initial_state((2,)))
-    ages, latents = [], []
-    for i in range(5):
-        td.set(("observation", "image"), frames[i])
-        td.set("is_init", torch.tensor([[i == 0], [i in (0, 3)]]))  # env 1 resets at call 3
-        out = policy(td.clone())
-        ages.append(out["next", "imagination", "age"].squeeze(-1).tolist())
-        latents.append(out["next", "imagination", "latents"])
-        td.update(out["next"].select("memory", "execution", "imagination"))
-    assert ages == [[1, 1], [2, 2], [1, 1], [2, 1], [1, 2]]
-    assert calls == [2, 2, 1, 1]  # rows refreshed per call: both, both, env 1 (reset), env 0
-    # it reads [previous, current] frames: the current one twice at a reset, the past carried between
-    torch.testing.assert_close(inputs[0], torch.stack([frames[0], frames[0]], 1))
-    torch.testing.assert_close(inputs[1], torch.stack([frames[1], frames[2]], 1))  # call 2, both
-    torch.testing.assert_close(inputs[2], torch.stack([frames[3][1], frames[3][1]])[None])  # env 1 reset
-    torch.testing.assert_close(inputs[3], torch.stack([frames[3][0], frames[4][0]])[None])  # env 0, call 4
+    resets = [[True, True], [False, False], [False, False], [False, True], [False, False]]  # env 1 at call 3
+    states, per_call, texts = _roll(policy, frames, resets)
+    assert [s["age"].squeeze(-1).tolist() for s in states] == [[1, 1], [2, 2], [1, 1], [2, 1], [1, 2]]
+    # rows refreshed per call: both, none, both, env 1 (reset), env 0; each frame a refresh reads
+    # is encoded once (refresh 2: every frame is read by one)
+    assert [u for _, u in per_call] == [2, 0, 2, 1, 1]
+    assert [e for e, _ in per_call] == [2, 2, 2, 2, 2]
+    latents = [s["latents"] for s in states]
+    # each refresh imagines from [previous, current] (the current twice at a reset), as from pixels
+    for call, env, previous in [(0, 0, 0), (0, 1, 0), (2, 0, 1), (2, 1, 1), (3, 1, 3), (4, 0, 3)]:
+        expected = _imagined(policy, frames[previous, env], frames[call, env], texts[env])
+        torch.testing.assert_close(latents[call][env], expected, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(latents[1], latents[0])  # carried between refreshes
+    torch.testing.assert_close(latents[3][0], latents[2][0])
+    torch.testing.assert_close(latents[4][1], latents[3][1])
     assert not torch.allclose(latents[2][0], latents[1][0])
+
+
+def test_a_frame_is_encoded_only_when_a_refresh_reads_it():
+    policy = _pp_policy(refresh=3)
+    frames = torch.randint(
+        0, 256, (7, 1, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(1)
+    )
+    states, per_call, texts = _roll(policy, frames, [[i == 0] for i in range(7)])
+    # refreshes at calls 0, 3, 6 read [previous, current]: calls 1 and 4 encode nothing
+    assert [e for e, _ in per_call] == [1, 0, 1, 1, 0, 1, 1]
+    for call in (3, 6):
+        expected = _imagined(policy, frames[call - 1, 0], frames[call, 0], texts[0])
+        torch.testing.assert_close(states[call]["latents"][0], expected, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="'past' must hold the last 1 frames' latents"):
+        from tests.policy_utils import obs
+
+        td = obs(frames[0], texts, [False])
+        td.update(policy.initial_state((1,)))
+        td["imagination", "past"] = torch.zeros(1, 1, 3, 32, 32)  # pixels, not latents
+        policy(td)
 
 
 def test_memoryvla_pp_trains_the_former_not_the_frozen_world_model():

@@ -5,13 +5,18 @@ denoises from seeded noise, its multi-scale features go through the FPN and the
 imagination former to ``z_img [K, N_q, d_p]``, which is carried under ``"imagination"``
 (read at the root, written to ``("next", "imagination")``, declared by the policy's
 primer). The world model also reads the ``past_frames`` frames before the current one:
-they are carried in the same state (``("imagination", "past")``, uint8, filled with the
-current frame on ``is_init`` as ``CatFrames`` pads) and shift every call, refresh or not.
-Memory-guided integration then turns the memory-augmented perceptual tokens p~ into
-p_bar. The cognitive token passes on unchanged.
+their autoencoder latents are carried in the same state (``("imagination", "past")``
+[P, C, h, w], filled with the current frame's on ``is_init`` as ``CatFrames`` pads) and
+shift every call, so each frame is encoded once, not P+1 times. A frame is encoded only
+when a refresh will read it: at a refresh, and in the P calls before one the age
+predicts (with ``refresh`` 1: every call, one frame). Memory-guided integration then
+turns the memory-augmented perceptual tokens p~ into p_bar. The cognitive token passes
+on unchanged.
 """
 
 from __future__ import annotations
+
+from contextlib import AbstractContextManager
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -52,7 +57,9 @@ class LatentImagination(nn.Module):
         }
         if cfg.past_frames > 0:
             self.state_keys.append(("imagination", "past"))
-            spec["past"] = Unbounded((cfg.past_frames, 3, image_size, image_size), dtype=torch.uint8)
+            wm = self.world_model
+            latent = (wm.cfg.latent_channels, wm.latent_size, wm.latent_size)
+            spec["past"] = Unbounded((cfg.past_frames, *latent))
         self._spec = Composite(imagination=Composite(spec))
 
     def primer(self) -> Composite:
@@ -65,9 +72,18 @@ class LatentImagination(nn.Module):
         """The world model's multi-scale features of the last frames (uint8 [B, P+1, 3, H, W],
         the current one last), from the seeded noise sample: fixed per frame while the
         world model is frozen."""
-        generator = torch.Generator(device=frames.device).manual_seed(self.cfg.noise_seed)
-        with torch.set_grad_enabled(self.cfg.trainable_world_model and torch.is_grad_enabled()):
-            return self.world_model.features(frames, instructions, self.cfg.denoise_steps, generator)
+        with self._grad():
+            return self.latent_features(self.world_model.condition(frames), instructions)
+
+    def latent_features(self, zc: Tensor, instructions: list[str]) -> list[Tensor]:
+        """``features`` from the frames' latents zc [B, (P+1) C, h, w] (see ``condition``)."""
+        generator = torch.Generator(device=zc.device).manual_seed(self.cfg.noise_seed)
+        with self._grad():
+            return self.world_model.latent_features(zc, instructions, self.cfg.denoise_steps, generator)
+
+    def _grad(self) -> AbstractContextManager:
+        """Gradients through the world model only when it trains (the paper freezes it)."""
+        return torch.set_grad_enabled(self.cfg.trainable_world_model and torch.is_grad_enabled())
 
     def imagine(
         self, frames: Tensor | None, instructions: list[str], features: list[Tensor] | None = None
@@ -83,26 +99,42 @@ class LatentImagination(nn.Module):
     ) -> tuple[Tensor, TensorDict, Tensor]:
         """Flat batch, the current frames uint8 [B, 3, H, W]: (p_bar [B, N, d], new state
         [B], refreshed [B] bool)."""
+        n, pf = self.cfg.refresh, self.cfg.past_frames
         age = state["age"].squeeze(-1)
-        refresh = is_init | ~state["valid"].squeeze(-1) | (age >= self.cfg.refresh)
-        latents = state["latents"]
-        frames = image[:, None]
-        if self.cfg.past_frames > 0:
+        fresh_state = is_init | ~state["valid"].squeeze(-1)
+        refresh = fresh_state | (age >= n)
+        new_age = torch.where(refresh, torch.ones_like(age), age + 1)
+        # a frame is encoded if a refresh reads it: this one, or (as a past frame) one that
+        # the age predicts within the next P calls (the call j ahead has age new_age + j - 1)
+        z = self._encode(image, refresh | (n - new_age < pf))  # [B, C, h, w]
+        frames = z[:, None]
+        new = {"age": new_age[:, None], "valid": torch.ones_like(state["valid"])}
+        if pf > 0:
             past = state["past"]
-            if past.dtype != torch.uint8 or past.shape[1:] != (self.cfg.past_frames, *image.shape[1:]):
+            if past.shape[1:] != (pf, *z.shape[1:]):
                 raise ValueError(
-                    f"imagination state 'past' must be uint8 {(self.cfg.past_frames, *image.shape[1:])} "
-                    f"per env, got {past.dtype} {tuple(past.shape[1:])}"
+                    f"imagination state 'past' must hold the last {pf} frames' latents "
+                    f"{(pf, *z.shape[1:])} per env, got {tuple(past.shape[1:])}"
                 )
-            fill = image[:, None].expand_as(past)
-            past = torch.where(is_init.view(-1, 1, 1, 1, 1), fill, past)
-            frames = torch.cat([past, frames], 1)
+            past = torch.where(fresh_state.view(-1, 1, 1, 1, 1), frames.expand_as(past), past)
+            frames = torch.cat([past, frames], 1)  # [B, P+1, C, h, w], oldest first
+            new["past"] = frames[:, 1:].detach()
+        latents = state["latents"]
         if refresh.any():
             rows = refresh.nonzero().squeeze(-1)
-            fresh = self.imagine(frames[rows], [instructions[i] for i in rows.tolist()])
-            latents = latents.index_copy(0, rows, fresh.to(latents.dtype))
-        new_age = torch.where(refresh, torch.ones_like(age), age + 1)
-        new = {"latents": latents.detach(), "age": new_age[:, None], "valid": torch.ones_like(state["valid"])}
-        if self.cfg.past_frames > 0:
-            new["past"] = frames[:, 1:].contiguous()
+            feats = self.latent_features(frames[rows].flatten(1, 2), [instructions[i] for i in rows.tolist()])
+            latents = latents.index_copy(0, rows, self.former(self.fpn(feats)).to(latents.dtype))
+        new["latents"] = latents.detach()
         return self.integration(p, latents), TensorDict(new, batch_size=state.batch_size), refresh
+
+    def _encode(self, image: Tensor, rows: Tensor) -> Tensor:
+        """The latents [B, C, h, w] of the frames uint8 [B, 3, H, W] where ``rows`` [B] bool
+        (zeros elsewhere: never read)."""
+        wm = self.world_model
+        side = wm.latent_size
+        z = torch.zeros(image.shape[0], wm.cfg.latent_channels, side, side, device=image.device)
+        if rows.any():
+            idx = rows.nonzero().squeeze(-1)
+            with self._grad():
+                z = z.index_copy(0, idx, wm.encode(image[idx]).to(z.dtype))
+        return z

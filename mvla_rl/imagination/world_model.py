@@ -238,17 +238,17 @@ class LatentVideoWorldModel(nn.Module):
     # ---- imagination ----------------------------------------------------------------------
     def _denoise(
         self,
-        frames: Tensor,
+        zc: Tensor,
         instructions: list[str],
         steps: int,
         generator: torch.Generator | None,
         shared_noise: bool = False,
-    ) -> tuple[Tensor, Tensor]:
-        """The predicted latent change of the K future frames [B, K, C, h, w] and the
-        conditioning latents. ``shared_noise``: one noise sample for every row, so that a
-        frame's result does not depend on the batch it is in (what makes imagination
-        features cacheable)."""
-        zc, ctx = self.condition(frames), self.context(instructions)
+    ) -> Tensor:
+        """The predicted latent change of the K future frames [B, K, C, h, w] from the
+        conditioning latents zc (see ``condition``). ``shared_noise``: one noise sample for
+        every row, so that a frame's result does not depend on the batch it is in (what
+        makes imagination features cacheable)."""
+        ctx = self.context(instructions)
         b = zc.shape[0]
         shape = (1 if shared_noise else b, self.cfg.horizon, self.cfg.latent_channels, *zc.shape[-2:])
         x = torch.randn(shape, generator=generator, device=zc.device).expand(b, *shape[1:])
@@ -257,7 +257,7 @@ class LatentVideoWorldModel(nn.Module):
         for tau in self.sampler.timesteps:
             x0 = self._unet(x, torch.full((b,), int(tau), device=x.device), zc, ctx)
             x = self.sampler.step(x0, tau, x, eta=0.0).prev_sample
-        return x0, zc
+        return x0
 
     @torch.no_grad()
     def imagine(
@@ -270,8 +270,8 @@ class LatentVideoWorldModel(nn.Module):
         """Imagined future frames float [B, K, 3, H, W] in [0, 1] after ``steps`` denoising
         steps, from the last frames uint8 [B, P+1, 3, H, W]: the current frame composited
         with the decoded future (see ``apply_change``)."""
-        change, zc = self._denoise(frames, instructions, steps, generator)
-        return self.apply_change(frames, zc, change)
+        zc = self.condition(frames)
+        return self.apply_change(frames, zc, self._denoise(zc, instructions, steps, generator))
 
     def apply_change(self, frames: Tensor, zc: Tensor, change: Tensor) -> Tensor:
         """The current frame where a latent change [B, K, C, h, w] decodes to nothing, the
@@ -299,7 +299,20 @@ class LatentVideoWorldModel(nn.Module):
         generator: torch.Generator | None = None,
     ) -> list[Tensor]:
         """Multi-scale UNet features of the last of ``steps`` denoising steps, coarse to fine,
-        each [B, K, C_s, H_s, W_s]. The noise sample is shared by the rows (see ``_denoise``)."""
+        each [B, K, C_s, H_s, W_s], from the last frames uint8 [B, P+1, 3, H, W]. The noise
+        sample is shared by the rows (see ``_denoise``)."""
+        return self.latent_features(self.condition(frames), instructions, steps, generator)
+
+    def latent_features(
+        self,
+        zc: Tensor,
+        instructions: list[str],
+        steps: int = 1,
+        generator: torch.Generator | None = None,
+    ) -> list[Tensor]:
+        """``features`` from conditioning latents already encoded (zc [B, (P+1) C, h, w],
+        see ``condition``): a policy carries its past frames' latents, so that each frame
+        is encoded once, not P+1 times."""
         captured: list[Tensor] = []
 
         def grab(module, args, out):
@@ -308,12 +321,12 @@ class LatentVideoWorldModel(nn.Module):
         blocks = [self.unet.mid_block, *self.unet.up_blocks]
         hooks = [blk.register_forward_hook(grab) for blk in blocks]
         try:
-            self._denoise(frames, instructions, steps, generator, shared_noise=True)
+            self._denoise(zc, instructions, steps, generator, shared_noise=True)
         finally:
             for h in hooks:
                 h.remove()
         last = captured[-len(blocks) :]
-        b, k = frames.shape[0], self.cfg.horizon
+        b, k = zc.shape[0], self.cfg.horizon
         return [f.reshape(b, k, *f.shape[1:]) for f in last]
 
 
