@@ -9,7 +9,7 @@
 (the vision towers run on all 16 frames, the LM on the newest as in the policy, and the
 expert attends to all their perceptual tokens);
 (4) MemoryVLA++ (imagination on) with the world model run every call and every 4th;
-(5) the memory module and the world model alone, for their shares of a call;
+(5) the memory module and the world model's part of a refresh alone, for their shares of a call;
 (6) the floating-point operations of each (``torch.utils.flop_counter``: matmuls,
 attention, convolutions), so the compute floor of each ratio, free of the machine's noise.
 Rounds alternate between the variants; the median round is kept. Writes JSON.
@@ -17,7 +17,6 @@ Rounds alternate between the variants; the median round is kept. Writes JSON.
 
 from __future__ import annotations
 
-import functools
 import statistics
 import time
 from pathlib import Path
@@ -82,6 +81,20 @@ def memory_step(policy: MemoryVLAPolicy, td: TensorDict):
     memory = td["memory"]
     is_init = td["is_init"].view(-1)
     return lambda: policy.memory.step(p, c, memory, is_init)
+
+
+def world_model_step(policy: MemoryVLAPolicy, frames: torch.Tensor, texts: list[str]):
+    """The world model's part of a refresh, as a policy call runs it: encode the current
+    frame, then partial denoising from it and the carried latents of the frames before."""
+    im = policy.imagination
+    past = frames[:, -1 - im.cfg.past_frames : -1]
+    carried = im.world_model.encode(past).flatten(1, 2)  # [B, P C, h, w]
+
+    def step():
+        zc = torch.cat([carried, im.world_model.encode(frames[:, -1])], 1)
+        return im.latent_features(zc, texts)
+
+    return step
 
 
 def _cpu_attention_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
@@ -149,9 +162,7 @@ def main(cfg: DictConfig) -> None:
         texts = ["touch the cup that hides the ball"] * batch
         parts = {  # the memory module and the world model alone, on the same inputs
             "memory_module": memory_step(policies["memoryvla"], cases["memoryvla_step16"][1]),
-            "world_model": functools.partial(
-                policies["memoryvla_pp"].imagination.features, frames[:, -2:], texts
-            ),
+            "world_model": world_model_step(policies["memoryvla_pp"], frames, texts),
         }
         rounds: dict[str, list[float]] = {k: [] for k in [*cases, *parts, "history16"]}
         with torch.no_grad():
