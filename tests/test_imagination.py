@@ -128,18 +128,21 @@ def test_imagination_is_recurrent_state_refreshed_every_n_calls_and_on_reset():
 def test_a_frame_is_encoded_only_when_a_refresh_reads_it():
     policy = _pp_policy(refresh=3)
     frames = torch.randint(
-        0, 256, (7, 1, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(1)
+        0, 256, (7, 2, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(1)
     )
-    states, per_call, texts = _roll(policy, frames, [[i == 0] for i in range(7)])
-    # refreshes at calls 0, 3, 6 read [previous, current]: calls 1 and 4 encode nothing
-    assert [e for e, _ in per_call] == [1, 0, 1, 1, 0, 1, 1]
-    for call in (3, 6):
-        expected = _imagined(policy, frames[call - 1, 0], frames[call, 0], texts[0])
-        torch.testing.assert_close(states[call]["latents"][0], expected, rtol=1e-4, atol=1e-5)
+    states, per_call, texts = _roll(policy, frames, [[i == 0, i in (0, 1)] for i in range(7)])
+    # env 0 refreshes at calls 0, 3, 6 and encodes nothing at 1 and 4; env 1 resets at call
+    # 1, refreshes at 1 and 4, and encodes nothing at 2 and 5: per call, the sum of the two
+    assert [e for e, _ in per_call] == [2, 1, 1, 2, 1, 1, 2]
+    _, alone, _ = _roll(policy, frames[:, :1], [[i == 0] for i in range(7)])
+    assert [e for e, _ in alone] == [1, 0, 1, 1, 0, 1, 1]  # env 0 alone
+    for call, env, previous in [(3, 0, 2), (6, 0, 5), (1, 1, 1), (4, 1, 3)]:
+        expected = _imagined(policy, frames[previous, env], frames[call, env], texts[env])
+        torch.testing.assert_close(states[call]["latents"][env], expected, rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="'past' must hold the last 1 frames' latents"):
         from tests.policy_utils import obs
 
-        td = obs(frames[0], texts, [False])
+        td = obs(frames[0, :1], texts[:1], [False])
         td.update(policy.initial_state((1,)))
         td["imagination", "past"] = torch.zeros(1, 1, 3, 32, 32)  # pixels, not latents
         policy(td)

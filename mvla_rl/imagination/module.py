@@ -131,10 +131,13 @@ class LatentImagination(nn.Module):
         """The latents [B, C, h, w] of the frames uint8 [B, 3, H, W] where ``rows`` [B] bool
         (zeros elsewhere: never read)."""
         wm = self.world_model
+        if rows.all():  # refresh 1 (the default): every frame, no scatter
+            with self._grad():
+                return wm.encode(image).float()
         side = wm.latent_size
         z = torch.zeros(image.shape[0], wm.cfg.latent_channels, side, side, device=image.device)
         if rows.any():
             idx = rows.nonzero().squeeze(-1)
             with self._grad():
-                z = z.index_copy(0, idx, wm.encode(image[idx]).to(z.dtype))
+                z = z.index_copy(0, idx, wm.encode(image[idx]).float())
         return z
