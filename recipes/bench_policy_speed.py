@@ -11,8 +11,10 @@ expert attends to all their perceptual tokens);
 (4) MemoryVLA++ (imagination on) with the world model run every call and every 4th;
 (5) the memory module and the world model's part of a refresh alone, for their shares of a call;
 (6) the floating-point operations of each (``torch.utils.flop_counter``: matmuls,
-attention, convolutions), so the compute floor of each ratio, free of the machine's noise.
+attention, convolutions; a call's mean over one refresh cycle), so the compute floor of
+each ratio, free of the machine's noise.
 Rounds alternate between the variants; the median round is kept. Writes JSON.
+``timed=false`` counts the FLOPs only (seconds, and the same on any machine).
 """
 
 from __future__ import annotations
@@ -97,6 +99,14 @@ def world_model_step(policy: MemoryVLAPolicy, frames: torch.Tensor, texts: list[
     return step
 
 
+def cycle_call(policy: MemoryVLAPolicy, td: TensorDict):
+    """Consecutive calls over one imagination refresh cycle (one call without imagination)
+    and their number, so that counted FLOPs are a call's mean and not one refresh's or one
+    reuse's."""
+    n = policy.config.imagination.refresh if policy.imagination is not None else 1
+    return (lambda: [call(policy, td) for _ in range(n)]), n
+
+
 def _cpu_attention_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
     return sdpa_flop_count(query_shape, key_shape, value_shape)
 
@@ -122,6 +132,44 @@ def timed(fn, calls: int) -> float:
     for _ in range(calls):
         fn()
     return (time.perf_counter() - start) / calls * 1e3
+
+
+def timings(cfg: DictConfig, batch: int, cases: dict, parts: dict, history) -> dict:
+    """Latencies of the cases, the parts and the 16-frame network, in alternating rounds
+    (the median round kept), and their ratios."""
+    rounds: dict[str, list[float]] = {k: [] for k in [*cases, *parts, "history16"]}
+    with torch.no_grad():
+        for _ in range(cfg.repeats):
+            for name, (policy, td) in cases.items():
+                rounds[name].append(timed(lambda p=policy, t=td: call(p, t), cfg.calls))
+            for name, fn in parts.items():
+                rounds[name].append(timed(fn, cfg.calls))
+            rounds["history16"].append(timed(history, max(cfg.calls // 4, 2)))
+    ms = {k: statistics.median(v) for k, v in rounds.items()}
+    row = {
+        "latency_ms": ms,
+        "calls_per_s": {k: 1e3 / v for k, v in ms.items()},
+        "actions_per_s": {k: batch * 1e3 / v for k, v in ms.items()},
+        "memory_over_reactive": ms["memoryvla_step16"] / ms["reactive"],
+        "step1000_over_step16": ms["memoryvla_step1000"] / ms["memoryvla_step16"],
+        "history16_over_reactive": ms["history16"] / ms["reactive"],
+        "pp_over_memoryvla": ms["memoryvla_pp"] / ms["memoryvla_step16"],
+        "pp_refresh4_over_memoryvla": ms["memoryvla_pp_refresh4"] / ms["memoryvla_step16"],
+        "memory_module_share": ms["memory_module"] / ms["memoryvla_step16"],
+        "world_model_share": ms["world_model"] / ms["memoryvla_pp"],
+    }
+    print(
+        f"batch {batch}: reactive {ms['reactive']:.1f} ms | memory {ms['memoryvla_step16']:.1f} ms "
+        f"({row['memory_over_reactive']:.3f}x) | step 1000 vs 16: {row['step1000_over_step16']:.3f}x | "
+        f"last-16-frames network {ms['history16']:.1f} ms ({row['history16_over_reactive']:.2f}x) | "
+        f"MemoryVLA++ {ms['memoryvla_pp']:.1f} ms ({row['pp_over_memoryvla']:.2f}x of MemoryVLA), "
+        f"refresh 4: {ms['memoryvla_pp_refresh4']:.1f} ms ({row['pp_refresh4_over_memoryvla']:.2f}x) | "
+        f"memory module alone {ms['memory_module']:.1f} ms ({row['memory_module_share']:.1%} of a "
+        f"MemoryVLA call) | world model alone {ms['world_model']:.1f} ms "
+        f"({row['world_model_share']:.1%} of a MemoryVLA++ call)",
+        flush=True,
+    )
+    return row
 
 
 @hydra.main(config_path="configs", config_name="bench_policy_speed", version_base="1.3")
@@ -164,51 +212,30 @@ def main(cfg: DictConfig) -> None:
             "memory_module": memory_step(policies["memoryvla"], cases["memoryvla_step16"][1]),
             "world_model": world_model_step(policies["memoryvla_pp"], frames, texts),
         }
-        rounds: dict[str, list[float]] = {k: [] for k in [*cases, *parts, "history16"]}
         with torch.no_grad():
-            flops = {name: megaflops(lambda p=pol, t=td: call(p, t)) for name, (pol, td) in cases.items()}
+            flops = {}
+            for name, (policy, td) in cases.items():
+                fn, calls = cycle_call(policy, td)
+                flops[name] = megaflops(fn) / calls
             flops.update({name: megaflops(fn) for name, fn in parts.items()})
-            for _ in range(cfg.repeats):
-                for name, (policy, td) in cases.items():
-                    rounds[name].append(timed(lambda p=policy, t=td: call(p, t), cfg.calls))
-                for name, fn in parts.items():
-                    rounds[name].append(timed(fn, cfg.calls))
-                rounds["history16"].append(
-                    timed(
-                        lambda f=frames, t=texts: history_call(policies["reactive"], f, t),
-                        max(cfg.calls // 4, 2),
-                    )
-                )
-        ms = {k: statistics.median(v) for k, v in rounds.items()}
         row = {
-            "latency_ms": ms,
             "megaflops": flops,
             "memory_over_reactive_flops": flops["memoryvla_step16"] / flops["reactive"],
             "pp_over_memoryvla_flops": flops["memoryvla_pp"] / flops["memoryvla_step16"],
-            "calls_per_s": {k: 1e3 / v for k, v in ms.items()},
-            "actions_per_s": {k: batch * 1e3 / v for k, v in ms.items()},
-            "memory_over_reactive": ms["memoryvla_step16"] / ms["reactive"],
-            "step1000_over_step16": ms["memoryvla_step1000"] / ms["memoryvla_step16"],
-            "history16_over_reactive": ms["history16"] / ms["reactive"],
-            "pp_over_memoryvla": ms["memoryvla_pp"] / ms["memoryvla_step16"],
-            "pp_refresh4_over_memoryvla": ms["memoryvla_pp_refresh4"] / ms["memoryvla_step16"],
-            "memory_module_share": ms["memory_module"] / ms["memoryvla_step16"],
-            "world_model_share": ms["world_model"] / ms["memoryvla_pp"],
+            "pp_refresh4_over_memoryvla_flops": flops["memoryvla_pp_refresh4"] / flops["memoryvla_step16"],
         }
-        results[f"batch{batch}"] = row
         print(
-            f"batch {batch}: reactive {ms['reactive']:.1f} ms | memory {ms['memoryvla_step16']:.1f} ms "
-            f"({row['memory_over_reactive']:.3f}x; FLOPs {row['memory_over_reactive_flops']:.3f}x) | "
-            f"step 1000 vs 16: {row['step1000_over_step16']:.3f}x | "
-            f"last-16-frames network {ms['history16']:.1f} ms ({row['history16_over_reactive']:.2f}x) | "
-            f"MemoryVLA++ {ms['memoryvla_pp']:.1f} ms ({row['pp_over_memoryvla']:.2f}x of MemoryVLA; "
-            f"FLOPs {row['pp_over_memoryvla_flops']:.2f}x), "
-            f"refresh 4: {ms['memoryvla_pp_refresh4']:.1f} ms ({row['pp_refresh4_over_memoryvla']:.2f}x) | "
-            f"memory module alone {ms['memory_module']:.1f} ms ({row['memory_module_share']:.1%} of a "
-            f"MemoryVLA call) | world model alone {ms['world_model']:.1f} ms "
-            f"({row['world_model_share']:.1%} of a MemoryVLA++ call)",
+            f"batch {batch} FLOPs per call: reactive {flops['reactive']:.0f} M | memory "
+            f"{row['memory_over_reactive_flops']:.3f}x | MemoryVLA++ {row['pp_over_memoryvla_flops']:.3f}x "
+            f"of MemoryVLA, refresh 4 {row['pp_refresh4_over_memoryvla_flops']:.3f}x | memory module "
+            f"{flops['memory_module']:.0f} M | world model {flops['world_model']:.0f} M",
             flush=True,
         )
+        if cfg.timed:
+            row |= timings(
+                cfg, batch, cases, parts, lambda f=frames, t=texts: history_call(policies["reactive"], f, t)
+            )
+        results[f"batch{batch}"] = row
     write_json(Path(cfg.out), results)
     print(f"wrote {cfg.out}")
 
