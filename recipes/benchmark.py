@@ -10,7 +10,9 @@ Resumable: a method already in the results file (for this preset, trained with t
 recipe) is kept, and training inside a method resumes from its checkpoint. Each method is trained
 jointly on all the preset's tasks (one policy per method). MemoryVLA++ methods first adapt
 the world model on the same demos (once per table, ``<runs>/<table>/world_model``; the
-preset's ``world_model`` settings), then train with it frozen.
+preset's ``world_model`` settings), then train with it frozen. A table with ``demos_of:
+OTHER`` trains on table OTHER's demos (the same tasks) and keeps OTHER's rows of the same
+recipe, marked as OTHER's runs, instead of training them again.
 """
 
 from __future__ import annotations
@@ -85,6 +87,24 @@ def recipe_of(spec: dict, base: dict, adapted: Path) -> dict:
     return run
 
 
+def shared_rows(results_dir: Path, other: str, preset: str, recipes: dict) -> dict:
+    """The rows of table ``other`` (whose demos this table trains on) with this table's
+    recipe for the same method name: the same run, so kept and marked with where it is
+    from instead of trained again. A MemoryVLA++ row is never shared (its recipe names its
+    own table's adapted world model)."""
+    path = results_dir / f"benchmark_{other}.json"
+    if not path.exists():
+        return {}
+    theirs = json.loads(path.read_text())
+    if theirs.get("preset") != preset:
+        return {}
+    return {
+        name: row | {"from_table": other}
+        for name, row in theirs["methods"].items()
+        if name in recipes and row.get("recipe") == recipes[name]
+    }
+
+
 def set_aside_if_stale(out: Path, recipe: dict) -> None:
     """Move a method's run directory trained with another recipe to ``<name>.superseded``
     (replacing an older one there), so that the rerun starts fresh and nothing is deleted."""
@@ -115,7 +135,9 @@ def markdown(results: dict, tasks: list[str], stale: set[str] = frozenset()) -> 
             f"{100 * m['tasks'][t]['ci95'][1]:.0f}]"
             for t in tasks
         ]
-        mark = " †" if name in stale else ""
+        mark = (" †" if name in stale else "") + (
+            f" (table {m['from_table']}'s run)" if "from_table" in m else ""
+        )
         lines.append(
             f"| {name}{mark} | "
             + " | ".join(cells)
@@ -178,6 +200,9 @@ def main(cfg: DictConfig) -> None:
     unknown = sorted(set(only) - set(specs))
     if unknown:
         raise ValueError(f"only={unknown}: not methods of table {cfg.table!r} ({sorted(specs)})")
+    demos_of = table.get("demos_of") or cfg.table
+    if list(p.tables[demos_of].tasks) != tasks:
+        raise ValueError(f"table {cfg.table!r} takes table {demos_of!r}'s demos but not its tasks")
     data = collect_demos(
         DemoConfig(
             tasks=tasks,
@@ -185,7 +210,7 @@ def main(cfg: DictConfig) -> None:
             seed=0,
             workers=2,
             image_size=p.image_size,
-            out_dir=str(root / f"demos_{cfg.table}_{p.image_size}px"),
+            out_dir=str(root / f"demos_{demos_of}_{p.image_size}px"),
         ),
         progress=False,
     )
@@ -199,6 +224,10 @@ def main(cfg: DictConfig) -> None:
     base = OmegaConf.to_container(p.train, resolve=True)
     adapted = root / cfg.table / "world_model" / "checkpoint.pt"
     recipes = {name: recipe_of(spec, base, adapted) for name, spec in specs.items()}
+    if demos_of != cfg.table:
+        results["methods"] = (
+            shared_rows(Path(cfg.results_dir), demos_of, cfg.preset, recipes) | results["methods"]
+        )
     for name, spec in specs.items():
         if name not in only:
             continue
@@ -206,7 +235,8 @@ def main(cfg: DictConfig) -> None:
         adapt = run.get("world_model") == str(adapted)
         kept = results["methods"].get(name)
         if kept and set(kept["tasks"]) >= set(tasks) and kept.get("recipe") == run:
-            print(f"{name}: kept from {out_json}")
+            source = f"table {kept['from_table']}'s run" if "from_table" in kept else out_json
+            print(f"{name}: kept from {source}")
             continue
         if spec.get("kind") == "sb3_ppo":
             results["methods"][name] = sb3_row(

@@ -29,6 +29,14 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     assert (tmp_path / "results/benchmark_main.png").stat().st_size > 0
     again = run_recipe("benchmark.py", args)
     assert all(f"{name}: kept from" in again for name in results["methods"])
+    # a table on the main table's demos: its row of the same recipe is that run, not retrained
+    shared = run_recipe("benchmark.py", args + ["table=ablations"])
+    assert "reactive: kept from table main's run" in shared and "fusion_add: kept" not in shared
+    ablations = json.loads((tmp_path / "results/benchmark_ablations.json").read_text())["methods"]
+    assert ablations["reactive"] == results["methods"]["reactive"] | {"from_table": "main"}
+    assert ablations["fusion_add"]["recipe"]["overrides"]["memory"] == {"fusion": "add"}
+    assert not (tmp_path / "runs/smoke/demos_ablations_32px").exists()
+    assert "| reactive (table main's run) |" in (tmp_path / "results/benchmark_ablations.md").read_text()
     # a changed preset with only=[reactive]: that row retrains, the other stale row is marked
     changed = args + ["presets.smoke.train.lr=1e-3", "only=[reactive]"]
     third = run_recipe("benchmark.py", changed)

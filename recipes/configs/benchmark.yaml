@@ -48,6 +48,18 @@ presets:
           memoryvla_clip_aug: {policy: memoryvla, augment: {per: clip}}     # one draw per training row
           reactive_frame_aug: {policy: reactive, augment: {per: frame}}     # the paper's per-frame draws
           memoryvla_frame_aug: {policy: memoryvla, augment: {per: frame}}
+      ablations_shell:       # the memory ablations where the memory is learned: ShellGameTouch alone,
+        tasks: [ShellGameTouch]   # on table shell's demos (rows of the same recipe there are kept, not rerun)
+        demos_of: shell
+        methods:
+          memoryvla: {policy: memoryvla}
+          fusion_add: {policy: memoryvla, overrides: {memory: {fusion: add}}}
+          consolidation_fifo: {policy: memoryvla, overrides: {memory: {consolidation: fifo}}}
+          no_timestep_encoding: {policy: memoryvla, overrides: {memory: {timestep_encoding: false}}}
+          perceptual_only: {policy: memoryvla, overrides: {memory: {streams: perceptual}}}
+          cognitive_only: {policy: memoryvla, overrides: {memory: {streams: cognitive}}}
+          length4: {policy: memoryvla, overrides: {memory: {length: 4}}}
+          length64: {policy: memoryvla, overrides: {memory: {length: 64}}}
       remember:              # the other memory task alone (as table shell)
         tasks: [RememberColor3]
         methods:
@@ -85,6 +97,12 @@ presets:
           reactive: {policy: reactive}
           memoryvla_pp: {policy: memoryvla_pp}
           sb3_ppo: {kind: sb3_ppo, minutes: 0.02}
+      ablations:
+        tasks: [ShellGameTouch]
+        demos_of: main
+        methods:
+          reactive: {policy: reactive}
+          fusion_add: {policy: memoryvla, overrides: {memory: {fusion: add}}}
   gpu:                       # one GPU: the whole suite, longer training
     demo_episodes: 200
     image_size: 64
