@@ -59,7 +59,8 @@ presets:
           perceptual_only: {policy: memoryvla, overrides: {memory: {streams: perceptual}}}
           cognitive_only: {policy: memoryvla, overrides: {memory: {streams: cognitive}}}
           length4: {policy: memoryvla, overrides: {memory: {length: 4}}}
-          length64: {policy: memoryvla, overrides: {memory: {length: 64}}}
+          length4_fifo: {policy: memoryvla, overrides: {memory: {length: 4, consolidation: fifo}}}   # training
+          length64: {policy: memoryvla, overrides: {memory: {length: 64}}}   # windows (8) fill only a bank of 4
       remember:              # the other memory task alone (as table shell)
         tasks: [RememberColor3]
         methods:
