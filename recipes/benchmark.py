@@ -170,10 +170,9 @@ def bar_chart(results: dict, tasks: list[str], path: Path) -> None:
     ax.set_xticks(x + width * (len(methods) - 1) / 2, tasks)
     ax.set_ylabel("success (%), 95% CI")
     ax.set_ylim(0, 100)
-    ax.legend(fontsize=8, ncols=min(4, len(methods)))
-    fig.tight_layout()
+    ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))  # beside, for any number of rows
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp, dpi=110)
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
     plt.close(fig)
     tmp.replace(path)
 
