@@ -134,6 +134,21 @@ def timed(fn, calls: int) -> float:
     return (time.perf_counter() - start) / calls * 1e3
 
 
+RATIOS = {  # name: (numerator, denominator), for latencies and for FLOPs alike
+    "memory_over_reactive": ("memoryvla_step16", "reactive"),
+    "step1000_over_step16": ("memoryvla_step1000", "memoryvla_step16"),
+    "pp_over_memoryvla": ("memoryvla_pp", "memoryvla_step16"),
+    "pp_refresh4_over_memoryvla": ("memoryvla_pp_refresh4", "memoryvla_step16"),
+    "memory_module_share": ("memory_module", "memoryvla_step16"),
+    "world_model_share": ("world_model", "memoryvla_pp"),
+}
+
+
+def ratios(values: dict[str, float], suffix: str = "") -> dict[str, float]:
+    """The ``RATIOS`` of ``values`` (latencies or FLOPs), each name with ``suffix``."""
+    return {name + suffix: values[a] / values[b] for name, (a, b) in RATIOS.items()}
+
+
 def timings(cfg: DictConfig, batch: int, cases: dict, parts: dict, history) -> dict:
     """Latencies of the cases, the parts and the 16-frame network, in alternating rounds
     (the median round kept), and their ratios."""
@@ -150,13 +165,8 @@ def timings(cfg: DictConfig, batch: int, cases: dict, parts: dict, history) -> d
         "latency_ms": ms,
         "calls_per_s": {k: 1e3 / v for k, v in ms.items()},
         "actions_per_s": {k: batch * 1e3 / v for k, v in ms.items()},
-        "memory_over_reactive": ms["memoryvla_step16"] / ms["reactive"],
-        "step1000_over_step16": ms["memoryvla_step1000"] / ms["memoryvla_step16"],
         "history16_over_reactive": ms["history16"] / ms["reactive"],
-        "pp_over_memoryvla": ms["memoryvla_pp"] / ms["memoryvla_step16"],
-        "pp_refresh4_over_memoryvla": ms["memoryvla_pp_refresh4"] / ms["memoryvla_step16"],
-        "memory_module_share": ms["memory_module"] / ms["memoryvla_step16"],
-        "world_model_share": ms["world_model"] / ms["memoryvla_pp"],
+        **ratios(ms),
     }
     print(
         f"batch {batch}: reactive {ms['reactive']:.1f} ms | memory {ms['memoryvla_step16']:.1f} ms "
@@ -218,12 +228,7 @@ def main(cfg: DictConfig) -> None:
                 fn, calls = cycle_call(policy, td)
                 flops[name] = megaflops(fn) / calls
             flops.update({name: megaflops(fn) for name, fn in parts.items()})
-        row = {
-            "megaflops": flops,
-            "memory_over_reactive_flops": flops["memoryvla_step16"] / flops["reactive"],
-            "pp_over_memoryvla_flops": flops["memoryvla_pp"] / flops["memoryvla_step16"],
-            "pp_refresh4_over_memoryvla_flops": flops["memoryvla_pp_refresh4"] / flops["memoryvla_step16"],
-        }
+        row = {"megaflops": flops, **ratios(flops, "_flops")}
         print(
             f"batch {batch} FLOPs per call: reactive {flops['reactive']:.0f} M | memory "
             f"{row['memory_over_reactive_flops']:.3f}x | MemoryVLA++ {row['pp_over_memoryvla_flops']:.3f}x "

@@ -200,6 +200,8 @@ def main(cfg: DictConfig) -> None:
     if unknown:
         raise ValueError(f"only={unknown}: not methods of table {cfg.table!r} ({sorted(specs)})")
     demos_of = table.get("demos_of") or cfg.table
+    if demos_of not in p.tables:
+        raise ValueError(f"table {cfg.table!r}: demos_of={demos_of!r} is not a table ({sorted(p.tables)})")
     if list(p.tables[demos_of].tasks) != tasks:
         raise ValueError(f"table {cfg.table!r} takes table {demos_of!r}'s demos but not its tasks")
     data = collect_demos(
