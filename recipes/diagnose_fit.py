@@ -23,8 +23,9 @@ failed (ended otherwise: a wrong object touched) or unfinished after ``max_steps
 played once per hidden target (the ball under each cup, each colour cued), in closed
 loop: a policy that ignores the cue touches the same object whatever it was, so it
 succeeds for at most one target of a layout; one that recalls it, for all. Its decision
-error on the task's last ``memory.held_out`` demo episodes is reported too. Writes
-``out`` (JSON).
+error on the task's last ``memory.held_out`` demo episodes is reported too; with
+``cue.probe``, linear read-outs of the cue from the tokens the memory stores (see
+``cue_probe``). Writes ``out`` (JSON).
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ from envs.base import TaskEnv
 from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.sampling import GroupSampler, decision_frames, episode_bounds
+from mvla_rl.evaluation.probes import cue_labels, linear_probe
 from mvla_rl.evaluation.rollout import held_out_seeds, make_eval_env
 from mvla_rl.policy import CHUNK_KEY
 from mvla_rl.training.imitation import BatchBuilder, FrameTable, policy_for
@@ -271,6 +273,43 @@ def counterfactual(cfg: DictConfig, policy: MemoryVLAPolicy) -> dict:
     }
 
 
+def cue_probe(cfg: DictConfig, table: FrameTable, policy: MemoryVLAPolicy) -> dict:
+    """Is the cue in the tokens the memory stores? Linear read-outs of the cue (see
+    ``mvla_rl.evaluation.probes``) from each demo episode's first frame, where the cue is
+    on view: from its pixels, from the checkpoint's perceptual and cognitive tokens, and
+    from those of a freshly initialised policy of the same config (what training changed).
+    Fitted on the first ``cue.train_fraction`` of the episodes, scored on the rest."""
+    first = torch.nonzero((table.step == 0) & (table.task == table.tasks.index(cfg.task))).squeeze(-1)
+    seeds = [e["seed"] for e in json.loads((Path(cfg.dataset) / "card.json").read_text())["episodes"]]
+    labels = cue_labels(cfg.task, [seeds[i] for i in table.episode[first].tolist()], table.image_size)
+    n_train = int(cfg.cue.train_fraction * len(first))
+    rows = BatchBuilder(table, policy.config, None)(
+        first[:, None], torch.ones(len(first), 1, dtype=torch.bool)
+    )
+    td = rows[:, 0].exclude("vla_action", "action_is_pad", "step", "loss_weight")
+    torch.manual_seed(cfg.seed)
+    fresh = MemoryVLAPolicy(policy.config)
+    features = {"pixels": table.image[first]}
+    for name, net in (("checkpoint", policy), ("fresh", fresh)):
+        with torch.no_grad():
+            p, c = net.eval().encode(td)
+        features |= {f"{name}_perceptual": p, f"{name}_cognitive": c}
+    accuracy = {k: linear_probe(x, labels, n_train, cfg.cue.weight_decay) for k, x in features.items()}
+    majority = float((labels[n_train:] == labels[:n_train].mode().values).float().mean())
+    print(
+        f"{cfg.task} cue read-out accuracy on {len(first) - n_train} held-out episodes: "
+        f"{ {k: round(v, 3) for k, v in accuracy.items()} } (majority class {majority:.3f})"
+    )
+    return {
+        "task": cfg.task,
+        "classes": len(labels.unique()),
+        "train_episodes": n_train,
+        "held_out_episodes": len(first) - n_train,
+        "majority_class": majority,
+        "accuracy": accuracy,
+    }
+
+
 def checkpoint_probes(cfg: DictConfig, table: FrameTable) -> dict:
     """The training layouts, the decision error and the counterfactual of ``cfg.checkpoint``."""
     policy = MemoryVLAPolicy.from_pretrained(cfg.checkpoint, seed=cfg.seed)
@@ -282,6 +321,8 @@ def checkpoint_probes(cfg: DictConfig, table: FrameTable) -> dict:
     print(f"decision-frame MAE (x, y, z) {[round(e, 3) for e in report['decision_error']]}")
     if cfg.counterfactual > 0:
         report["counterfactual"] = counterfactual(cfg, policy)
+    if cfg.cue.probe:
+        report["cue"] = cue_probe(cfg, table, policy)
     return report
 
 

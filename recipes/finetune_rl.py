@@ -30,7 +30,6 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from torchrl.objectives.value.functional import generalized_advantage_estimate
-from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
 from mvla_rl import MemoryVLAPolicy
@@ -38,7 +37,7 @@ from mvla_rl.data.atomic import write_json
 from mvla_rl.data.sampling import GroupSampler
 from mvla_rl.evaluation.rollout import HELD_OUT_SEED, EvalConfig, evaluate_policy, make_collector
 from mvla_rl.rl import REWARDS, TOKENS_KEY, DPPOConfig, DPPOLoss, ValueHead, rl_reward
-from mvla_rl.training.checkpoint import load_checkpoint, save_checkpoint
+from mvla_rl.training.checkpoint import load_checkpoint, make_logger, save_checkpoint
 from mvla_rl.training.imitation import VALIDATION_SEED, BatchBuilder, FrameTable
 
 
@@ -99,7 +98,7 @@ def main(cfg: DictConfig) -> None:
         state["curve"].append((0, 0.0, success(policy, cfg, exclude)))
         state["validation"].append((0, 0.0, success(policy, cfg, exclude, VALIDATION_SEED)))
         print(f"before: success {state['curve'][0][2]:.1%} on {cfg.eval_episodes} held-out episodes")
-    logger = CSVLogger(exp_name="finetune_rl", log_dir=str(out))
+    logger = make_logger("csv", out, "finetune_rl", state["iteration"])
     size = policy.config.vision.image_size
     fpb = cfg.num_envs * cfg.steps_per_env
     t0 = time.perf_counter() - state["seconds"]

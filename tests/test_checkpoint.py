@@ -45,3 +45,20 @@ def test_a_setting_the_checkpoint_predates_counts_as_its_default(tmp_path):
         load_checkpoint(path, {"lr": 0.1, "parallel": "ddp"}, model=torch.nn.Linear(2, 2))
     with pytest.raises(ValueError, match=r"other settings \(lr\)"):  # a stored setting is never overridden
         load_checkpoint(path, {"lr": 0.3, "parallel": "ddp"}, defaults, model=torch.nn.Linear(2, 2))
+
+
+def test_a_resumed_run_logs_on_from_its_checkpoint_and_a_fresh_one_starts_over(tmp_path):
+    from mvla_rl.training.checkpoint import make_logger
+
+    logger = make_logger("csv", tmp_path, "run")
+    for step in range(6):  # the run crashes after logging step 5; its checkpoint was at step 3
+        logger.log_scalar("loss", float(step), step=step)
+    logger = make_logger("csv", tmp_path, "run", start=3)
+    for step in range(3, 5):
+        logger.log_scalar("loss", 10.0 + step, step=step)
+    rows = (tmp_path / "run/scalars/loss.csv").read_text().split()
+    assert rows == ["0,0.0", "1,1.0", "2,2.0", "3,13.0", "4,14.0"]
+    make_logger("csv", tmp_path, "run").log_scalar("loss", 7.0, step=0)  # started over
+    assert (tmp_path / "run/scalars/loss.csv").read_text() == "0,7.0\n"
+    with pytest.raises(ValueError, match="unknown logger 'wandb'"):
+        make_logger("wandb", tmp_path, "run")

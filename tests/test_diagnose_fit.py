@@ -1,5 +1,5 @@
 """recipes/diagnose_fit.py end to end: the fit probe's curve and baseline, the outcome counts,
-the counterfactual layouts."""
+the counterfactual layouts, the cue read-outs."""
 
 from __future__ import annotations
 
@@ -31,6 +31,8 @@ def test_diagnose_fit_reports_the_fit_curve_and_the_training_layout_outcomes(tmp
         "episodes=3",
         "max_steps=4",
         "counterfactual=1",
+        "cue.probe=true",
+        "cue.train_fraction=0.67",
         f"out={out}",
     ]
     run_recipe("diagnose_fit.py", args)
@@ -52,6 +54,11 @@ def test_diagnose_fit_reports_the_fit_curve_and_the_training_layout_outcomes(tmp
     cf = report["counterfactual"]  # one held-out layout, the ball under each of the 3 cups
     assert (cf["layouts"], cf["targets"], cf["unfinished"], cf["success"]) == (1, 3, 3, 0.0)
     assert cf["layouts_by_successes"] == [1, 0, 0, 0]
+    cue = report["cue"]  # the ball's cup read out from the first frames: fitted on 2, scored on 1
+    assert (cue["train_episodes"], cue["held_out_episodes"]) == (2, 1)
+    names = {f"{n}_{s}" for n in ("checkpoint", "fresh") for s in ("perceptual", "cognitive")}
+    assert set(cue["accuracy"]) == names | {"pixels"}
+    assert all(a in (0.0, 1.0) for a in cue["accuracy"].values()) and cue["majority_class"] in (0.0, 1.0)
 
 
 def test_the_memory_probe_scores_held_out_decision_frames(tmp_path):

@@ -73,14 +73,29 @@ def check_recipe(path: str | Path, stored: dict[str, Any], recipe: dict[str, Any
         )
 
 
-def make_logger(kind: str, out: Path, name: str):
-    """A TorchRL logger writing under ``out``: ``csv`` or ``tensorboard``."""
-    from torchrl.record.loggers import CSVLogger
+def make_logger(kind: str, out: Path, name: str, start: int = 0):
+    """A TorchRL logger writing under ``out``: ``csv`` or ``tensorboard``.
+
+    ``start`` is the step the run (re)starts at: what an earlier run logged from that step
+    on is dropped, so a resumed run's curves continue the checkpoint's instead of
+    repeating the steps after it, and a run started over (``start`` 0) in the same
+    ``out`` does not append to the old run's."""
+    from torchrl.record.loggers import CSVLogger, TensorboardLogger
 
     if kind == "csv":
+        for path in (Path(out) / name / "scalars").glob("*.csv"):
+            rows = [r for r in path.read_text().splitlines() if r and int(float(r.split(",")[0])) < start]
+            tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+            tmp.write_text("".join(f"{r}\n" for r in rows))
+            os.replace(tmp, path)
         return CSVLogger(exp_name=name, log_dir=str(out))
     if kind == "tensorboard":
-        from torchrl.record.loggers import TensorboardLogger
 
-        return TensorboardLogger(exp_name=name, log_dir=str(out))
+        class _Resumed(TensorboardLogger):
+            def _create_experiment(self):
+                from torch.utils.tensorboard import SummaryWriter
+
+                return SummaryWriter(log_dir=os.path.join(self.log_dir, self.exp_name), purge_step=start)
+
+        return _Resumed(exp_name=name, log_dir=str(out))
     raise ValueError(f"unknown logger {kind!r}: use 'csv' or 'tensorboard'")

@@ -335,7 +335,7 @@ def train(cfg: TrainConfig) -> dict:
         carry = TensorDict(carry, batch_size=[cfg.batch]).to(device) if carry is not None else None
     if size > 1 and start == 0:
         torch.manual_seed(cfg.seed + rank)  # each rank its own augmentation and diffusion draws
-    logger = make_logger(cfg.logger, out, "imitation") if rank == 0 else None
+    logger = make_logger(cfg.logger, out, "imitation", start) if rank == 0 else None
     final_policy = ema.module if ema is not None else policy
 
     def save(step: int, seconds: float) -> None:

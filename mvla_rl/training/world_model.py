@@ -178,7 +178,7 @@ def adapt_world_model(cfg: WorldModelTrainConfig) -> dict[str, Any]:
     elif size > 1:
         torch.manual_seed(cfg.seed + rank)  # each rank its own batches and noise
     loss_fn = distributed.wrap(WorldModelLoss(wm), torch.device("cpu"), find_unused_parameters=True)
-    logger = make_logger(cfg.logger, out, "world_model") if rank == 0 else None
+    logger = make_logger(cfg.logger, out, "world_model", start) if rank == 0 else None
     bar = tqdm(
         range(start, cfg.steps), initial=start, total=cfg.steps, desc="world model", disable=not cfg.progress
     )

@@ -24,6 +24,10 @@ task: ShellGameTouch
 episodes: 20               # training layouts played, one episode each
 max_steps: 30
 counterfactual: 0           # held-out layouts played once per hidden target (with checkpoint)
+cue:                       # with checkpoint: linear read-outs of the cue from the first frame
+  probe: false
+  train_fraction: 0.8      # of the task's demo episodes, fitted on; the rest scored
+  weight_decay: 1e-3
 seed: 0
 out: results/diagnose_fit.json
 
