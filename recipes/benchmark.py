@@ -5,6 +5,7 @@ evaluate on held-out seeds, write results JSON, a markdown table and a bar chart
     python recipes/benchmark.py table=ablations       # the memory / imagination ablations
     python recipes/benchmark.py preset=gpu            # the larger GPU preset
     python recipes/benchmark.py only=[reactive,memoryvla]   # (re)train just these rows, keep the rest
+    python recipes/benchmark.py only=[framestack4] rerun=true   # train a kept row again (new code)
 
 Resumable: a method already in the results file (for this preset, trained with the same
 recipe) is kept, and training inside a method resumes from its checkpoint. Each method is trained
@@ -105,9 +106,19 @@ def shared_rows(results_dir: Path, other: str, preset: str, recipes: dict) -> di
     }
 
 
+def set_aside(out: Path, why: str) -> None:
+    """Move a method's run directory to ``<name>.superseded`` (replacing an older one
+    there), so that its rerun starts fresh and nothing is deleted."""
+    if not out.exists():
+        return
+    aside = out.with_name(f"{out.name}.superseded")
+    shutil.rmtree(aside, ignore_errors=True)
+    out.rename(aside)
+    print(f"{out.name}: {why}, moved to {aside}", flush=True)
+
+
 def set_aside_if_stale(out: Path, recipe: dict) -> None:
-    """Move a method's run directory trained with another recipe to ``<name>.superseded``
-    (replacing an older one there), so that the rerun starts fresh and nothing is deleted."""
+    """``set_aside`` a run directory whose checkpoint was trained with another recipe."""
     ckpt = out / "checkpoint.pt"
     if not ckpt.exists():
         return
@@ -116,12 +127,8 @@ def set_aside_if_stale(out: Path, recipe: dict) -> None:
         stored = with_defaults(stored, training_identity())
     except Exception as e:  # a damaged checkpoint is not resumable either
         stored = f"unreadable ({e})"
-    if stored == recipe:
-        return
-    aside = out.with_name(f"{out.name}.superseded")
-    shutil.rmtree(aside, ignore_errors=True)
-    out.rename(aside)
-    print(f"{out.name}: its checkpoint was trained with another recipe, moved to {aside}", flush=True)
+    if stored != recipe:
+        set_aside(out, "its checkpoint was trained with another recipe")
 
 
 def markdown(results: dict, tasks: list[str], stale: set[str] = frozenset()) -> str:
@@ -221,7 +228,7 @@ def main(cfg: DictConfig) -> None:
     if out_json.exists():
         old = json.loads(out_json.read_text())
         if old.get("preset") == cfg.preset:
-            results["methods"] = old["methods"]
+            results["methods"], results["commit"] = old["methods"], old["commit"]  # until a row trains
     base = OmegaConf.to_container(p.train, resolve=True)
     adapted = root / cfg.table / "world_model" / "checkpoint.pt"
     recipes = {name: recipe_of(spec, base, adapted) for name, spec in specs.items()}
@@ -235,7 +242,7 @@ def main(cfg: DictConfig) -> None:
         run = recipes[name]
         adapt = run.get("world_model") == str(adapted)
         kept = results["methods"].get(name)
-        if kept and set(kept["tasks"]) >= set(tasks) and kept.get("recipe") == run:
+        if kept and set(kept["tasks"]) >= set(tasks) and kept.get("recipe") == run and not cfg.rerun:
             source = f"table {kept['from_table']}'s run" if "from_table" in kept else out_json
             print(f"{name}: kept from {source}")
             continue
@@ -254,6 +261,8 @@ def main(cfg: DictConfig) -> None:
             progress=cfg.progress,
             **(run | {"augment": AugmentConfig(**run.get("augment", {}))}),
         )
+        if cfg.rerun:
+            set_aside(Path(tcfg.out_dir), "rerun=true")
         set_aside_if_stale(Path(tcfg.out_dir), training_identity(tcfg))
         summary = train(tcfg)
         from mvla_rl import MemoryVLAPolicy

@@ -5,6 +5,7 @@ the results JSON in the documented schema, the table and the chart; a rerun keep
 from __future__ import annotations
 
 import json
+import re
 
 from tests.recipe_runner import run_recipe
 
@@ -49,6 +50,16 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     redone = json.loads((tmp_path / "results/benchmark_main.json").read_text())["methods"]
     assert redone["reactive"]["recipe"]["lr"] == 1e-3
     assert redone["memoryvla_pp"] == results["methods"]["memoryvla_pp"]
+    # a run that trains nothing keeps the commit its rows were trained at; rerun=true retrains
+    path = tmp_path / "results/benchmark_main.json"
+    path.write_text(json.dumps(json.loads(path.read_text()) | {"commit": "0000000"}))
+    kept = args + ["presets.smoke.train.lr=1e-3", "only=[reactive]"]
+    assert "reactive: kept from" in run_recipe("benchmark.py", kept)
+    assert json.loads(path.read_text())["commit"] == "0000000"
+    rerun = run_recipe("benchmark.py", kept + ["rerun=true"])  # the same recipe, trained again
+    assert "reactive: kept from" not in rerun and "reactive: rerun=true, moved to" in rerun
+    assert re.search(r"^reactive\s+ShellGameTouch\s+success", rerun, re.M)  # evaluated again
+    assert json.loads(path.read_text())["commit"] == results["commit"]
 
 
 def test_benchmark_only_names_unknown_methods(tmp_path):

@@ -10,6 +10,7 @@ runs_dir: runs/benchmark
 results_dir: results
 progress: false
 only: null                   # a list of method names: run just those rows (the others are kept as they are)
+rerun: false                 # with only: train those rows again even where the results file has them
 
 presets:
   cpu:                       # 2 CPU cores
