@@ -117,18 +117,22 @@ def set_aside(out: Path, why: str) -> None:
     print(f"{out.name}: {why}, moved to {aside}", flush=True)
 
 
-def set_aside_if_stale(out: Path, recipe: dict) -> None:
-    """``set_aside`` a run directory whose checkpoint was trained with another recipe."""
+def set_aside_if_stale(out: Path, recipe: dict, steps: int, rerun: bool = False) -> None:
+    """``set_aside`` a run directory whose checkpoint was trained with another recipe, or,
+    with ``rerun``, a finished one (``steps`` reached); an unfinished run of the same
+    recipe resumes, so a rerun that stopped continues instead of starting over."""
     ckpt = out / "checkpoint.pt"
     if not ckpt.exists():
         return
     try:
-        stored = torch.load(ckpt, map_location="cpu", weights_only=False, mmap=True).get("recipe")
-        stored = with_defaults(stored, training_identity())
+        meta = torch.load(ckpt, map_location="cpu", weights_only=False, mmap=True)
+        stored, step = with_defaults(meta.get("recipe"), training_identity()), meta.get("step", 0)
     except Exception as e:  # a damaged checkpoint is not resumable either
-        stored = f"unreadable ({e})"
+        stored, step = f"unreadable ({e})", 0
     if stored != recipe:
         set_aside(out, "its checkpoint was trained with another recipe")
+    elif rerun and step >= steps:
+        set_aside(out, "rerun=true")
 
 
 def markdown(results: dict, tasks: list[str], stale: set[str] = frozenset()) -> str:
@@ -261,9 +265,7 @@ def main(cfg: DictConfig) -> None:
             progress=cfg.progress,
             **(run | {"augment": AugmentConfig(**run.get("augment", {}))}),
         )
-        if cfg.rerun:
-            set_aside(Path(tcfg.out_dir), "rerun=true")
-        set_aside_if_stale(Path(tcfg.out_dir), training_identity(tcfg))
+        set_aside_if_stale(Path(tcfg.out_dir), training_identity(tcfg), tcfg.steps, cfg.rerun)
         summary = train(tcfg)
         from mvla_rl import MemoryVLAPolicy
 

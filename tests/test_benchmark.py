@@ -60,6 +60,10 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     assert "reactive: kept from" not in rerun and "reactive: rerun=true, moved to" in rerun
     assert re.search(r"^reactive\s+ShellGameTouch\s+success", rerun, re.M)  # evaluated again
     assert json.loads(path.read_text())["commit"] == results["commit"]
+    # a rerun whose run has not reached its steps resumes it (a stopped rerun continues)
+    longer = run_recipe("benchmark.py", kept + ["rerun=true", "presets.smoke.train.steps=4"])
+    assert "moved to" not in longer
+    assert json.loads(path.read_text())["methods"]["reactive"]["steps"] == 4
 
 
 def test_benchmark_only_names_unknown_methods(tmp_path):
