@@ -49,9 +49,10 @@ from torch import Tensor
 import envs
 from envs.base import TaskEnv
 from mvla_rl import MemoryVLAPolicy
+from mvla_rl.data import DemoDataset
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.sampling import GroupSampler, decision_frames, episode_bounds
-from mvla_rl.evaluation.probes import cue_labels, linear_probe
+from mvla_rl.evaluation.probes import cue_on_view, decision_tokens, layout_labels, linear_probe
 from mvla_rl.evaluation.rollout import held_out_seeds, make_eval_env
 from mvla_rl.policy import CHUNK_KEY
 from mvla_rl.training.imitation import BatchBuilder, FrameTable, policy_for
@@ -281,7 +282,9 @@ def cue_probe(cfg: DictConfig, table: FrameTable, policy: MemoryVLAPolicy) -> di
     Fitted on the first ``cue.train_fraction`` of the episodes, scored on the rest."""
     first = torch.nonzero((table.step == 0) & (table.task == table.tasks.index(cfg.task))).squeeze(-1)
     seeds = [e["seed"] for e in json.loads((Path(cfg.dataset) / "card.json").read_text())["episodes"]]
-    labels = cue_labels(cfg.task, [seeds[i] for i in table.episode[first].tolist()], table.image_size)
+    labels = layout_labels(cfg.task, [seeds[i] for i in table.episode[first].tolist()], table.image_size)[
+        "cue"
+    ]
     n_train = int(cfg.cue.train_fraction * len(first))
     rows = BatchBuilder(table, policy.config, None)(
         first[:, None], torch.ones(len(first), 1, dtype=torch.bool)
@@ -310,6 +313,48 @@ def cue_probe(cfg: DictConfig, table: FrameTable, policy: MemoryVLAPolicy) -> di
     }
 
 
+def decision_probe(cfg: DictConfig, table: FrameTable, policy: MemoryVLAPolicy) -> dict:
+    """Is the answer in the tokens the action expert reads at the decision? Linear
+    read-outs at each demo episode's decision frame (the first move after the opening
+    hold) of the cue and of the target (the object to touch), from the encoder's tokens of
+    that frame (which show the choices but not the cue) and from the memory-augmented ones.
+    The cue in p~ / c~ but not the target: retrieval works and matching the cue against
+    the choices does not; neither: retrieval fails. Episodes split as in ``cue_probe``."""
+    if policy.memory is None:
+        raise ValueError("cue.decision reads the memory-augmented tokens: the checkpoint has no memory")
+    mask = decision_frames(table.action, table.episode) & (table.task == table.tasks.index(cfg.task))
+    decision = torch.nonzero(mask).squeeze(-1)
+    seeds = [e["seed"] for e in json.loads((Path(cfg.dataset) / "card.json").read_text())["episodes"]]
+    labels = layout_labels(cfg.task, [seeds[i] for i in table.episode[decision].tolist()], table.image_size)
+    n_train = int(cfg.cue.train_fraction * len(decision))
+    # every episode opens with its cue on view, so the running max is the episode's last cue frame
+    cue = cue_on_view(cfg.task, DemoDataset(cfg.dataset).frames["privileged"])
+    last_cue = torch.where(cue, torch.arange(len(cue)), -1).cummax(0).values[decision]
+    since = (decision - last_cue).tolist()
+    features = decision_tokens(policy, BatchBuilder(table, policy.config, None), decision)
+    accuracy = {
+        what: {k: linear_probe(x, y, n_train, cfg.cue.weight_decay) for k, x in features.items()}
+        for what, y in labels.items()
+    }
+    majority = {
+        what: float((y[n_train:] == y[:n_train].mode().values).float().mean()) for what, y in labels.items()
+    }
+    for what in labels:
+        print(
+            f"{cfg.task} {what} read-out at the decision frame, {len(decision) - n_train} held-out episodes: "
+            f"{ {k: round(v, 3) for k, v in accuracy[what].items()} } (majority class {majority[what]:.3f})"
+        )
+    print(f"frames from the last with the cue on view to the decision: {min(since)}-{max(since)}")
+    return {
+        "task": cfg.task,
+        "train_episodes": n_train,
+        "held_out_episodes": len(decision) - n_train,
+        "frames_since_cue": [min(since), max(since)],
+        "majority_class": majority,
+        "accuracy": accuracy,
+    }
+
+
 def checkpoint_probes(cfg: DictConfig, table: FrameTable) -> dict:
     """The training layouts, the decision error and the counterfactual of ``cfg.checkpoint``."""
     policy = MemoryVLAPolicy.from_pretrained(cfg.checkpoint, seed=cfg.seed)
@@ -323,6 +368,8 @@ def checkpoint_probes(cfg: DictConfig, table: FrameTable) -> dict:
         report["counterfactual"] = counterfactual(cfg, policy)
     if cfg.cue.probe:
         report["cue"] = cue_probe(cfg, table, policy)
+    if cfg.cue.decision:
+        report["decision"] = decision_probe(cfg, table, policy)
     return report
 
 

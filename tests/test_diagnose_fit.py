@@ -32,6 +32,7 @@ def test_diagnose_fit_reports_the_fit_curve_and_the_training_layout_outcomes(tmp
         "max_steps=4",
         "counterfactual=1",
         "cue.probe=true",
+        "cue.decision=true",
         "cue.train_fraction=0.67",
         f"out={out}",
     ]
@@ -59,6 +60,13 @@ def test_diagnose_fit_reports_the_fit_curve_and_the_training_layout_outcomes(tmp
     names = {f"{n}_{s}" for n in ("checkpoint", "fresh") for s in ("perceptual", "cognitive")}
     assert set(cue["accuracy"]) == names | {"pixels"}
     assert all(a in (0.0, 1.0) for a in cue["accuracy"].values()) and cue["majority_class"] in (0.0, 1.0)
+    decision = report["decision"]  # the cue and the target from the decision frame's tokens
+    assert (decision["train_episodes"], decision["held_out_episodes"]) == (2, 1)
+    tokens = {"perceptual", "cognitive", "perceptual_mem", "cognitive_mem"}
+    assert set(decision["accuracy"]) == {"cue", "target"} and set(decision["accuracy"]["cue"]) == tokens
+    assert decision["accuracy"]["cue"] == decision["accuracy"]["target"]  # the shell game's cue is its target
+    lo, hi = decision["frames_since_cue"]  # the cups stop after the ball is covered
+    assert 1 <= lo <= hi
 
 
 def test_the_memory_probe_scores_held_out_decision_frames(tmp_path):

@@ -2,7 +2,9 @@
 
 A policy can only recall what its stored tokens carry. ``linear_probe`` fits a
 multinomial logistic regression on some rows of features and scores it on the others;
-``cue_labels`` gives what a memory task's layout cues (the quantity to read out).
+``layout_labels`` gives what a memory task's layout hides: the cue shown at the start
+and the object to touch at the end (the quantities to read out); ``decision_tokens``
+the tokens a policy's action expert reads when the cue alone decides the move.
 """
 
 from __future__ import annotations
@@ -12,19 +14,36 @@ from torch import Tensor
 
 import envs
 from envs.base import TaskEnv
+from mvla_rl.data.sampling import episode_bounds
+from mvla_rl.policy import MemoryVLAPolicy
+from mvla_rl.training.imitation import BatchBuilder
 
 
-def cue_labels(task: str, seeds: list[int], image_size: int = 32) -> Tensor:
-    """What each layout seed of ``task`` cues [len(seeds)]: the cued colour (palette index)
-    of a RememberColor task, the ball's cup of the shell game, the hidden target otherwise."""
+def layout_labels(task: str, seeds: list[int], image_size: int = 32) -> dict[str, Tensor]:
+    """What each layout seed of ``task`` hides, ``{"cue": [S], "target": [S]}``: the cue is
+    the cued colour (palette index) of a RememberColor task, the hidden target otherwise
+    (the ball's cup of the shell game); the target is the index of the object to touch
+    (for the shell game the cue itself, for RememberColor the slot of the matching cube)."""
     env = TaskEnv(envs.task_class(task), image_size=image_size)
-    labels = []
+    cue, target = [], []
     for seed in seeds:
         env.reset(options={"episode_seed": int(seed)})
         t = env.sim.task
-        labels.append(int(t.colors[t.target]) if hasattr(t, "colors") else int(t.target))
+        cue.append(int(t.colors[t.target]) if hasattr(t, "colors") else int(t.target))
+        target.append(int(t.target))
     env.close()
-    return torch.tensor(labels)
+    return {"cue": torch.tensor(cue), "target": torch.tensor(target)}
+
+
+def cue_on_view(task: str, privileged: Tensor) -> Tensor:
+    """A mask [N]: the frames of ``task`` whose privileged state [N, P] has the cue on view
+    (the shell game's ``cue_on``, a RememberColor task's phase 0)."""
+    layout = envs.task_class(task).layout()
+    if "cue_on" in layout.fields:
+        return layout.get(privileged, "cue_on").squeeze(-1) > 0.5
+    if "phase" in layout.fields:
+        return layout.get(privileged, "phase").squeeze(-1) == 0
+    raise ValueError(f"{task} shows no cue: its privileged state has neither 'cue_on' nor 'phase'")
 
 
 def linear_probe(x: Tensor, y: Tensor, n_train: int, weight_decay: float = 1e-3) -> float:
@@ -51,3 +70,30 @@ def linear_probe(x: Tensor, y: Tensor, n_train: int, weight_decay: float = 1e-3)
         opt.step(closure)
     with torch.no_grad():
         return float(((x[n_train:] @ w + b).argmax(-1) == y[n_train:]).float().mean())
+
+
+def decision_tokens(policy: MemoryVLAPolicy, build: BatchBuilder, decision: Tensor) -> dict[str, Tensor]:
+    """The tokens at the decision frames (see ``decision_error``), each episode replayed
+    from its start with its bank carried: the encoder's p [E, N, d_p] and c [E, d_c], and
+    the memory's p~ and c~ (after retrieval and fusion; the bank as of the frame before)."""
+    starts = episode_bounds(build.table.episode)[0][decision]
+    span = int((decision - starts).max()) + 1
+    idx = torch.minimum(starts[:, None] + torch.arange(span), decision[:, None])
+    rows = build(idx, torch.zeros_like(idx, dtype=torch.bool))
+    memory = policy.memory.empty((len(decision),))
+    out: dict[str, Tensor] = {}
+    policy.eval()
+    with torch.no_grad():
+        for t in range(span):
+            td = rows[:, t].exclude("vla_action", "action_is_pad", "step", "loss_weight")
+            p, c = policy.encode(td)
+            p_mem, c_mem, memory, _ = policy.memory.step(p, c, memory, torch.full((len(decision),), t == 0))
+            at = starts + t == decision
+            for name, x in (
+                ("perceptual", p),
+                ("cognitive", c),
+                ("perceptual_mem", p_mem),
+                ("cognitive_mem", c_mem),
+            ):
+                out.setdefault(name, torch.zeros_like(x))[at] = x[at]
+    return out

@@ -26,6 +26,7 @@ max_steps: 30
 counterfactual: 0           # held-out layouts played once per hidden target (with checkpoint)
 cue:                       # with checkpoint: linear read-outs of the cue from the first frame
   probe: false
+  decision: false          # and of the cue and the target from the tokens at the decision frame
   train_fraction: 0.8      # of the task's demo episodes, fitted on; the rest scored
   weight_decay: 1e-3
 seed: 0
