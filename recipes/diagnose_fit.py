@@ -25,7 +25,8 @@ loop: a policy that ignores the cue touches the same object whatever it was, so 
 succeeds for at most one target of a layout; one that recalls it, for all. Its decision
 error on the task's last ``memory.held_out`` demo episodes is reported too; with
 ``cue.probe``, linear read-outs of the cue from the tokens the memory stores (see
-``cue_probe``). Writes ``out`` (JSON).
+``cue_probe``); with ``cue.decision``, of the cue and the target from the tokens the
+action expert reads at the decision (see ``decision_probe``). Writes ``out`` (JSON).
 """
 
 from __future__ import annotations
@@ -319,9 +320,9 @@ def decision_probe(cfg: DictConfig, table: FrameTable, policy: MemoryVLAPolicy) 
     hold) of the cue and of the target (the object to touch), from the encoder's tokens of
     that frame (which show the choices but not the cue) and from the memory-augmented ones.
     The cue in p~ / c~ but not the target: retrieval works and matching the cue against
-    the choices does not; neither: retrieval fails. Episodes split as in ``cue_probe``."""
-    if policy.memory is None:
-        raise ValueError("cue.decision reads the memory-augmented tokens: the checkpoint has no memory")
+    the choices does not; neither: retrieval fails. A policy without the bank: its
+    encoder's tokens only (a frame stack's hold the cue where it is still in the stack).
+    Episodes split as in ``cue_probe``."""
     mask = decision_frames(table.action, table.episode) & (table.task == table.tasks.index(cfg.task))
     decision = torch.nonzero(mask).squeeze(-1)
     seeds = [e["seed"] for e in json.loads((Path(cfg.dataset) / "card.json").read_text())["episodes"]]

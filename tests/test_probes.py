@@ -75,3 +75,11 @@ def test_decision_tokens_are_the_tokens_of_the_episode_replayed_up_to_its_decisi
         torch.testing.assert_close(tokens["perceptual_mem"][i], p_mem[0, -1])
         torch.testing.assert_close(tokens["cognitive_mem"][i], c_mem[0, -1])
         assert not torch.allclose(p_mem[0, -1], p[-1])  # the bank of the frames before changed them
+    reactive = tiny_policy(False)  # no bank: the decision frames' own tokens, nothing replayed
+    tokens = decision_tokens(reactive, BatchBuilder(table, reactive.config, None), decision)
+    assert set(tokens) == {"perceptual", "cognitive"}
+    td = build(decision[:, None], torch.ones(3, 1, dtype=torch.bool))[:, 0]
+    with torch.no_grad():
+        p, c = reactive.encode(td.exclude("vla_action", "action_is_pad", "step", "loss_weight"))
+    torch.testing.assert_close(tokens["perceptual"], p)
+    torch.testing.assert_close(tokens["cognitive"], c)

@@ -75,14 +75,21 @@ def linear_probe(x: Tensor, y: Tensor, n_train: int, weight_decay: float = 1e-3)
 def decision_tokens(policy: MemoryVLAPolicy, build: BatchBuilder, decision: Tensor) -> dict[str, Tensor]:
     """The tokens at the decision frames (see ``decision_error``), each episode replayed
     from its start with its bank carried: the encoder's p [E, N, d_p] and c [E, d_c], and
-    the memory's p~ and c~ (after retrieval and fusion; the bank as of the frame before)."""
+    the memory's p~ and c~ (after retrieval and fusion; the bank as of the frame before).
+    A policy without the bank: its encoder's tokens of the decision frames alone (with their
+    frame history where it stacks frames; an LSTM's state is not replayed)."""
+    policy.eval()
+    if policy.memory is None:
+        rows = build(decision[:, None], torch.ones(len(decision), 1, dtype=torch.bool))
+        with torch.no_grad():
+            p, c = policy.encode(rows[:, 0].exclude("vla_action", "action_is_pad", "step", "loss_weight"))
+        return {"perceptual": p, "cognitive": c}
     starts = episode_bounds(build.table.episode)[0][decision]
     span = int((decision - starts).max()) + 1
     idx = torch.minimum(starts[:, None] + torch.arange(span), decision[:, None])
     rows = build(idx, torch.zeros_like(idx, dtype=torch.bool))
     memory = policy.memory.empty((len(decision),))
     out: dict[str, Tensor] = {}
-    policy.eval()
     with torch.no_grad():
         for t in range(span):
             td = rows[:, t].exclude("vla_action", "action_is_pad", "step", "loss_weight")
