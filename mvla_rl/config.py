@@ -69,6 +69,10 @@ class MemoryConfig:
     # decision's loss reaches the encoding of the frames it recalls (truncated BPTT over
     # the window; the window's final state is still detached). The paper detaches them.
     backprop_writes: bool = False
+    # retrieval keys projected with the queries' weights: attention starts as a lookup by
+    # content similarity (a current cube attends to the stored cube of its colour). The
+    # paper's projections are separate; a lookup by position (the shell game's) needs none
+    shared_qk: bool = False
 
 
 @dataclass

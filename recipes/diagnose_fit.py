@@ -332,7 +332,7 @@ def decision_probe(cfg: DictConfig, table: FrameTable, policy: MemoryVLAPolicy) 
     cue = cue_on_view(cfg.task, DemoDataset(cfg.dataset).frames["privileged"])
     last_cue = torch.where(cue, torch.arange(len(cue)), -1).cummax(0).values[decision]
     since = (decision - last_cue).tolist()
-    features = decision_tokens(policy, BatchBuilder(table, policy.config, None), decision)
+    features, attention = decision_tokens(policy, BatchBuilder(table, policy.config, None), decision)
     accuracy = {
         what: {k: linear_probe(x, y, n_train, cfg.cue.weight_decay) for k, x in features.items()}
         for what, y in labels.items()
@@ -346,7 +346,7 @@ def decision_probe(cfg: DictConfig, table: FrameTable, policy: MemoryVLAPolicy) 
             f"{ {k: round(v, 3) for k, v in accuracy[what].items()} } (majority class {majority[what]:.3f})"
         )
     print(f"frames from the last with the cue on view to the decision: {min(since)}-{max(since)}")
-    return {
+    report = {
         "task": cfg.task,
         "train_episodes": n_train,
         "held_out_episodes": len(decision) - n_train,
@@ -354,6 +354,18 @@ def decision_probe(cfg: DictConfig, table: FrameTable, policy: MemoryVLAPolicy) 
         "majority_class": majority,
         "accuracy": accuracy,
     }
+    if attention is not None:  # where the retrieval looks: the entries written with the cue on view
+        starts = episode_bounds(table.episode)[0][decision]
+        report["attention_on_cue"] = {}
+        for s in policy.memory.streams:
+            valid = attention[f"{s}_valid"]
+            frame = (starts[:, None] + attention[f"{s}_time"].long()).clamp(max=len(cue) - 1)
+            on_cue = cue[frame] & valid
+            mass = float((attention[s] * on_cue).sum(-1).mean())
+            share = float((on_cue.sum(-1) / valid.sum(-1).clamp(min=1)).mean())
+            report["attention_on_cue"][s] = {"mass": mass, "share_of_entries": share}
+            print(f"{s} retrieval: attention on the cue's entries {mass:.3f}, their share {share:.3f}")
+    return report
 
 
 def checkpoint_probes(cfg: DictConfig, table: FrameTable) -> dict:

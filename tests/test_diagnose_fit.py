@@ -67,6 +67,9 @@ def test_diagnose_fit_reports_the_fit_curve_and_the_training_layout_outcomes(tmp
     assert decision["accuracy"]["cue"] == decision["accuracy"]["target"]  # the shell game's cue is its target
     lo, hi = decision["frames_since_cue"]  # the cups stop after the ball is covered
     assert 1 <= lo <= hi
+    for stream in ("perceptual", "cognitive"):  # the tiny policy's bank has both
+        at = decision["attention_on_cue"][stream]
+        assert 0 <= at["mass"] <= 1 and 0 < at["share_of_entries"] <= 1
 
 
 def test_the_memory_probe_scores_held_out_decision_frames(tmp_path):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from tensordict import TensorDict
 
@@ -81,6 +83,27 @@ def test_retrieval_attention_matches_torch_multihead_attention():
         torch.testing.assert_close(out, reference)
         torch.testing.assert_close(weights, reference_weights)
     assert weights[1, :, 6:].abs().max() == 0  # padded keys get no attention
+
+
+def test_shared_qk_ties_the_key_projection_to_the_query_one_and_looks_up_by_content():
+    torch.manual_seed(0)
+    layer = RetrievalLayer(16, heads=4, shared_qk=True).eval()
+    tied = copy.deepcopy(layer)  # separate projections whose key rows are the query rows
+    tied.shared_qk = False
+    with torch.no_grad():
+        tied.attn.in_proj_weight[16:32] = tied.attn.in_proj_weight[:16]
+        tied.attn.in_proj_bias[16:32] = tied.attn.in_proj_bias[:16]
+    q, k = torch.randn(3, 5, 16), torch.randn(3, 12, 16)
+    torch.testing.assert_close(layer(q, k, k, None)[0], tied(q, k, k, None)[0])
+    stored = torch.randn(256, 12, 16)
+    current = stored[:, :4] + 0.1 * torch.randn(256, 4, 16)  # 4 tokens like 4 of the stored ones
+    hits = {}
+    for shared in (True, False):
+        torch.manual_seed(1)
+        untrained = RetrievalLayer(16, heads=4, shared_qk=shared).eval()
+        _, weights = untrained(current, stored, stored, None, need_weights=True)
+        hits[shared] = float((weights.argmax(-1) == torch.arange(4)).float().mean())
+    assert hits[True] > 0.8 and hits[False] < 0.3, hits  # chance: 1 in 12
 
 
 def test_empty_bank_retrieves_the_current_tokens():

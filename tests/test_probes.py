@@ -59,7 +59,7 @@ def test_decision_tokens_are_the_tokens_of_the_episode_replayed_up_to_its_decisi
     build = BatchBuilder(table, policy.config, None)
     decision = torch.nonzero(decision_frames(table.action, table.episode)).squeeze(-1)
     assert len(decision) == 3
-    tokens = decision_tokens(policy, build, decision)
+    tokens, attention = decision_tokens(policy, build, decision)
     starts = episode_bounds(table.episode)[0][decision]
     assert (decision - starts).unique().numel() > 1  # the episodes decide at different steps
     for i, (start, end) in enumerate(zip(starts.tolist(), decision.tolist(), strict=True)):
@@ -75,9 +75,14 @@ def test_decision_tokens_are_the_tokens_of_the_episode_replayed_up_to_its_decisi
         torch.testing.assert_close(tokens["perceptual_mem"][i], p_mem[0, -1])
         torch.testing.assert_close(tokens["cognitive_mem"][i], c_mem[0, -1])
         assert not torch.allclose(p_mem[0, -1], p[-1])  # the bank of the frames before changed them
+        held = min(end - start, policy.config.memory.length)  # the frames before the decision, merged
+        times = attention["perceptual_time"][i, :held]
+        assert attention["perceptual_valid"][i].sum() == held and times[0] == 0
+        assert (times[1:] > times[:-1]).all() and times[-1] <= end - start - 1
+        torch.testing.assert_close(attention["perceptual"][i].sum(), torch.tensor(1.0))
     reactive = tiny_policy(False)  # no bank: the decision frames' own tokens, nothing replayed
-    tokens = decision_tokens(reactive, BatchBuilder(table, reactive.config, None), decision)
-    assert set(tokens) == {"perceptual", "cognitive"}
+    tokens, none = decision_tokens(reactive, BatchBuilder(table, reactive.config, None), decision)
+    assert set(tokens) == {"perceptual", "cognitive"} and none is None
     td = build(decision[:, None], torch.ones(3, 1, dtype=torch.bool))[:, 0]
     with torch.no_grad():
         p, c = reactive.encode(td.exclude("vla_action", "action_is_pad", "step", "loss_weight"))

@@ -10,6 +10,7 @@ the tokens a policy's action expert reads when the cue alone decides the move.
 from __future__ import annotations
 
 import torch
+from tensordict import TensorDict
 from torch import Tensor
 
 import envs
@@ -72,30 +73,38 @@ def linear_probe(x: Tensor, y: Tensor, n_train: int, weight_decay: float = 1e-3)
         return float(((x[n_train:] @ w + b).argmax(-1) == y[n_train:]).float().mean())
 
 
-def decision_tokens(policy: MemoryVLAPolicy, build: BatchBuilder, decision: Tensor) -> dict[str, Tensor]:
+def decision_tokens(
+    policy: MemoryVLAPolicy, build: BatchBuilder, decision: Tensor
+) -> tuple[dict[str, Tensor], TensorDict | None]:
     """The tokens at the decision frames (see ``decision_error``), each episode replayed
     from its start with its bank carried: the encoder's p [E, N, d_p] and c [E, d_c], and
-    the memory's p~ and c~ (after retrieval and fusion; the bank as of the frame before).
-    A policy without the bank: its encoder's tokens of the decision frames alone (with their
-    frame history where it stacks frames; an LSTM's state is not replayed)."""
+    the memory's p~ and c~ (after retrieval and fusion; the bank as of the frame before);
+    and the retrieval's attention there (``{stream: [E, L], stream_time, stream_valid}``,
+    as ``PerceptualCognitiveMemory.step`` gives it). A policy without the bank: its
+    encoder's tokens of the decision frames alone (with their frame history where it
+    stacks frames; an LSTM's state is not replayed) and no attention."""
     policy.eval()
     if policy.memory is None:
         rows = build(decision[:, None], torch.ones(len(decision), 1, dtype=torch.bool))
         with torch.no_grad():
             p, c = policy.encode(rows[:, 0].exclude("vla_action", "action_is_pad", "step", "loss_weight"))
-        return {"perceptual": p, "cognitive": c}
+        return {"perceptual": p, "cognitive": c}, None
     starts = episode_bounds(build.table.episode)[0][decision]
     span = int((decision - starts).max()) + 1
     idx = torch.minimum(starts[:, None] + torch.arange(span), decision[:, None])
     rows = build(idx, torch.zeros_like(idx, dtype=torch.bool))
     memory = policy.memory.empty((len(decision),))
     out: dict[str, Tensor] = {}
+    attention = None
     with torch.no_grad():
         for t in range(span):
             td = rows[:, t].exclude("vla_action", "action_is_pad", "step", "loss_weight")
             p, c = policy.encode(td)
-            p_mem, c_mem, memory, _ = policy.memory.step(p, c, memory, torch.full((len(decision),), t == 0))
+            is_init = torch.full((len(decision),), t == 0)
+            p_mem, c_mem, memory, weights = policy.memory.step(p, c, memory, is_init, need_weights=True)
             at = starts + t == decision
+            attention = weights.clone().zero_() if attention is None else attention
+            attention[at] = weights[at]
             for name, x in (
                 ("perceptual", p),
                 ("cognitive", c),
@@ -103,4 +112,4 @@ def decision_tokens(policy: MemoryVLAPolicy, build: BatchBuilder, decision: Tens
                 ("cognitive_mem", c_mem),
             ):
                 out.setdefault(name, torch.zeros_like(x))[at] = x[at]
-    return out
+    return out, attention

@@ -39,7 +39,9 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
         self.shapes = {"perceptual": (n_tokens, perceptual_width), "cognitive": (1, cognitive_width)}
         self.stream = nn.ModuleDict(
             {
-                s: MemoryStream(self.shapes[s][1], cfg.layers, cfg.heads, cfg.fusion, cfg.timestep_encoding)
+                s: MemoryStream(
+                    self.shapes[s][1], cfg.layers, cfg.heads, cfg.fusion, cfg.timestep_encoding, cfg.shared_qk
+                )
                 for s in self.streams
             }
         )

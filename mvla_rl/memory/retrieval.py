@@ -45,12 +45,16 @@ class RetrievalLayer(nn.Module):
     The attention keeps ``nn.MultiheadAttention``'s parameters (``attn.in_proj_*``,
     ``attn.out_proj``) but runs them through ``scaled_dot_product_attention`` directly:
     on a CPU at batch 1 the module's per-call checks and reshapes cost more than its
-    arithmetic, and a policy call runs four of these layers.
+    arithmetic, and a policy call runs four of these layers. ``shared_qk``: the keys are
+    projected with the queries' weights (the key rows of ``in_proj_*`` go unused), so a
+    current token attends most to the stored tokens most like it from the start: a lookup
+    by content, where separate projections begin with none.
     """
 
-    def __init__(self, width: int, heads: int):
+    def __init__(self, width: int, heads: int, shared_qk: bool = False):
         super().__init__()
         self.heads = heads
+        self.shared_qk = shared_qk
         self.attn = nn.MultiheadAttention(width, heads, batch_first=True)
         self.norm1 = nn.LayerNorm(width)
         self.ffn = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width))
@@ -69,7 +73,11 @@ class RetrievalLayer(nn.Module):
         b, n, d = q.shape
         w, bias = self.attn.in_proj_weight, self.attn.in_proj_bias
         qh = self._heads(q, w[:d], bias[:d])
-        kh = self._heads(k, w[d : 2 * d], bias[d : 2 * d])
+        kh = (
+            self._heads(k, w[:d], bias[:d])
+            if self.shared_qk
+            else self._heads(k, w[d : 2 * d], bias[d : 2 * d])
+        )
         vh = self._heads(v, w[2 * d :], bias[2 * d :])
         keep = None if ignore is None else ~ignore[:, None, None, :]
         weights = None
@@ -96,11 +104,19 @@ class MemoryStream(nn.Module):
     then return them unchanged.
     """
 
-    def __init__(self, width: int, layers: int, heads: int, fusion: str, timestep_encoding: bool):
+    def __init__(
+        self,
+        width: int,
+        layers: int,
+        heads: int,
+        fusion: str,
+        timestep_encoding: bool,
+        shared_qk: bool = False,
+    ):
         super().__init__()
         if fusion not in ("gate", "add"):
             raise ValueError(f"unknown fusion {fusion!r}: use 'gate' or 'add'")
-        self.layers = nn.ModuleList(RetrievalLayer(width, heads) for _ in range(layers))
+        self.layers = nn.ModuleList(RetrievalLayer(width, heads, shared_qk) for _ in range(layers))
         self.te = TimestepEncoder(width) if timestep_encoding else None
         self.fusion = fusion
         if fusion == "gate":

@@ -68,6 +68,8 @@ presets:
           memoryvla: {policy: memoryvla}
           reactive: {policy: reactive}
           memoryvla_bptt: {policy: memoryvla, overrides: {memory: {backprop_writes: true}}}   # writes keep their gradient
+          memoryvla_shared_qk: {policy: memoryvla, overrides: {memory: {shared_qk: true}}}   # retrieval by content from the start
+          length4: {policy: memoryvla, overrides: {memory: {length: 4}}}   # the merge folds the delay frames together
       imagination:           # MemoryVLA++ vs MemoryVLA on the moving-object tasks
         tasks: [InterceptMedium, ConveyorPickMid]
         methods:
