@@ -283,9 +283,8 @@ def cue_probe(cfg: DictConfig, table: FrameTable, policy: MemoryVLAPolicy) -> di
     Fitted on the first ``cue.train_fraction`` of the episodes, scored on the rest."""
     first = torch.nonzero((table.step == 0) & (table.task == table.tasks.index(cfg.task))).squeeze(-1)
     seeds = [e["seed"] for e in json.loads((Path(cfg.dataset) / "card.json").read_text())["episodes"]]
-    labels = layout_labels(cfg.task, [seeds[i] for i in table.episode[first].tolist()], table.image_size)[
-        "cue"
-    ]
+    layouts = layout_labels(cfg.task, [seeds[i] for i in table.episode[first].tolist()], table.image_size)
+    labels = layouts["cue"]
     n_train = int(cfg.cue.train_fraction * len(first))
     rows = BatchBuilder(table, policy.config, None)(
         first[:, None], torch.ones(len(first), 1, dtype=torch.bool)
