@@ -56,14 +56,19 @@ from mvla_rl.data.sampling import GroupSampler, decision_frames, episode_bounds
 from mvla_rl.evaluation.probes import cue_on_view, decision_tokens, layout_labels, linear_probe
 from mvla_rl.evaluation.rollout import held_out_seeds, make_eval_env
 from mvla_rl.policy import CHUNK_KEY
-from mvla_rl.training.imitation import BatchBuilder, FrameTable, policy_for
+from mvla_rl.training.imitation import BatchBuilder, FrameTable, policy_for, policy_inputs
+
+
+def demo_seeds(dataset: str) -> list[int]:
+    """The layout seed of each episode of a demo dataset, by episode index."""
+    return [e["seed"] for e in json.loads((Path(dataset) / "card.json").read_text())["episodes"]]
 
 
 def first_action_error(policy: MemoryVLAPolicy, batch) -> list[float]:
     """MAE of the first predicted action's position dims on single-frame rows [B, 1]."""
     policy.eval()
     with torch.no_grad():
-        out = policy(batch[:, 0].exclude("vla_action", "action_is_pad", "step"))
+        out = policy(policy_inputs(batch[:, 0]))
     pred, true = out[CHUNK_KEY][:, 0, :3], batch[CHUNK_KEY][:, 0, 0, :3]
     return (pred - true).abs().mean(0).tolist()
 
@@ -140,7 +145,7 @@ def decision_error(policy: MemoryVLAPolicy, build: BatchBuilder, decision: Tenso
     policy.eval()
     with torch.no_grad():
         for t in range(span):
-            td = rows[:, t].exclude("vla_action", "action_is_pad", "step", "loss_weight")
+            td = policy_inputs(rows[:, t])
             td.update(state)
             out = policy(td)
             state = out["next"].select(*state.keys())
@@ -282,14 +287,14 @@ def cue_probe(cfg: DictConfig, table: FrameTable, policy: MemoryVLAPolicy) -> di
     from those of a freshly initialised policy of the same config (what training changed).
     Fitted on the first ``cue.train_fraction`` of the episodes, scored on the rest."""
     first = torch.nonzero((table.step == 0) & (table.task == table.tasks.index(cfg.task))).squeeze(-1)
-    seeds = [e["seed"] for e in json.loads((Path(cfg.dataset) / "card.json").read_text())["episodes"]]
+    seeds = demo_seeds(cfg.dataset)
     layouts = layout_labels(cfg.task, [seeds[i] for i in table.episode[first].tolist()], table.image_size)
     labels = layouts["cue"]
     n_train = int(cfg.cue.train_fraction * len(first))
     rows = BatchBuilder(table, policy.config, None)(
         first[:, None], torch.ones(len(first), 1, dtype=torch.bool)
     )
-    td = rows[:, 0].exclude("vla_action", "action_is_pad", "step", "loss_weight")
+    td = policy_inputs(rows[:, 0])
     torch.manual_seed(cfg.seed)
     fresh = MemoryVLAPolicy(policy.config)
     features = {"pixels": table.image[first]}
@@ -324,7 +329,7 @@ def decision_probe(cfg: DictConfig, table: FrameTable, policy: MemoryVLAPolicy) 
     Episodes split as in ``cue_probe``."""
     mask = decision_frames(table.action, table.episode) & (table.task == table.tasks.index(cfg.task))
     decision = torch.nonzero(mask).squeeze(-1)
-    seeds = [e["seed"] for e in json.loads((Path(cfg.dataset) / "card.json").read_text())["episodes"]]
+    seeds = demo_seeds(cfg.dataset)
     labels = layout_labels(cfg.task, [seeds[i] for i in table.episode[decision].tolist()], table.image_size)
     n_train = int(cfg.cue.train_fraction * len(decision))
     # every episode opens with its cue on view, so the running max is the episode's last cue frame

@@ -10,7 +10,7 @@ import envs
 from mvla_rl.data import DemoConfig, DemoDataset, collect_demos
 from mvla_rl.data.sampling import decision_frames, episode_bounds
 from mvla_rl.evaluation.probes import cue_on_view, decision_tokens, layout_labels, linear_probe
-from mvla_rl.training.imitation import BatchBuilder, FrameTable
+from mvla_rl.training.imitation import BatchBuilder, FrameTable, policy_inputs
 from tests.policy_utils import tiny_policy
 
 
@@ -66,7 +66,7 @@ def test_decision_tokens_are_the_tokens_of_the_episode_replayed_up_to_its_decisi
         idx = torch.arange(start, end + 1)[None]
         is_init = torch.zeros_like(idx, dtype=torch.bool)
         is_init[:, 0] = True
-        td = build(idx, is_init).exclude("vla_action", "action_is_pad", "step", "loss_weight")
+        td = policy_inputs(build(idx, is_init))
         with torch.no_grad():
             p, c = policy.encode(td[0])
             p_mem, c_mem, _ = policy.memory.sequence(p[None], c[None], is_init, policy.memory.empty((1,)))
@@ -85,6 +85,6 @@ def test_decision_tokens_are_the_tokens_of_the_episode_replayed_up_to_its_decisi
     assert set(tokens) == {"perceptual", "cognitive"} and none is None
     td = build(decision[:, None], torch.ones(3, 1, dtype=torch.bool))[:, 0]
     with torch.no_grad():
-        p, c = reactive.encode(td.exclude("vla_action", "action_is_pad", "step", "loss_weight"))
+        p, c = reactive.encode(policy_inputs(td))
     torch.testing.assert_close(tokens["perceptual"], p)
     torch.testing.assert_close(tokens["cognitive"], c)

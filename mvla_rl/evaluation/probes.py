@@ -17,7 +17,7 @@ import envs
 from envs.base import TaskEnv
 from mvla_rl.data.sampling import episode_bounds
 from mvla_rl.policy import MemoryVLAPolicy
-from mvla_rl.training.imitation import BatchBuilder
+from mvla_rl.training.imitation import BatchBuilder, policy_inputs
 
 
 def layout_labels(task: str, seeds: list[int], image_size: int = 32) -> dict[str, Tensor]:
@@ -87,7 +87,7 @@ def decision_tokens(
     if policy.memory is None:
         rows = build(decision[:, None], torch.ones(len(decision), 1, dtype=torch.bool))
         with torch.no_grad():
-            p, c = policy.encode(rows[:, 0].exclude("vla_action", "action_is_pad", "step", "loss_weight"))
+            p, c = policy.encode(policy_inputs(rows[:, 0]))
         return {"perceptual": p, "cognitive": c}, None
     starts = episode_bounds(build.table.episode)[0][decision]
     span = int((decision - starts).max()) + 1
@@ -98,7 +98,7 @@ def decision_tokens(
     attention = None
     with torch.no_grad():
         for t in range(span):
-            td = rows[:, t].exclude("vla_action", "action_is_pad", "step", "loss_weight")
+            td = policy_inputs(rows[:, t])
             p, c = policy.encode(td)
             is_init = torch.full((len(decision),), t == 0)
             p_mem, c_mem, memory, weights = policy.memory.step(p, c, memory, is_init, need_weights=True)

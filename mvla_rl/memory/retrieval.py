@@ -73,11 +73,8 @@ class RetrievalLayer(nn.Module):
         b, n, d = q.shape
         w, bias = self.attn.in_proj_weight, self.attn.in_proj_bias
         qh = self._heads(q, w[:d], bias[:d])
-        kh = (
-            self._heads(k, w[:d], bias[:d])
-            if self.shared_qk
-            else self._heads(k, w[d : 2 * d], bias[d : 2 * d])
-        )
+        rows = slice(0, d) if self.shared_qk else slice(d, 2 * d)
+        kh = self._heads(k, w[rows], bias[rows])
         vh = self._heads(v, w[2 * d :], bias[2 * d :])
         keep = None if ignore is None else ~ignore[:, None, None, :]
         weights = None

@@ -173,6 +173,12 @@ class FrameTable:
         return self.image.shape[0]
 
 
+def policy_inputs(batch: TensorDict) -> TensorDict:
+    """A ``BatchBuilder`` batch without its training targets (the expert's chunk, its
+    padding, the frames' steps and loss weights): what a policy call reads."""
+    return batch.exclude(CHUNK_KEY[0], "action_is_pad", "step", "loss_weight")
+
+
 class BatchBuilder:
     """Frame indices [B, T] + is_init [B, T] -> the TensorDict ``policy.loss`` reads."""
 
