@@ -13,7 +13,8 @@ jointly on all the preset's tasks (one policy per method). MemoryVLA++ methods f
 the world model on the same demos (once per table, ``<runs>/<table>/world_model``; the
 preset's ``world_model`` settings), then train with it frozen. A table with ``demos_of:
 OTHER`` trains on table OTHER's demos (the same tasks) and keeps OTHER's rows of the same
-recipe, marked as OTHER's runs, instead of training them again.
+recipe, marked as OTHER's runs, instead of training them again. A table's ``demo_episodes``
+(per task) replaces the preset's for its demos.
 """
 
 from __future__ import annotations
@@ -215,10 +216,11 @@ def main(cfg: DictConfig) -> None:
         raise ValueError(f"table {cfg.table!r}: demos_of={demos_of!r} is not a table ({sorted(p.tables)})")
     if list(p.tables[demos_of].tasks) != tasks:
         raise ValueError(f"table {cfg.table!r} takes table {demos_of!r}'s demos but not its tasks")
+    episodes = int(p.tables[demos_of].get("demo_episodes") or p.demo_episodes)
     data = collect_demos(
         DemoConfig(
             tasks=tasks,
-            episodes=p.demo_episodes,
+            episodes=episodes,
             seed=0,
             workers=2,
             image_size=p.image_size,
@@ -228,11 +230,15 @@ def main(cfg: DictConfig) -> None:
     )
     demo_seeds = {e["seed"] for e in DemoDataset(data).card["episodes"]}
     out_json = Path(cfg.results_dir) / f"benchmark_{cfg.table}.json"
-    results = {"preset": cfg.preset, "commit": commit(), "methods": {}}
+    results = {"preset": cfg.preset, "commit": commit(), "demo_episodes": episodes, "methods": {}}
     if out_json.exists():
         old = json.loads(out_json.read_text())
-        if old.get("preset") == cfg.preset:
+        # a file without demo_episodes predates the key (its demos are the directory's, as now)
+        if old.get("preset") == cfg.preset and old.get("demo_episodes", episodes) == episodes:
             results["methods"], results["commit"] = old["methods"], old["commit"]  # until a row trains
+        elif old.get("preset") == cfg.preset:
+            was = old["demo_episodes"]
+            print(f"{out_json}: its rows were trained on {was} demos per task, not {episodes}")
     base = OmegaConf.to_container(p.train, resolve=True)
     adapted = root / cfg.table / "world_model" / "checkpoint.pt"
     recipes = {name: recipe_of(spec, base, adapted) for name, spec in specs.items()}

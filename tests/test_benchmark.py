@@ -15,6 +15,9 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     first = run_recipe("benchmark.py", args)
     results = json.loads((tmp_path / "results/benchmark_main.json").read_text())
     assert results["preset"] == "smoke" and len(results["commit"]) >= 7
+    assert results["demo_episodes"] == 3  # the table's, not the preset's 5
+    card = json.loads((tmp_path / "runs/smoke/demos_main_32px/card.json").read_text())
+    assert len(card["episodes"]) == 3
     assert set(results["methods"]) == {"reactive", "memoryvla_pp", "sb3_ppo"}
     for name, row in results["methods"].items():
         assert row["train_minutes"] > 0, name
@@ -64,6 +67,11 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     longer = run_recipe("benchmark.py", kept + ["rerun=true", "presets.smoke.train.steps=4"])
     assert "moved to" not in longer
     assert json.loads(path.read_text())["methods"]["reactive"]["steps"] == 4
+    # rows trained on another demo count are not kept
+    path.write_text(json.dumps(json.loads(path.read_text()) | {"demo_episodes": 99}))
+    recount = run_recipe("benchmark.py", kept)
+    assert "its rows were trained on 99 demos per task, not 3" in recount
+    assert set(json.loads(path.read_text())["methods"]) == {"reactive"}
 
 
 def test_benchmark_only_names_unknown_methods(tmp_path):

@@ -70,6 +70,13 @@ presets:
           memoryvla_bptt: {policy: memoryvla, overrides: {memory: {backprop_writes: true}}}   # writes keep their gradient
           memoryvla_shared_qk: {policy: memoryvla, overrides: {memory: {shared_qk: true}}}   # retrieval by content from the start
           length4: {policy: memoryvla, overrides: {memory: {length: 4}}}   # the merge folds the delay frames together
+      remember2k:            # table remember with 4x the demos: below ~2,000 the colour match itself is not
+        tasks: [RememberColor3]   # learned, even with the cue frame given (recipes/diagnose_matching.py)
+        demo_episodes: 2000
+        methods:
+          memoryvla: {policy: memoryvla}
+          reactive: {policy: reactive}
+          memoryvla_6250: {policy: memoryvla, steps: 6250, eval_every: 1250}   # 2.5x the decision frames seen
       imagination:           # MemoryVLA++ vs MemoryVLA on the moving-object tasks
         tasks: [InterceptMedium, ConveyorPickMid]
         methods:
@@ -97,6 +104,7 @@ presets:
     tables:
       main:
         tasks: [ShellGameTouch]
+        demo_episodes: 3     # a table's own demo count (the preset's is 5)
         methods:
           reactive: {policy: reactive}
           memoryvla_pp: {policy: memoryvla_pp}
@@ -108,7 +116,7 @@ presets:
           reactive: {policy: reactive}
           fusion_add: {policy: memoryvla, overrides: {memory: {fusion: add}}}
   gpu:                       # one GPU: the whole suite, longer training
-    demo_episodes: 200
+    demo_episodes: 2000      # per task: RememberColor3's colour match needs ~2,000 (diagnose_matching.py)
     image_size: 64
     eval_episodes: 100
     eval_envs: 20

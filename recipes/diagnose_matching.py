@@ -1,0 +1,136 @@
+"""How many episodes does RememberColor's colour match take to learn, memory aside?
+
+    python recipes/diagnose_matching.py                      # RememberColor3, 32 px
+    python recipes/diagnose_matching.py task=RememberColor5 image_size=64
+
+For each layout seed: the frame with the cue on view (the episode's first) and the frame
+where the choices appear (the first of phase 2), the arm held still. A small CNN reads
+the two frames stacked on channels and is trained, from scratch, to name the slot of the
+cued colour, on each of ``sizes`` training layouts for each of ``updates`` steps of
+``batch`` pairs; it is scored on ``test_episodes`` other layouts. The cue is handed to
+it, so this measures the comparison alone: a policy trained on fewer demos (or fewer
+decision frames) than the classifier needs cannot be expected to learn the task, with
+any memory. ``without_cue``: the largest size and updates again with the cue frame
+blanked (it should sit at chance). Writes ``out`` (JSON).
+"""
+
+from __future__ import annotations
+
+import time
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig
+from torch import Tensor, nn
+
+from envs.base import TaskEnv
+from envs.registry import task_class
+from envs.tasks.touch import RememberColor
+from mvla_rl.data.atomic import write_json
+
+TRAIN_SEED, TEST_SEED = 10_000_000, 20_000_000  # layout seeds: disjoint ranges, not demo seeds
+HOLD = np.zeros(7)
+
+
+def matching_pairs(task: str, seeds: range, image_size: int) -> tuple[Tensor, Tensor]:
+    """(frames uint8 [N, 6, H, W]: cue frame and choice frame stacked, target slot [N])."""
+    if not issubclass(task_class(task), RememberColor):
+        raise ValueError(f"{task} is not a RememberColor task (it has no cue / delay / choice phases)")
+    env = TaskEnv(task_class(task), image_size=image_size)
+    frames, targets = [], []
+    for seed in seeds:
+        obs, _ = env.reset(options={"episode_seed": seed})
+        cue = obs["image"]
+        while env.sim.task.phase < 2:
+            obs, *_ = env.step(HOLD)
+        frames.append(np.concatenate([cue, obs["image"]], -1))
+        targets.append(env.sim.task.target)
+    env.close()
+    return torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).contiguous(), torch.tensor(targets)
+
+
+def matcher(image_size: int, choices: int) -> nn.Module:
+    """Three 3x3 convolutions (two with stride 2) and a two-layer head: [N, 6, H, W] -> logits."""
+    side = image_size // 4
+    return nn.Sequential(
+        nn.Conv2d(6, 32, 3, padding=1),
+        nn.GELU(),
+        nn.Conv2d(32, 64, 3, padding=1, stride=2),
+        nn.GELU(),
+        nn.Conv2d(64, 64, 3, padding=1, stride=2),
+        nn.GELU(),
+        nn.Flatten(),
+        nn.Linear(64 * side * side, 128),
+        nn.GELU(),
+        nn.Linear(128, choices),
+    )
+
+
+def fit_and_score(
+    x: Tensor, y: Tensor, x_test: Tensor, y_test: Tensor, cfg: DictConfig, choices: int, updates: int
+) -> dict[str, float]:
+    """Train a fresh ``matcher`` on (x, y) for ``updates`` steps; its accuracy on the
+    training and the test pairs."""
+    torch.manual_seed(cfg.seed)
+    net = matcher(x.shape[-1], choices)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    x, x_test = x.float() / 255, x_test.float() / 255
+    for _ in range(updates):
+        j = torch.randint(0, len(x), (cfg.batch,))
+        loss = nn.functional.cross_entropy(net(x[j]), y[j])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        train_acc = (net(x).argmax(1) == y).float().mean().item()
+        test_acc = (net(x_test).argmax(1) == y_test).float().mean().item()
+    return {"train_accuracy": train_acc, "test_accuracy": test_acc}
+
+
+@hydra.main(config_path="configs", config_name="diagnose_matching", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    t0 = time.perf_counter()
+    sizes = sorted(int(n) for n in cfg.sizes)
+    updates = sorted(int(u) for u in cfg.updates)
+    choices = task_class(cfg.task).n_choices
+    x, y = matching_pairs(cfg.task, range(TRAIN_SEED, TRAIN_SEED + sizes[-1]), cfg.image_size)
+    x_test, y_test = matching_pairs(cfg.task, range(TEST_SEED, TEST_SEED + cfg.test_episodes), cfg.image_size)
+    majority = torch.bincount(y_test, minlength=choices).max().item() / len(y_test)
+    report = {
+        "task": cfg.task,
+        "image_size": cfg.image_size,
+        "test_episodes": cfg.test_episodes,
+        "batch": cfg.batch,
+        "chance": 1 / choices,
+        "test_majority": majority,
+        "fits": [],
+    }
+    for n in sizes:
+        for u in updates:
+            r = fit_and_score(x[:n], y[:n], x_test, y_test, cfg, choices, u)
+            report["fits"].append({"layouts": n, "updates": u} | r)
+            print(
+                f"{n:6d} layouts, {u:5d} updates: "
+                f"train {r['train_accuracy']:.1%}  test {r['test_accuracy']:.1%}",
+                flush=True,
+            )
+    if cfg.without_cue:
+        blank = x.clone()
+        blank[:, :3] = 0
+        blank_test = x_test.clone()
+        blank_test[:, :3] = 0
+        r = fit_and_score(blank, y, blank_test, y_test, cfg, choices, updates[-1])
+        report["without_cue"] = {"layouts": sizes[-1], "updates": updates[-1]} | r
+        print(
+            f"{sizes[-1]:6d} layouts, {updates[-1]:5d} updates, "
+            f"cue frame blanked: test {r['test_accuracy']:.1%}"
+        )
+    print(f"test majority {majority:.1%}, chance {1 / choices:.1%}")
+    report["seconds"] = time.perf_counter() - t0
+    write_json(cfg.out, report)
+    print(f"wrote {cfg.out}")
+
+
+if __name__ == "__main__":
+    main()

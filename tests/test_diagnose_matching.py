@@ -1,0 +1,63 @@
+"""recipes/diagnose_matching.py: its pairs show the cue and then the choices, and its
+classifier learns a comparison it can learn; end to end, the documented report."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+
+import torch
+from omegaconf import OmegaConf
+
+from envs.base import TaskSim
+from envs.registry import task_class
+from tests.recipe_runner import ROOT, run_recipe
+
+spec = importlib.util.spec_from_file_location("diagnose_matching", ROOT / "recipes/diagnose_matching.py")
+dm = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(dm)
+
+
+def test_pairs_hold_the_cue_then_the_choices_and_the_cued_slot():
+    x, y = dm.matching_pairs("RememberColor3", range(3), 32)
+    assert x.shape == (3, 6, 32, 32) and x.dtype == torch.uint8
+    for i, seed in enumerate(range(3)):
+        sim = TaskSim(task_class("RememberColor3"))
+        sim.reset(seed)
+        assert y[i] == sim.task.target
+    cue, choices = x[:, :3].float(), x[:, 3:].float()
+    assert ((cue - choices).abs().mean((1, 2, 3)) > 1).all()  # the scene changed: cue gone, cubes shown
+
+
+def test_matcher_learns_which_third_of_the_frame_matches_the_cue():
+    g = torch.Generator().manual_seed(0)
+    n = 256
+    x = torch.zeros(n, 6, 32, 32, dtype=torch.uint8)
+    y = torch.randint(0, 3, (n,), generator=g)
+    x[:, :3] = (torch.rand(n, 3, 1, 1, generator=g) * 255).to(torch.uint8)  # the cue: one colour
+    for k in range(3):  # three vertical bands: band y gets the cue's colour, the others random ones
+        band = (torch.rand(n, 3, 1, 1, generator=g) * 255).to(torch.uint8)
+        colour = torch.where((y == k)[:, None, None, None], x[:, :3, :1, :1], band)
+        x[:, 3:, :, 10 * k : 10 * k + 10] = colour
+    cfg = OmegaConf.create({"seed": 0, "lr": 1e-3, "weight_decay": 0.0, "batch": 64})
+    r = dm.fit_and_score(x[:200], y[:200], x[200:], y[200:], cfg, 3, updates=300)
+    assert r["train_accuracy"] > 0.9 and r["test_accuracy"] > 0.8
+
+
+def test_diagnose_matching_writes_its_report(tmp_path):
+    out = tmp_path / "m.json"
+    args = ["sizes=[4,8]", "test_episodes=6", "updates=[1,2]", "batch=4", f"out={out}"]
+    printed = run_recipe("diagnose_matching.py", args)
+    report = json.loads(out.read_text())
+    assert [(f["layouts"], f["updates"]) for f in report["fits"]] == [(4, 1), (4, 2), (8, 1), (8, 2)]
+    assert report["test_episodes"] == 6 and report["without_cue"]["layouts"] == 8
+    assert abs(report["chance"] - 1 / 3) < 1e-9 and 1 / 3 <= report["test_majority"] <= 1
+    for r in [*report["fits"], report["without_cue"]]:
+        hits = r["test_accuracy"] * 6  # a count of the 6 test layouts
+        assert 0 <= r["train_accuracy"] <= 1 and abs(hits - round(hits)) < 1e-5
+    assert "cue frame blanked" in printed
+
+
+def test_diagnose_matching_refuses_a_task_without_a_colour_cue(tmp_path):
+    err = run_recipe("diagnose_matching.py", ["task=ShellGameTouch", f"out={tmp_path}/m.json"], check=False)
+    assert "ShellGameTouch is not a RememberColor task" in err
