@@ -234,10 +234,10 @@ def main(cfg: DictConfig) -> None:
     if out_json.exists():
         old = json.loads(out_json.read_text())
         # a file without demo_episodes predates the key (its demos are the directory's, as now)
-        if old.get("preset") == cfg.preset and old.get("demo_episodes", episodes) == episodes:
+        was = old.get("demo_episodes", episodes)
+        if old.get("preset") == cfg.preset and was == episodes:
             results["methods"], results["commit"] = old["methods"], old["commit"]  # until a row trains
         elif old.get("preset") == cfg.preset:
-            was = old["demo_episodes"]
             print(f"{out_json}: its rows were trained on {was} demos per task, not {episodes}")
     base = OmegaConf.to_container(p.train, resolve=True)
     adapted = root / cfg.table / "world_model" / "checkpoint.pt"

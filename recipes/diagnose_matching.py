@@ -26,18 +26,20 @@ from torch import Tensor, nn
 
 from envs.base import TaskEnv
 from envs.registry import task_class
+from envs.robot import ACTION_DIM
 from envs.tasks.touch import RememberColor
 from mvla_rl.data.atomic import write_json
 
 TRAIN_SEED, TEST_SEED = 10_000_000, 20_000_000  # layout seeds: disjoint ranges, not demo seeds
-HOLD = np.zeros(7)
+HOLD = np.zeros(ACTION_DIM)  # the arm stays where it is
 
 
 def matching_pairs(task: str, seeds: range, image_size: int) -> tuple[Tensor, Tensor]:
     """(frames uint8 [N, 6, H, W]: cue frame and choice frame stacked, target slot [N])."""
-    if not issubclass(task_class(task), RememberColor):
+    cls = task_class(task)
+    if not issubclass(cls, RememberColor):
         raise ValueError(f"{task} is not a RememberColor task (it has no cue / delay / choice phases)")
-    env = TaskEnv(task_class(task), image_size=image_size)
+    env = TaskEnv(cls, image_size=image_size)
     frames, targets = [], []
     for seed in seeds:
         obs, _ = env.reset(options={"episode_seed": seed})
