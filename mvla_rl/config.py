@@ -23,6 +23,10 @@ class VisionConfig:
     siglip_width: int = 64
     depth: int = 2
     heads: int = 4
+    # patch | conv: a 3x3 convolution max-pooled per patch (encoders.vit.ConvStem), so a
+    # token says what is in its patch wherever it sits; matters for colour matching
+    stem: Literal["patch", "conv"] = "patch"
+    stem_channels: int = 16
     cameras: tuple[str, ...] = ("image",)  # keys under "observation"; one token set per view
     history: int = 1  # frames per camera: k > 1 reads the last k frames stacked on channels (CatFrames)
     dino_path: str | None = None

@@ -11,7 +11,13 @@ cued colour, on each of ``sizes`` training layouts for each of ``updates`` steps
 it, so this measures the comparison alone: a policy trained on fewer demos (or fewer
 decision frames) than the classifier needs cannot be expected to learn the task, with
 any memory. ``without_cue``: the largest size and updates again with the cue frame
-blanked (it should sit at chance). Writes ``out`` (JSON).
+blanked (it should sit at chance). ``net``: ``cnn`` (three convolutions and a head), or
+the policy's own ViT reading each frame, with its linear patch embedding
+(``vit_patch``) or its pooled-convolution stem (``vit_conv``; ``vision.stem``), and a
+transformer layer over both frames' tokens to compare them. Writes ``out`` (JSON).
+
+    python recipes/diagnose_matching.py net=vit_conv "sizes=[250,500,1000,2000]" \
+      "updates=[1000]" without_cue=false out=results/diagnose_matching_vit_conv.json
 """
 
 from __future__ import annotations
@@ -29,9 +35,11 @@ from envs.registry import task_class
 from envs.robot import ACTION_DIM
 from envs.tasks.touch import RememberColor
 from mvla_rl.data.atomic import write_json
+from mvla_rl.encoders.vit import PatchViT
 
 TRAIN_SEED, TEST_SEED = 10_000_000, 20_000_000  # layout seeds: disjoint ranges, not demo seeds
 HOLD = np.zeros(ACTION_DIM)  # the arm stays where it is
+NETS = ("cnn", "vit_patch", "vit_conv")
 
 
 def matching_pairs(task: str, seeds: range, image_size: int) -> tuple[Tensor, Tensor]:
@@ -52,8 +60,36 @@ def matching_pairs(task: str, seeds: range, image_size: int) -> tuple[Tensor, Te
     return torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).contiguous(), torch.tensor(targets)
 
 
-def matcher(image_size: int, choices: int) -> nn.Module:
-    """Three 3x3 convolutions (two with stride 2) and a two-layer head: [N, 6, H, W] -> logits."""
+class TokenMatcher(nn.Module):
+    """The policy's ViT (``PatchViT``, one layer) tokenises each frame; one transformer
+    layer over both frames' tokens (each frame with its own embedding) compares them;
+    a linear head reads the choice frame's tokens: [N, 6, H, W] -> logits [N, choices]."""
+
+    def __init__(self, image_size: int, choices: int, stem: str, width: int = 64, patch: int = 8):
+        super().__init__()
+        self.vit = PatchViT(image_size, patch, width, depth=1, heads=4, stem=stem)
+        self.frame = nn.Parameter(torch.randn(2, 1, width) * 0.02)
+        layer = nn.TransformerEncoderLayer(
+            width, 4, 4 * width, dropout=0.0, activation="gelu", batch_first=True, norm_first=True
+        )
+        self.joint = nn.TransformerEncoder(layer, 1, enable_nested_tensor=False)
+        n = self.vit.grid**2
+        self.head = nn.Sequential(nn.LayerNorm(n * width), nn.Linear(n * width, choices))
+
+    def forward(self, x: Tensor) -> Tensor:
+        b, _, h, w = x.shape
+        tokens = self.vit(x.reshape(b * 2, 3, h, w)).view(b, 2, -1, self.vit.width) + self.frame
+        joint = self.joint(tokens.flatten(1, 2)).view(tokens.shape)
+        return self.head(joint[:, 1].flatten(1))
+
+
+def matcher(image_size: int, choices: int, net: str = "cnn") -> nn.Module:
+    """``cnn``: three 3x3 convolutions (two with stride 2) and a two-layer head;
+    ``vit_patch`` / ``vit_conv``: a ``TokenMatcher`` with that stem. [N, 6, H, W] -> logits."""
+    if net not in NETS:
+        raise ValueError(f"unknown net {net!r}: use one of {NETS}")
+    if net != "cnn":
+        return TokenMatcher(image_size, choices, stem=net.removeprefix("vit_"))
     side = image_size // 4
     return nn.Sequential(
         nn.Conv2d(6, 32, 3, padding=1),
@@ -75,7 +111,7 @@ def fit_and_score(
     """Train a fresh ``matcher`` on (x, y) for ``updates`` steps; its accuracy on the
     training and the test pairs."""
     torch.manual_seed(cfg.seed)
-    net = matcher(x.shape[-1], choices)
+    net = matcher(x.shape[-1], choices, cfg.net)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     x, x_test = x.float() / 255, x_test.float() / 255
     for _ in range(updates):
@@ -93,6 +129,8 @@ def fit_and_score(
 @hydra.main(config_path="configs", config_name="diagnose_matching", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     t0 = time.perf_counter()
+    if cfg.net not in NETS:
+        raise ValueError(f"unknown net {cfg.net!r}: use one of {NETS}")
     sizes = sorted(int(n) for n in cfg.sizes)
     updates = sorted(int(u) for u in cfg.updates)
     choices = task_class(cfg.task).n_choices
@@ -101,6 +139,7 @@ def main(cfg: DictConfig) -> None:
     majority = torch.bincount(y_test, minlength=choices).max().item() / len(y_test)
     report = {
         "task": cfg.task,
+        "net": cfg.net,
         "image_size": cfg.image_size,
         "test_episodes": cfg.test_episodes,
         "batch": cfg.batch,

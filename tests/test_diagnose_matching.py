@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import json
 
+import pytest
 import torch
 from omegaconf import OmegaConf
 
@@ -29,19 +30,28 @@ def test_pairs_hold_the_cue_then_the_choices_and_the_cued_slot():
     assert ((cue - choices).abs().mean((1, 2, 3)) > 1).all()  # the scene changed: cue gone, cubes shown
 
 
-def test_matcher_learns_which_third_of_the_frame_matches_the_cue():
+@pytest.mark.parametrize("net", ["cnn", "vit_conv"])
+def test_matcher_learns_which_third_of_the_frame_matches_the_cue(net):
     g = torch.Generator().manual_seed(0)
     n = 256
-    x = torch.zeros(n, 6, 32, 32, dtype=torch.uint8)
+    palette = (torch.rand(9, 3, generator=g) * 255).to(torch.uint8)  # nine colours, as the task's
+    colours = torch.stack([torch.randperm(9, generator=g)[:3] for _ in range(n)])  # three per layout
     y = torch.randint(0, 3, (n,), generator=g)
-    x[:, :3] = (torch.rand(n, 3, 1, 1, generator=g) * 255).to(torch.uint8)  # the cue: one colour
-    for k in range(3):  # three vertical bands: band y gets the cue's colour, the others random ones
-        band = (torch.rand(n, 3, 1, 1, generator=g) * 255).to(torch.uint8)
-        colour = torch.where((y == k)[:, None, None, None], x[:, :3, :1, :1], band)
-        x[:, 3:, :, 10 * k : 10 * k + 10] = colour
-    cfg = OmegaConf.create({"seed": 0, "lr": 1e-3, "weight_decay": 0.0, "batch": 64})
+    x = torch.zeros(n, 6, 32, 32, dtype=torch.uint8)
+    x[:, :3] = palette[colours[torch.arange(n), y]][:, :, None, None]  # the cue: band y's colour
+    for k in range(3):  # three vertical bands
+        x[:, 3:, :, 10 * k : 10 * k + 10] = palette[colours[:, k]][:, :, None, None]
+    cfg = OmegaConf.create({"seed": 0, "lr": 1e-3, "weight_decay": 0.0, "batch": 64, "net": net})
     r = dm.fit_and_score(x[:200], y[:200], x[200:], y[200:], cfg, 3, updates=300)
     assert r["train_accuracy"] > 0.9 and r["test_accuracy"] > 0.8
+
+
+def test_the_vit_matchers_differ_only_in_their_stem_and_a_bad_net_is_refused():
+    patch, conv = dm.matcher(32, 3, "vit_patch"), dm.matcher(32, 3, "vit_conv")
+    assert patch.vit.patch.__class__.__name__ == "Conv2d" and conv.vit.patch.__class__.__name__ == "ConvStem"
+    assert dm.matcher(32, 3, "vit_conv")(torch.rand(2, 6, 32, 32)).shape == (2, 3)
+    with pytest.raises(ValueError, match="unknown net 'mlp'"):
+        dm.matcher(32, 3, "mlp")
 
 
 def test_diagnose_matching_writes_its_report(tmp_path):
@@ -50,7 +60,7 @@ def test_diagnose_matching_writes_its_report(tmp_path):
     printed = run_recipe("diagnose_matching.py", args)
     report = json.loads(out.read_text())
     assert [(f["layouts"], f["updates"]) for f in report["fits"]] == [(4, 1), (4, 2), (8, 1), (8, 2)]
-    assert report["test_episodes"] == 6 and report["without_cue"]["layouts"] == 8
+    assert report["net"] == "cnn" and report["test_episodes"] == 6 and report["without_cue"]["layouts"] == 8
     assert abs(report["chance"] - 1 / 3) < 1e-9 and 1 / 3 <= report["test_majority"] <= 1
     for r in [*report["fits"], report["without_cue"]]:
         hits = r["test_accuracy"] * 6  # a count of the 6 test layouts

@@ -2,19 +2,63 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 import torch
 from torch import Tensor, nn
 
+Stem = Literal["patch", "conv"]
+
+
+class ConvStem(nn.Module):
+    """Image [B, 3, H, W] -> [B, width, H/P, W/P]: a 3x3 convolution at full resolution,
+    max-pooled over each P x P patch, then a 1x1 projection to ``width``.
+
+    Why: the linear patch embedding sees a small object differently at each place inside
+    its patch, so two patches showing the same colour (a cue cube and its match) get
+    unrelated tokens until training aligns them. Pooling local features makes the token
+    say *what* is in the patch wherever it sits: a from-scratch classifier on this ViT,
+    matching RememberColor3's cue colour, gets 62% held out from 500 layouts with it and
+    36% with the linear embedding, 92% and 43% from 1,000 (``recipes/diagnose_matching.py
+    net=vit_conv`` / ``net=vit_patch``; README).
+    """
+
+    def __init__(self, patch_size: int, width: int, channels: int):
+        super().__init__()
+        self.local = nn.Sequential(nn.Conv2d(3, channels, 3, padding=1), nn.GELU())
+        self.pool = nn.MaxPool2d(patch_size)
+        self.project = nn.Conv2d(channels, width, 1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.project(self.pool(self.local(x)))
+
 
 class PatchViT(nn.Module):
-    """Image [B, 3, H, W] float in [0, 1] -> patch tokens [B, (H/P) * (W/P), width]."""
+    """Image [B, 3, H, W] float in [0, 1] -> patch tokens [B, (H/P) * (W/P), width].
 
-    def __init__(self, image_size: int, patch_size: int, width: int, depth: int, heads: int):
+    ``stem``: ``patch`` (the ViT's linear patch embedding) or ``conv`` (``ConvStem`` with
+    ``stem_channels`` local features)."""
+
+    def __init__(
+        self,
+        image_size: int,
+        patch_size: int,
+        width: int,
+        depth: int,
+        heads: int,
+        stem: Stem = "patch",
+        stem_channels: int = 16,
+    ):
         super().__init__()
         if image_size % patch_size:
             raise ValueError(f"image_size {image_size} is not a multiple of patch_size {patch_size}")
         self.grid = image_size // patch_size
-        self.patch = nn.Conv2d(3, width, patch_size, stride=patch_size)
+        if stem == "patch":
+            self.patch = nn.Conv2d(3, width, patch_size, stride=patch_size)
+        elif stem == "conv":
+            self.patch = ConvStem(patch_size, width, stem_channels)
+        else:
+            raise ValueError(f"unknown vision stem {stem!r}: use 'patch' or 'conv'")
         self.pos = nn.Parameter(torch.randn(1, self.grid * self.grid, width) * 0.02)
         layer = nn.TransformerEncoderLayer(
             width, heads, 4 * width, dropout=0.0, activation="gelu", batch_first=True, norm_first=True

@@ -26,16 +26,12 @@ class VisionLanguageCognition(nn.Module):
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
         v, pc, cc = cfg.vision, cfg.perception, cfg.cognition
-        self.dino = (
-            HFVision(v.dino_path, "dino")
-            if v.dino_path
-            else PatchViT(v.image_size, v.patch_size, v.dino_width, v.depth, v.heads)
-        )
-        self.siglip = (
-            HFVision(v.siglip_path, "siglip")
-            if v.siglip_path
-            else PatchViT(v.image_size, v.patch_size, v.siglip_width, v.depth, v.heads)
-        )
+
+        def vit(width: int) -> PatchViT:
+            return PatchViT(v.image_size, v.patch_size, width, v.depth, v.heads, v.stem, v.stem_channels)
+
+        self.dino = HFVision(v.dino_path, "dino") if v.dino_path else vit(v.dino_width)
+        self.siglip = HFVision(v.siglip_path, "siglip") if v.siglip_path else vit(v.siglip_width)
         self.grid = self.dino.grid
         raw = self.dino.width + self.siglip.width
         self.perception = SEBottleneck(raw, pc.hidden, pc.se_reduction, pc.width)

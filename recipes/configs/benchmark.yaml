@@ -70,6 +70,8 @@ presets:
           memoryvla_bptt: {policy: memoryvla, overrides: {memory: {backprop_writes: true}}}   # writes keep their gradient
           memoryvla_shared_qk: {policy: memoryvla, overrides: {memory: {shared_qk: true}}}   # retrieval by content from the start
           length4: {policy: memoryvla, overrides: {memory: {length: 4}}}   # the merge folds the delay frames together
+          memoryvla_conv_stem: {policy: memoryvla, overrides: {vision: {stem: conv}}}   # tokens say what, not where
+          reactive_conv_stem: {policy: reactive, overrides: {vision: {stem: conv}}}
       remember2k:            # table remember with 4x the demos: below ~2,000 the colour match itself is not
         tasks: [RememberColor3]   # learned, even with the cue frame given (recipes/diagnose_matching.py)
         demo_episodes: 2000
@@ -77,6 +79,7 @@ presets:
           memoryvla: {policy: memoryvla}
           reactive: {policy: reactive}
           memoryvla_6250: {policy: memoryvla, steps: 6250, eval_every: 1250}   # 2.5x the decision frames seen
+          memoryvla_conv_stem_6250: {policy: memoryvla, steps: 6250, eval_every: 1250, overrides: {vision: {stem: conv}}}
       imagination:           # MemoryVLA++ vs MemoryVLA on the moving-object tasks
         tasks: [InterceptMedium, ConveyorPickMid]
         methods:

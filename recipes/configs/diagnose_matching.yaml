@@ -13,6 +13,7 @@ batch: 64
 lr: 1e-3
 weight_decay: 0.05
 without_cue: true          # the largest size and updates again with the cue frame blanked
+net: cnn                   # cnn | vit_patch | vit_conv (the policy's ViT with that vision.stem)
 seed: 0
 out: results/diagnose_matching.json
 

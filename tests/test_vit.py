@@ -1,0 +1,56 @@
+"""The ViT's two stems: the linear patch embedding and the pooled convolution."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from mvla_rl import MemoryVLAPolicy
+from mvla_rl.encoders.vit import PatchViT
+from tests.policy_utils import tiny_config, tiny_policy
+
+
+def _cube_at(row: int, col: int, colour: tuple[float, float, float]) -> torch.Tensor:
+    """A grey 32 px frame with a 2 x 2 px cube of ``colour`` whose top-left pixel is (row, col)."""
+    image = torch.full((1, 3, 32, 32), 0.5)
+    image[0, :, row : row + 2, col : col + 2] = torch.tensor(colour)[:, None, None]
+    return image
+
+
+def _patch_tokens(vit: PatchViT, image: torch.Tensor) -> torch.Tensor:
+    """The stem's tokens [16, width] before the transformer (patch 8 on 32 px: a 4 x 4 grid)."""
+    return vit.patch(image * 2.0 - 1.0).flatten(2)[0].T
+
+
+def test_the_conv_stem_token_is_the_same_wherever_the_cube_sits_in_its_patch():
+    torch.manual_seed(0)
+    conv = PatchViT(32, 8, 16, 1, 2, stem="conv")
+    linear = PatchViT(32, 8, 16, 1, 2, stem="patch")
+    red, blue = (0.9, 0.1, 0.1), (0.1, 0.1, 0.9)
+    a, b, c = _cube_at(9, 9, red), _cube_at(13, 12, red), _cube_at(9, 9, blue)  # all in patch (1, 1)
+    with torch.no_grad():
+        ta, tb, tc = (_patch_tokens(conv, x)[5] for x in (a, b, c))
+        la, lb = (_patch_tokens(linear, x)[5] for x in (a, b))
+    assert torch.allclose(ta, tb, atol=1e-6)  # the same colour anywhere in the patch: the same token
+    assert (ta - tc).abs().max() > 1e-2  # another colour: another token
+    assert (la - lb).abs().max() > 1e-2  # the linear embedding tells the two places apart
+    with torch.no_grad():  # the other patches show only the table in all three frames
+        assert torch.allclose(_patch_tokens(conv, a)[0], _patch_tokens(conv, c)[0], atol=1e-6)
+
+
+def test_a_policy_with_the_conv_stem_acts_and_round_trips(tmp_path):
+    policy = tiny_policy(vision={"stem": "conv"})
+    assert policy.config.vision.stem == "conv"
+    images = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8)
+    p, c = policy.encoder([images], ["touch the red cube", "touch the blue cube"])
+    assert p.shape == (2, 16, 16) and c.shape == (2, 32)
+    policy.save_pretrained(tmp_path / "p")
+    loaded = MemoryVLAPolicy.from_pretrained(tmp_path / "p").eval()
+    assert loaded.config.vision.stem == "conv"
+    q, d = loaded.encoder([images], ["touch the red cube", "touch the blue cube"])
+    assert torch.equal(p, q) and torch.equal(c, d)
+
+
+def test_an_unknown_stem_is_a_clear_error():
+    with pytest.raises(ValueError, match="unknown vision stem 'pixel'"):
+        MemoryVLAPolicy(tiny_config(vision={"stem": "pixel"}))
