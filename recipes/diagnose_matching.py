@@ -17,7 +17,7 @@ the policy's own ViT reading each frame, with its linear patch embedding
 transformer layer over both frames' tokens to compare them. Writes ``out`` (JSON).
 
     python recipes/diagnose_matching.py net=vit_conv "sizes=[250,500,1000,2000]" \
-      "updates=[1000]" without_cue=false out=results/diagnose_matching_vit_conv.json
+      "updates=[200,400,1000]" without_cue=false out=results/diagnose_matching_vit_conv.json
 """
 
 from __future__ import annotations
