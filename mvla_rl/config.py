@@ -11,6 +11,8 @@ import dataclasses
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
+Stem = Literal["patch", "conv"]  # VisionConfig.stem: the from-scratch ViTs' patch embedding
+
 
 @dataclass
 class VisionConfig:
@@ -25,7 +27,7 @@ class VisionConfig:
     heads: int = 4
     # patch | conv: a 3x3 convolution max-pooled per patch (encoders.vit.ConvStem), so a
     # token says what is in its patch wherever it sits; matters for colour matching
-    stem: Literal["patch", "conv"] = "patch"
+    stem: Stem = "patch"
     stem_channels: int = 16
     cameras: tuple[str, ...] = ("image",)  # keys under "observation"; one token set per view
     history: int = 1  # frames per camera: k > 1 reads the last k frames stacked on channels (CatFrames)

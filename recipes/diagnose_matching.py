@@ -83,11 +83,15 @@ class TokenMatcher(nn.Module):
         return self.head(joint[:, 1].flatten(1))
 
 
-def matcher(image_size: int, choices: int, net: str = "cnn") -> nn.Module:
-    """``cnn``: three 3x3 convolutions (two with stride 2) and a two-layer head;
-    ``vit_patch`` / ``vit_conv``: a ``TokenMatcher`` with that stem. [N, 6, H, W] -> logits."""
+def check_net(net: str) -> None:
     if net not in NETS:
         raise ValueError(f"unknown net {net!r}: use one of {NETS}")
+
+
+def matcher(image_size: int, choices: int, net: str) -> nn.Module:
+    """``cnn``: three 3x3 convolutions (two with stride 2) and a two-layer head;
+    ``vit_patch`` / ``vit_conv``: a ``TokenMatcher`` with that stem. [N, 6, H, W] -> logits."""
+    check_net(net)
     if net != "cnn":
         return TokenMatcher(image_size, choices, stem=net.removeprefix("vit_"))
     side = image_size // 4
@@ -129,8 +133,7 @@ def fit_and_score(
 @hydra.main(config_path="configs", config_name="diagnose_matching", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     t0 = time.perf_counter()
-    if cfg.net not in NETS:
-        raise ValueError(f"unknown net {cfg.net!r}: use one of {NETS}")
+    check_net(cfg.net)  # before the rendering
     sizes = sorted(int(n) for n in cfg.sizes)
     updates = sorted(int(u) for u in cfg.updates)
     choices = task_class(cfg.task).n_choices

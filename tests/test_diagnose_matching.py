@@ -12,6 +12,7 @@ from omegaconf import OmegaConf
 
 from envs.base import TaskSim
 from envs.registry import task_class
+from mvla_rl.encoders.vit import ConvStem
 from tests.recipe_runner import ROOT, run_recipe
 
 spec = importlib.util.spec_from_file_location("diagnose_matching", ROOT / "recipes/diagnose_matching.py")
@@ -48,8 +49,8 @@ def test_matcher_learns_which_third_of_the_frame_matches_the_cue(net):
 
 def test_the_vit_matchers_differ_only_in_their_stem_and_a_bad_net_is_refused():
     patch, conv = dm.matcher(32, 3, "vit_patch"), dm.matcher(32, 3, "vit_conv")
-    assert patch.vit.patch.__class__.__name__ == "Conv2d" and conv.vit.patch.__class__.__name__ == "ConvStem"
-    assert dm.matcher(32, 3, "vit_conv")(torch.rand(2, 6, 32, 32)).shape == (2, 3)
+    assert type(patch.vit.patch) is torch.nn.Conv2d and isinstance(conv.vit.patch, ConvStem)
+    assert conv(torch.rand(2, 6, 32, 32)).shape == (2, 3)
     with pytest.raises(ValueError, match="unknown net 'mlp'"):
         dm.matcher(32, 3, "mlp")
 

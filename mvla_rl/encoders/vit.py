@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import get_args
 
 import torch
 from torch import Tensor, nn
 
-Stem = Literal["patch", "conv"]
+from mvla_rl.config import Stem
 
 
 class ConvStem(nn.Module):
@@ -58,7 +58,7 @@ class PatchViT(nn.Module):
         elif stem == "conv":
             self.patch = ConvStem(patch_size, width, stem_channels)
         else:
-            raise ValueError(f"unknown vision stem {stem!r}: use 'patch' or 'conv'")
+            raise ValueError(f"unknown vision stem {stem!r}: use one of {get_args(Stem)}")
         self.pos = nn.Parameter(torch.randn(1, self.grid * self.grid, width) * 0.02)
         layer = nn.TransformerEncoderLayer(
             width, heads, 4 * width, dropout=0.0, activation="gelu", batch_first=True, norm_first=True
