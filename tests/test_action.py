@@ -62,6 +62,27 @@ def test_only_the_perception_output_projection_starts_at_zero_and_the_branch_lea
     assert attn.k_proj_weight.grad.abs().sum() > 0  # gradient reaches the branch's inputs
 
 
+def test_chunks_sharing_a_perceptual_row_attend_to_it_as_if_each_had_its_own_copy():
+    """R consecutive chunks per perceptual row (the training repeats, CFG's pair) query
+    its tokens together: the output and the gradients are those of repeating the row."""
+    expert = _expert()
+    _randomise(expert)
+    dit = expert.model
+    x, tau = torch.randn(6, 4, 7), torch.tensor([5, 50, 99, 7, 20, 80])
+    c, p = torch.randn(6, 16), torch.randn(2, 6, 8, requires_grad=True)
+    shared = dit(x, tau, c, p)
+    repeated = dit(x, tau, c, p.repeat_interleave(3, 0))
+    torch.testing.assert_close(shared, repeated, rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(shared[:3], dit(x[:3], tau[:3], c[:3], p[1:]))  # the row matters
+    w = torch.randn_like(shared)
+    g_shared = torch.autograd.grad((shared * w).sum(), [p, *dit.parameters()])
+    g_repeated = torch.autograd.grad((repeated * w).sum(), [p, *dit.parameters()])
+    for a, b in zip(g_shared, g_repeated, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="5 chunks for 2 perceptual rows"):
+        dit(x[:5], tau[:5], c[:5], p)
+
+
 def test_padded_chunk_steps_do_not_count():
     expert = _expert(cfg_dropout=0.0)
     p, c, a = torch.randn(2, 6, 8), torch.randn(2, 16), torch.zeros(2, 4, 7)

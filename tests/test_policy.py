@@ -283,3 +283,29 @@ def test_a_frame_stack_reads_every_frames_perceptual_tokens_and_the_newest_frame
     p2, c2 = policy.encode(obs(older, texts, [True] * 2))
     torch.testing.assert_close(c2, c, rtol=1e-5, atol=1e-5)
     assert not torch.allclose(p2, p)
+
+
+def test_a_frame_stack_encodes_each_distinct_frame_once_with_the_same_tokens_and_gradients():
+    """Sliding-window rows (row t holds frames t-k+1..t, as in training) share frames: the
+    towers run on the distinct ones only, and p, c and the gradients equal those of
+    encoding every frame."""
+    k = 4
+    policy = tiny_policy(with_memory=False, vision={"history": k})
+    episode = _images(2, b=6)  # six frames of one episode
+    rows = torch.arange(6)[:, None] + torch.arange(-k + 1, 1)
+    frames = episode[rows.clamp(min=0)].flatten(0, 1)  # [6 * k, 3, H, W], the first frame repeated
+    texts = ["touch the red cup"] * 6
+    seen = []
+    hook = policy.encoder.dino.register_forward_hook(lambda m, i, o: seen.append(i[0].shape[0]))
+    p, c = policy.encoder([frames], texts, frames=k)
+    hook.remove()
+    assert seen == [6]
+    p_every, _ = policy.encoder([frames], [t for t in texts for _ in range(k)])
+    _, c_newest = policy.encoder([episode], texts)
+    torch.testing.assert_close(p, p_every, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(c, c_newest, rtol=1e-5, atol=1e-5)
+    weights = torch.randn_like(p)
+    grad = torch.autograd.grad((p * weights).sum(), policy.encoder.dino.parameters())
+    grad_every = torch.autograd.grad((p_every * weights).sum(), policy.encoder.dino.parameters())
+    for a, b in zip(grad, grad_every, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)

@@ -63,11 +63,10 @@ class DiffusionActionExpert(nn.Module):
         validation loss, or data-parallel runs compared with one process). ``weight [B]``:
         per-sample weights, the loss their weighted mean over unpadded steps."""
         r = self.cfg.repeat
-        p, c, a = (
-            perceptual.repeat_interleave(r, 0),
+        c, a = (
             cognitive.repeat_interleave(r, 0),
             actions.repeat_interleave(r, 0),
-        )
+        )  # row b's r draws at b r + i
         drop = torch.rand(c.shape[0], 1, device=c.device) < self.cfg.cfg_dropout
         c = torch.where(drop, self.null_cognitive.expand_as(c), c)
         noise = torch.randn_like(a) if noise is None else noise.reshape(a.shape)
@@ -76,7 +75,7 @@ class DiffusionActionExpert(nn.Module):
             if tau is None
             else tau.reshape(-1)
         )
-        out = self.model(self.train_scheduler.add_noise(a, noise, tau), tau, c, p)
+        out = self.model(self.train_scheduler.add_noise(a, noise, tau), tau, c, perceptual)
         target = noise if self.cfg.prediction == "epsilon" else a
         err = F.mse_loss(out, target, reduction="none").mean(-1)
         keep = torch.ones_like(err) if pad is None else (~pad.repeat_interleave(r, 0)).float()
@@ -88,17 +87,18 @@ class DiffusionActionExpert(nn.Module):
         self, noisy: Tensor, tau: Tensor, perceptual: Tensor, cognitive: Tensor, scale: float
     ) -> Tensor:
         """Guided prediction (noise or clean chunk): ``u + scale (c - u)`` in one doubled
-        batch; no doubling at scale <= 1."""
+        batch (each row's pair consecutive, reading its perceptual tokens once); no
+        doubling at scale <= 1."""
         if scale <= 1.0:
             return self.model(noisy, tau, cognitive, perceptual)
         null = self.null_cognitive.expand_as(cognitive)
-        eps = self.model(
-            torch.cat([noisy, noisy]),
-            torch.cat([tau, tau]),
-            torch.cat([cognitive, null]),
-            torch.cat([perceptual, perceptual]),
-        )
-        cond, uncond = eps.chunk(2)
+
+        def pairs(a: Tensor, b: Tensor) -> Tensor:
+            return torch.stack([a, b], 1).flatten(0, 1)
+
+        eps = self.model(pairs(noisy, noisy), pairs(tau, tau), pairs(cognitive, null), perceptual)
+        eps = eps.view(-1, 2, *eps.shape[1:])
+        cond, uncond = eps[:, 0], eps[:, 1]
         return uncond + scale * (cond - uncond)
 
     @torch.no_grad()

@@ -49,14 +49,20 @@ class DiTBlock(nn.Module):
         h = norm(self.norm1, x, 0)
         x = x + self.cognition_attn(h, h, h, need_weights=False)[0]
         cond, actions = x[:, :1], x[:, 1:]
-        q = norm(self.norm2, actions, 1)
-        actions = actions + self.perception_attn(q, perceptual, perceptual, need_weights=False)[0]
+        q = norm(self.norm2, actions, 1)  # [B R, T, w] -> each perceptual row's R chunks as one query set
+        q = q.reshape(perceptual.shape[0], -1, q.shape[-1])
+        attended = self.perception_attn(q, perceptual, perceptual, need_weights=False)[0]
+        actions = actions + attended.reshape(actions.shape)
         x = torch.cat([cond, actions], 1)
         return x + self.mlp(norm(self.norm3, x, 2))
 
 
 class DiT(nn.Module):
-    """``forward(noisy [B, T, A], tau [B], cognitive [B, d_c], perceptual [B, N, d_p]) -> eps [B, T, A]``."""
+    """``forward(noisy [B R, T, A], tau [B R], cognitive [B R, d_c], perceptual [B, N, d_p])
+    -> eps [B R, T, A]``: R >= 1 consecutive chunks per perceptual row (the training
+    repeats, CFG's conditional and unconditional pair). Their action tokens query that
+    row's perceptual tokens together, so the keys and values are projected once per row,
+    not once per chunk (the same attention: queries do not interact)."""
 
     def __init__(
         self,
@@ -85,6 +91,11 @@ class DiT(nn.Module):
         nn.init.zeros_(self.out.bias)
 
     def forward(self, noisy: Tensor, tau: Tensor, cognitive: Tensor, perceptual: Tensor) -> Tensor:
+        if noisy.shape[0] % perceptual.shape[0]:
+            raise ValueError(
+                f"{noisy.shape[0]} chunks for {perceptual.shape[0]} perceptual rows: "
+                "each row needs the same number of consecutive chunks"
+            )
         cond = self.time(sinusoidal(tau, self.width)) + self.cond_in(cognitive)
         x = torch.cat([cond[:, None], self.action_in(noisy)], 1) + self.pos[:, : noisy.shape[1] + 1]
         for block in self.blocks:

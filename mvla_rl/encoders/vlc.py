@@ -62,14 +62,28 @@ class VisionLanguageCognition(nn.Module):
         """``frames`` > 1: each camera batch holds that many consecutive frames per row
         ([B * frames, 3, H, W], oldest first; a frame stack): p for every frame
         [B * frames, ...], c [B, d_c] of the newest only, so the LM (most of the encoder's
-        arithmetic) runs once per row, not once per frame. ``instructions``: B strings."""
-        raws = [self._raw(img) for img in images]
-        p = torch.cat([self.perception(r, self.grid) for r in raws], 1)
-        if frames > 1:
-            raws = [r.view(-1, frames, *r.shape[1:])[:, -1] for r in raws]
+        arithmetic) runs once per row, not once per frame, and the towers once per
+        distinct frame (see ``_distinct``). ``instructions``: B strings."""
+        if frames == 1:
+            raws = [self._raw(img) for img in images]
+            p = torch.cat([self.perception(r, self.grid) for r in raws], 1)
+        else:
+            encoded = [self._distinct(img) for img in images]
+            p = torch.cat([e[0] for e in encoded], 1)
+            raws = [e[1].view(-1, frames, *e[1].shape[1:])[:, -1] for e in encoded]
         visual = torch.cat([_resize_grid(r, self.pool) if self.pool != self.grid else r for r in raws], 1)
         c = self.cognition(visual, [self.prompt.format(instruction=s) for s in instructions])
         return p, c
+
+    def _distinct(self, image: Tensor) -> tuple[Tensor, Tensor]:
+        """(p, raw tokens) of every frame of ``image`` [N, 3, H, W], each distinct frame
+        encoded once. The rows of a frame stack share most of their frames (in a training
+        window row t holds frames t-k+1..t; at reset all k are the first), so a batch of
+        B * k frames holds about B + k distinct ones. Exact: the towers and the bottleneck
+        read each frame alone (no batch statistics)."""
+        distinct, inverse = torch.unique(image.flatten(1), dim=0, return_inverse=True)
+        raw = self._raw(distinct.view(-1, *image.shape[1:]))
+        return self.perception(raw, self.grid)[inverse], raw[inverse]
 
 
 def _resize_grid(tokens: Tensor, grid: int) -> Tensor:

@@ -1,0 +1,157 @@
+"""A training step's cost, with and without this code's two savings, side by side.
+
+    python recipes/bench_train_step.py [policy=framestack8 out=results/bench_train_step.json]
+
+The benchmark's training batch (``batch`` rows of ``window`` frames in time order, each
+frame with its last k frames for a frame stack: ``BatchBuilder``'s sliding windows over
+an episode) through ``policy.loss`` and backward, for four copies of one policy (same
+weights, same batch, same diffusion draws):
+- ``current``: the code as it is;
+- ``every_frame``: the vision towers run on every frame of every stack, not once per
+  distinct frame (``VisionLanguageCognition._distinct``; frame stacks only);
+- ``per_chunk_keys``: the DiT's perception attention given each training repeat's own
+  copy of the perceptual tokens, so their keys and values are projected once per chunk,
+  not once per frame (``DiT``);
+- ``before``: both, the code before the two savings.
+Rounds alternate between the copies; the median is kept. Writes JSON.
+"""
+
+from __future__ import annotations
+
+import copy
+import statistics
+import time
+import types
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import NonTensorStack, TensorDict
+from torch import Tensor
+
+from mvla_rl import MemoryVLAPolicy
+from mvla_rl.action.dit import DiT
+from mvla_rl.data.atomic import write_json
+from mvla_rl.data.sampling import GroupSampler, history_indices
+from mvla_rl.encoders.vlc import VisionLanguageCognition
+from mvla_rl.training.imitation import policy_config
+
+
+def every_frame(self: VisionLanguageCognition, image: Tensor) -> tuple[Tensor, Tensor]:
+    """The reference: the towers and the bottleneck on every frame of ``image``."""
+    raw = self._raw(image)
+    return self.perception(raw, self.grid), raw
+
+
+def per_chunk_keys(dit: DiT) -> None:
+    """The reference: every chunk gets its own copy of its perceptual row."""
+    forward = dit.forward
+
+    def repeated(noisy: Tensor, tau: Tensor, cognitive: Tensor, perceptual: Tensor) -> Tensor:
+        return forward(
+            noisy, tau, cognitive, perceptual.repeat_interleave(noisy.shape[0] // perceptual.shape[0], 0)
+        )
+
+    dit.forward = repeated
+
+
+def variants(policy: MemoryVLAPolicy) -> dict[str, MemoryVLAPolicy]:
+    """``policy`` and its copies with one or both savings undone (see the module doc)."""
+    out = {"current": policy}
+    stack = policy.config.vision.history > 1
+    for name, towers, keys in (
+        ("every_frame", True, False),
+        ("per_chunk_keys", False, True),
+        ("before", True, True),
+    ):
+        if towers and not stack:
+            continue
+        copy_ = copy.deepcopy(policy)
+        if towers:
+            copy_.encoder._distinct = types.MethodType(every_frame, copy_.encoder)
+        if keys:
+            per_chunk_keys(copy_.expert.model)
+        out[name] = copy_
+    return out
+
+
+def training_batch(cfg: DictConfig, policy: MemoryVLAPolicy) -> TensorDict:
+    """A batch as the benchmark trains on: ``GroupSampler``'s ``cfg.batch`` groups of
+    ``cfg.window`` time-sorted frames, over ``cfg.episodes`` episodes of random frames
+    with lengths drawn from ``cfg.episode_lengths`` ([lo, hi]), each frame stacked with
+    its last k as ``BatchBuilder`` does."""
+    n, k = policy.config.vision.image_size, policy.config.vision.history
+    b, t = cfg.batch, cfg.window
+    g = torch.Generator().manual_seed(0)
+    lo, hi = cfg.episode_lengths
+    lengths = torch.randint(lo, hi + 1, (cfg.episodes,), generator=g)
+    episode = torch.arange(cfg.episodes).repeat_interleave(lengths)
+    images = torch.randint(0, 256, (episode.shape[0], 3, n, n), dtype=torch.uint8, generator=g)
+    idx, is_init = GroupSampler(episode, b, t).sample()
+    stacks = images[history_indices(episode, k)[idx]].flatten(2, 3)  # [B, T, 3k, H, W]
+    a = policy.config.action
+    td = TensorDict(
+        {
+            "observation": {"image": stacks, "state": torch.rand(b, t, policy.config.proprio.dim)},
+            "is_init": is_init[..., None],
+            ("vla_action", "chunk"): torch.rand(b, t, a.chunk, a.action_dim, generator=g) * 2 - 1,
+        },
+        batch_size=[b, t],
+    )
+    td.set("language_instruction", NonTensorStack.from_list([["touch the red cube"] * t] * b))
+    return td
+
+
+def step(policy: MemoryVLAPolicy, batch: TensorDict) -> float:
+    """Loss and backward; the same diffusion draws for every copy. Returns the loss."""
+    torch.manual_seed(0)
+    loss, _ = policy.loss(batch)
+    policy.zero_grad(set_to_none=True)
+    loss.backward()
+    return loss.item()
+
+
+@hydra.main(config_path="configs", config_name="bench_train_step", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    torch.set_num_threads(cfg.threads)
+    overrides = OmegaConf.to_container(cfg.overrides, resolve=True)
+    overrides["vision"] = {**overrides.get("vision", {}), "image_size": cfg.image_size}
+    policies = variants(MemoryVLAPolicy(policy_config(cfg.policy, overrides)).train())
+    batch = training_batch(cfg, policies["current"])
+    rounds: dict[str, list[float]] = {name: [] for name in policies}
+    losses = {name: step(policy, batch) for name, policy in policies.items()}  # warm-up; all the same
+    for _ in range(cfg.repeats):
+        for name, policy in policies.items():
+            start = time.perf_counter()
+            for _ in range(cfg.steps):
+                step(policy, batch)
+            rounds[name].append((time.perf_counter() - start) / cfg.steps)
+    s = {name: statistics.median(v) for name, v in rounds.items()}
+    frames = batch["observation", "image"].reshape(-1, 3, *batch["observation", "image"].shape[-2:])
+    results = {
+        "policy": cfg.policy,
+        "image_size": cfg.image_size,
+        "threads": cfg.threads,
+        "batch": cfg.batch,
+        "window": cfg.window,
+        "episode_lengths": list(cfg.episode_lengths),
+        "frames_in_batch": frames.shape[0],
+        "distinct_frames": int(torch.unique(frames.flatten(1), dim=0).shape[0]),
+        "step_s": s,
+        "rounds_s": rounds,
+        "over_current": {name: v / s["current"] for name, v in s.items()},
+        "loss": losses,
+    }
+    print(
+        f"{cfg.policy} training step ({cfg.batch} x {cfg.window} rows, {results['frames_in_batch']} frames, "
+        f"{results['distinct_frames']} distinct): "
+        + " | ".join(f"{name} {v:.3f} s ({results['over_current'][name]:.2f}x)" for name, v in s.items()),
+        flush=True,
+    )
+    write_json(Path(cfg.out), results)
+    print(f"wrote {cfg.out}")
+
+
+if __name__ == "__main__":
+    main()

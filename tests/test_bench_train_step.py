@@ -1,0 +1,24 @@
+"""The training-step benchmark compares the same computation with and without the savings."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from tests.recipe_runner import run_recipe
+
+
+@pytest.mark.parametrize(("policy", "variants"), [("framestack4", 4), ("reactive", 2)])
+def test_every_variant_computes_the_same_loss(tmp_path, policy, variants):
+    out = tmp_path / "step.json"
+    run_recipe(
+        "bench_train_step.py",
+        [f"policy={policy}", "batch=2", "window=3", "episodes=4", "steps=1", "repeats=1", f"out={out}"],
+    )
+    result = json.loads(out.read_text())
+    assert len(result["loss"]) == variants == len(result["step_s"])
+    assert max(result["loss"].values()) - min(result["loss"].values()) < 1e-5
+    assert result["frames_in_batch"] == 2 * 3 * (4 if policy == "framestack4" else 1)
+    if policy == "framestack4":  # the windows' stacks share frames
+        assert result["distinct_frames"] < result["frames_in_batch"]
