@@ -38,10 +38,10 @@ from mvla_rl.encoders.vlc import VisionLanguageCognition
 from mvla_rl.training.imitation import policy_config
 
 
-def every_frame(self: VisionLanguageCognition, image: Tensor) -> tuple[Tensor, Tensor]:
+def every_frame(self: VisionLanguageCognition, image: Tensor, frames: int) -> tuple[Tensor, Tensor]:
     """The reference: the towers and the bottleneck on every frame of ``image``."""
     raw = self._raw(image)
-    return self.perception(raw, self.grid), raw
+    return self.perception(raw, self.grid), raw.view(-1, frames, *raw.shape[1:])[:, -1]
 
 
 def per_chunk_keys(dit: DiT) -> None:

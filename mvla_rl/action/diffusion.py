@@ -63,10 +63,8 @@ class DiffusionActionExpert(nn.Module):
         validation loss, or data-parallel runs compared with one process). ``weight [B]``:
         per-sample weights, the loss their weighted mean over unpadded steps."""
         r = self.cfg.repeat
-        c, a = (
-            cognitive.repeat_interleave(r, 0),
-            actions.repeat_interleave(r, 0),
-        )  # row b's r draws at b r + i
+        # row b's r draws at rows b r .. b r + r - 1, all reading perceptual[b] (see DiT)
+        c, a = cognitive.repeat_interleave(r, 0), actions.repeat_interleave(r, 0)
         drop = torch.rand(c.shape[0], 1, device=c.device) < self.cfg.cfg_dropout
         c = torch.where(drop, self.null_cognitive.expand_as(c), c)
         noise = torch.randn_like(a) if noise is None else noise.reshape(a.shape)
@@ -92,13 +90,9 @@ class DiffusionActionExpert(nn.Module):
         if scale <= 1.0:
             return self.model(noisy, tau, cognitive, perceptual)
         null = self.null_cognitive.expand_as(cognitive)
-
-        def pairs(a: Tensor, b: Tensor) -> Tensor:
-            return torch.stack([a, b], 1).flatten(0, 1)
-
-        eps = self.model(pairs(noisy, noisy), pairs(tau, tau), pairs(cognitive, null), perceptual)
-        eps = eps.view(-1, 2, *eps.shape[1:])
-        cond, uncond = eps[:, 0], eps[:, 1]
+        pairs = torch.stack([cognitive, null], 1).flatten(0, 1)  # row b's pair at rows 2b, 2b + 1
+        eps = self.model(noisy.repeat_interleave(2, 0), tau.repeat_interleave(2), pairs, perceptual)
+        cond, uncond = eps.view(-1, 2, *eps.shape[1:]).unbind(1)
         return uncond + scale * (cond - uncond)
 
     @torch.no_grad()

@@ -68,22 +68,22 @@ class VisionLanguageCognition(nn.Module):
             raws = [self._raw(img) for img in images]
             p = torch.cat([self.perception(r, self.grid) for r in raws], 1)
         else:
-            encoded = [self._distinct(img) for img in images]
-            p = torch.cat([e[0] for e in encoded], 1)
-            raws = [e[1].view(-1, frames, *e[1].shape[1:])[:, -1] for e in encoded]
+            ps, raws = zip(*(self._distinct(img, frames) for img in images), strict=True)
+            p = torch.cat(ps, 1)
         visual = torch.cat([_resize_grid(r, self.pool) if self.pool != self.grid else r for r in raws], 1)
         c = self.cognition(visual, [self.prompt.format(instruction=s) for s in instructions])
         return p, c
 
-    def _distinct(self, image: Tensor) -> tuple[Tensor, Tensor]:
-        """(p, raw tokens) of every frame of ``image`` [N, 3, H, W], each distinct frame
-        encoded once. The rows of a frame stack share most of their frames (in a training
-        window row t holds frames t-k+1..t; at reset all k are the first), so a batch of
-        B * k frames holds about B + k distinct ones. Exact: the towers and the bottleneck
-        read each frame alone (no batch statistics)."""
+    def _distinct(self, image: Tensor, frames: int) -> tuple[Tensor, Tensor]:
+        """p of every frame of a stacked camera batch ``image`` [B * frames, 3, H, W] and the
+        raw tokens of each row's newest frame (for the LM), each distinct frame encoded
+        once. The rows of a frame stack share most of their frames (in a training window
+        row t holds frames t-k+1..t; at reset all k are the first), so a batch of B * k
+        frames holds about B + k distinct ones. Exact: the towers and the bottleneck read
+        each frame alone (no batch statistics)."""
         distinct, inverse = torch.unique(image.flatten(1), dim=0, return_inverse=True)
         raw = self._raw(distinct.view(-1, *image.shape[1:]))
-        return self.perception(raw, self.grid)[inverse], raw[inverse]
+        return self.perception(raw, self.grid)[inverse], raw[inverse.view(-1, frames)[:, -1]]
 
 
 def _resize_grid(tokens: Tensor, grid: int) -> Tensor:
