@@ -72,6 +72,7 @@ presets:
           length4: {policy: memoryvla, overrides: {memory: {length: 4}}}   # the merge folds the delay frames together
           memoryvla_conv_stem: {policy: memoryvla, overrides: {vision: {stem: conv}}}   # tokens say what, not where
           reactive_conv_stem: {policy: reactive, overrides: {vision: {stem: conv}}}
+          framestack8_conv_stem: {policy: framestack8, overrides: {vision: {stem: conv}}}   # the cue in view: is the match learned?
       remember2k:            # table remember with 4x the demos: below ~2,000 the colour match itself is not
         tasks: [RememberColor3]   # learned, even with the cue frame given (recipes/diagnose_matching.py)
         demo_episodes: 2000
