@@ -27,10 +27,11 @@ def test_cfg_scale_one_is_the_conditional_prediction_in_one_batch():
     x, tau = torch.randn(3, 4, 7), torch.tensor([5, 50, 99])
     p, c = torch.randn(3, 6, 8), torch.randn(3, 16)
     batches = []
-    hook = expert.model.register_forward_hook(lambda m, args, out: batches.append(args[0].shape[0]))
-    cond = expert.predict(x, tau, p, c, scale=1.0)
+    hook = expert.model.blocks[0].register_forward_hook(lambda m, args, out: batches.append(args[0].shape[0]))
+    kv = expert.model.perceptual_kv(p)
+    cond = expert.predict(x, tau, kv, c, scale=1.0)
     torch.testing.assert_close(cond, expert.model(x, tau, c, p))
-    guided = expert.predict(x, tau, p, c, scale=1.5)
+    guided = expert.predict(x, tau, kv, c, scale=1.5)
     uncond = expert.model(x, tau, expert.null_cognitive.expand_as(c), p)
     torch.testing.assert_close(guided, uncond + 1.5 * (cond - uncond))
     hook.remove()
@@ -81,6 +82,30 @@ def test_chunks_sharing_a_perceptual_row_attend_to_it_as_if_each_had_its_own_cop
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="5 chunks for 2 perceptual rows"):
         dit(x[:5], tau[:5], c[:5], p)
+
+
+def test_perception_from_projected_keys_is_multihead_attention_and_sampling_projects_them_once():
+    """``DiT.perceptual_kv`` + the blocks' attention is ``nn.MultiheadAttention`` on the
+    same weights (checkpoints load unchanged), packed or not; DDIM projects the keys
+    and values once per chain, not once per step."""
+    for width, perceptual_width in ((32, 8), (32, 32)):  # separate and packed in-projections
+        torch.manual_seed(0)
+        cfg = ActionConfig(width=width, depth=2, heads=4, chunk=4)
+        expert = DiffusionActionExpert(cfg, 16, perceptual_width)
+        _randomise(expert)
+        block = expert.model.blocks[1]
+        assert (block.perception_attn.in_proj_weight is None) == (width != perceptual_width)
+        q, p = torch.randn(3, 8, width), torch.randn(3, 6, perceptual_width)
+        reference = block.perception_attn(q, p, p, need_weights=False)[0]
+        ours = block._perceive(q, block.perceptual_kv(p))
+        torch.testing.assert_close(ours, reference, rtol=1e-5, atol=1e-6)
+    steps, projections = [], []
+    hook = block.register_forward_hook(lambda m, args, out: steps.append(1))
+    project = block.perceptual_kv
+    block.perceptual_kv = lambda perceptual: projections.append(1) or project(perceptual)
+    expert.sample(p, torch.randn(3, 16), torch.Generator().manual_seed(0), steps=5)
+    hook.remove()
+    assert len(steps) == 5 and len(projections) == 1
 
 
 def test_padded_chunk_steps_do_not_count():
@@ -187,7 +212,7 @@ def test_sample_prediction_regresses_the_clean_chunk_and_ddim_returns_it():
     expected = (expert.model(noisy, tau[:, 0], c, p) - a).pow(2).mean()
     torch.testing.assert_close(expert.loss(p, c, a, noise=noise, tau=tau), expected)
     target = torch.rand(2, 4, 7) * 1.6 - 0.8  # a DiT that always predicts this chunk ...
-    expert.model.forward = lambda noisy, tau, cognitive, perceptual: target
+    expert.model.denoise = lambda noisy, tau, cognitive, kv: target
     sampled = expert.sample(p, c, torch.Generator().manual_seed(0))
     torch.testing.assert_close(sampled, target)  # ... is sampled
     with pytest.raises(ValueError, match="unknown prediction"):

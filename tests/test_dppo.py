@@ -46,7 +46,8 @@ def test_chain_log_prob_is_exact_and_recomputes_to_the_sampled_value():
     # the Gaussian density by hand, for the first fine-tuned step
     from mvla_rl.rl.dppo import _mean, _timesteps
 
-    mean = _mean(policy.expert, chain["x"][:, 0], _timesteps(policy.expert)[-2], p, c)
+    kv = policy.expert.model.perceptual_kv(p)
+    mean = _mean(policy.expert, chain["x"][:, 0], _timesteps(policy.expert)[-2], kv, c)
     z = ((chain["x_next"][:, 0] - mean) / CFG.min_std)[:, :2]  # act_steps = 2 executed actions
     by_hand = (-0.5 * z**2 - math.log(CFG.min_std) - 0.5 * math.log(2 * math.pi)).sum((-1, -2))
     torch.testing.assert_close(again[:, 0], by_hand, rtol=1e-5, atol=1e-4)

@@ -11,7 +11,7 @@ import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
 from torch import Tensor, nn
 
-from mvla_rl.action.dit import DiT
+from mvla_rl.action.dit import DiT, KeysValues
 from mvla_rl.config import ActionConfig
 
 
@@ -81,17 +81,16 @@ class DiffusionActionExpert(nn.Module):
             keep = keep * weight.to(err.dtype).repeat_interleave(r, 0)[:, None]
         return (err * keep).sum() / keep.sum().clamp(min=1e-8)
 
-    def predict(
-        self, noisy: Tensor, tau: Tensor, perceptual: Tensor, cognitive: Tensor, scale: float
-    ) -> Tensor:
+    def predict(self, noisy: Tensor, tau: Tensor, kv: KeysValues, cognitive: Tensor, scale: float) -> Tensor:
         """Guided prediction (noise or clean chunk): ``u + scale (c - u)`` in one doubled
-        batch (each row's pair consecutive, reading its perceptual tokens once); no
-        doubling at scale <= 1."""
+        batch (each row's pair consecutive, reading its perceptual row once); no doubling
+        at scale <= 1. ``kv``: ``model.perceptual_kv(perceptual)``, the same for every step
+        of a chain."""
         if scale <= 1.0:
-            return self.model(noisy, tau, cognitive, perceptual)
+            return self.model.denoise(noisy, tau, cognitive, kv)
         null = self.null_cognitive.expand_as(cognitive)
         pairs = torch.stack([cognitive, null], 1).flatten(0, 1)  # row b's pair at rows 2b, 2b + 1
-        eps = self.model(noisy.repeat_interleave(2, 0), tau.repeat_interleave(2), pairs, perceptual)
+        eps = self.model.denoise(noisy.repeat_interleave(2, 0), tau.repeat_interleave(2), pairs, kv)
         cond, uncond = eps.view(-1, 2, *eps.shape[1:]).unbind(1)
         return uncond + scale * (cond - uncond)
 
@@ -104,7 +103,8 @@ class DiffusionActionExpert(nn.Module):
         scale: float | None = None,
         steps: int | None = None,
     ) -> Tensor:
-        """DDIM (eta 0) from Gaussian noise -> chunk [B, T, A] in normalised units."""
+        """DDIM (eta 0) from Gaussian noise -> chunk [B, T, A] in normalised units; the
+        perceptual keys and values are projected once for all the steps."""
         scale = self.cfg.cfg_scale if scale is None else scale
         b = perceptual.shape[0]
         x = torch.randn(
@@ -113,8 +113,9 @@ class DiffusionActionExpert(nn.Module):
         steps = steps or self.cfg.inference_steps
         if self.sampler.num_inference_steps != steps:
             self.sampler.set_timesteps(steps)
+        kv = self.model.perceptual_kv(perceptual)
         for tau in self.sampler.timesteps:  # DDIM's step reads only the schedule: safe to share
             t = torch.full((b,), int(tau), device=perceptual.device, dtype=torch.long)
-            out = self.predict(x, t, perceptual, cognitive, scale)
+            out = self.predict(x, t, kv, cognitive, scale)
             x = self.sampler.step(out, tau, x, eta=0.0).prev_sample
         return x.clamp(-1.0, 1.0)

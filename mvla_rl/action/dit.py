@@ -6,6 +6,9 @@ over all tokens (cognition attention), pre-LN cross-attention from the action to
 to the perceptual tokens (perception attention), pre-LN MLP. Final LN + Linear -> 7,
 zero-initialised. Only the *output* projection of perception attention starts at zero
 (the reference also zeroes its input projections, so that branch never learns).
+The perceptual tokens do not change over a denoising chain, so their keys and values
+are a separate step (``DiT.perceptual_kv``) that a sampler runs once per chain, not
+once per denoising step.
 ``conditioning="adaln"`` also scales and shifts each LayerNorm's output by a projection
 of the condition (DiT's adaLN, zero-initialised: it starts as the token-only network).
 """
@@ -13,9 +16,19 @@ of the condition (DiT's adaLN, zero-initialised: it starts as the token-only net
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mvla_rl.memory.retrieval import sinusoidal
+
+KeysValues = list[tuple[Tensor, Tensor]]  # per block: keys, values [B, heads, N, width / heads]
+
+
+def _in_projections(attn: nn.MultiheadAttention) -> tuple[Tensor, Tensor, Tensor]:
+    """The query, key and value weights of ``attn`` (packed when kdim == vdim == width)."""
+    if attn.in_proj_weight is not None:
+        return attn.in_proj_weight.chunk(3)
+    return attn.q_proj_weight, attn.k_proj_weight, attn.v_proj_weight
 
 
 class DiTBlock(nn.Module):
@@ -36,7 +49,25 @@ class DiTBlock(nn.Module):
         self.norm3 = nn.LayerNorm(width)
         self.mlp = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width))
 
-    def forward(self, x: Tensor, perceptual: Tensor, condition: Tensor) -> Tensor:
+    def _heads(self, y: Tensor) -> Tensor:
+        h = self.perception_attn.num_heads
+        return y.unflatten(-1, (h, -1)).transpose(1, 2)  # [B, N, w] -> [B, h, N, w / h]
+
+    def perceptual_kv(self, perceptual: Tensor) -> tuple[Tensor, Tensor]:
+        """Perception attention's keys and values of ``perceptual [B, N, d_p]``, each
+        [B, heads, N, width / heads]: ``perception_attn``'s own projections."""
+        _, wk, wv = _in_projections(self.perception_attn)
+        bk, bv = self.perception_attn.in_proj_bias.chunk(3)[1:]
+        return self._heads(F.linear(perceptual, wk, bk)), self._heads(F.linear(perceptual, wv, bv))
+
+    def _perceive(self, q: Tensor, kv: tuple[Tensor, Tensor]) -> Tensor:
+        """``perception_attn(q, perceptual, perceptual)`` from precomputed keys and values."""
+        wq = _in_projections(self.perception_attn)[0]
+        bq = self.perception_attn.in_proj_bias.chunk(3)[0]
+        out = F.scaled_dot_product_attention(self._heads(F.linear(q, wq, bq)), *kv)
+        return self.perception_attn.out_proj(out.transpose(1, 2).flatten(2))
+
+    def forward(self, x: Tensor, kv: tuple[Tensor, Tensor], condition: Tensor) -> Tensor:
         mods = [(0.0, 0.0)] * 3
         if self.ada is not None:
             m = self.ada(condition)[:, None].chunk(6, -1)
@@ -50,8 +81,7 @@ class DiTBlock(nn.Module):
         x = x + self.cognition_attn(h, h, h, need_weights=False)[0]
         cond, actions = x[:, :1], x[:, 1:]
         q = norm(self.norm2, actions, 1)  # [B R, T, w] -> each perceptual row's R chunks as one query set
-        q = q.reshape(perceptual.shape[0], -1, q.shape[-1])
-        attended = self.perception_attn(q, perceptual, perceptual, need_weights=False)[0]
+        attended = self._perceive(q.reshape(kv[0].shape[0], -1, q.shape[-1]), kv)
         actions = actions + attended.reshape(actions.shape)
         x = torch.cat([cond, actions], 1)
         return x + self.mlp(norm(self.norm3, x, 2))
@@ -62,7 +92,10 @@ class DiT(nn.Module):
     -> eps [B R, T, A]``: R >= 1 consecutive chunks per perceptual row (the training
     repeats, CFG's conditional and unconditional pair). Their action tokens query that
     row's perceptual tokens together, so the keys and values are projected once per row,
-    not once per chunk (the same attention: queries do not interact)."""
+    not once per chunk (the same attention: queries do not interact).
+
+    ``forward`` is ``denoise(..., perceptual_kv(perceptual))``; a sampler calls the two
+    apart, to project the keys and values once for all its denoising steps."""
 
     def __init__(
         self,
@@ -90,14 +123,24 @@ class DiT(nn.Module):
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 
-    def forward(self, noisy: Tensor, tau: Tensor, cognitive: Tensor, perceptual: Tensor) -> Tensor:
-        if noisy.shape[0] % perceptual.shape[0]:
+    def perceptual_kv(self, perceptual: Tensor) -> KeysValues:
+        """Each block's perception keys and values of ``perceptual [B, N, d_p]``."""
+        return [block.perceptual_kv(perceptual) for block in self.blocks]
+
+    def denoise(self, noisy: Tensor, tau: Tensor, cognitive: Tensor, kv: KeysValues) -> Tensor:
+        """``noisy [B R, T, A]``, ``tau [B R]``, ``cognitive [B R, d_c]`` and the keys and
+        values of B perceptual rows -> eps (or the clean chunk) [B R, T, A]."""
+        rows = kv[0][0].shape[0]
+        if noisy.shape[0] % rows:
             raise ValueError(
-                f"{noisy.shape[0]} chunks for {perceptual.shape[0]} perceptual rows: "
+                f"{noisy.shape[0]} chunks for {rows} perceptual rows: "
                 "each row needs the same number of consecutive chunks"
             )
         cond = self.time(sinusoidal(tau, self.width)) + self.cond_in(cognitive)
         x = torch.cat([cond[:, None], self.action_in(noisy)], 1) + self.pos[:, : noisy.shape[1] + 1]
-        for block in self.blocks:
-            x = block(x, perceptual, cond)
+        for block, block_kv in zip(self.blocks, kv, strict=True):
+            x = block(x, block_kv, cond)
         return self.out(self.norm(x[:, 1:]))
+
+    def forward(self, noisy: Tensor, tau: Tensor, cognitive: Tensor, perceptual: Tensor) -> Tensor:
+        return self.denoise(noisy, tau, cognitive, self.perceptual_kv(perceptual))

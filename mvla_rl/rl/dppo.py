@@ -28,6 +28,8 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
 from torchrl.objectives import LossModule
 
+from mvla_rl.action.dit import KeysValues
+
 CHAIN_KEY = "dppo"
 TOKENS_KEY = "dppo_tokens"
 LOG_RATIOS = ("mean", "sum")
@@ -57,10 +59,11 @@ def _timesteps(expert) -> Tensor:
     return expert.sampler.timesteps
 
 
-def _mean(expert, x: Tensor, tau: Tensor, p: Tensor, c: Tensor) -> Tensor:
-    """The deterministic DDIM update of ``x`` at step ``tau`` (guided as at inference)."""
+def _mean(expert, x: Tensor, tau: Tensor, kv: KeysValues, c: Tensor) -> Tensor:
+    """The deterministic DDIM update of ``x`` at step ``tau`` (guided as at inference);
+    ``kv``: the expert's ``model.perceptual_kv(p)``, once per chain."""
     t = torch.full((x.shape[0],), int(tau), device=x.device, dtype=torch.long)
-    out = expert.predict(x, t, p, c, expert.cfg.cfg_scale)
+    out = expert.predict(x, t, kv, c, expert.cfg.cfg_scale)
     return expert.sampler.step(out, tau, x, eta=0.0).prev_sample
 
 
@@ -82,10 +85,11 @@ def sample_chain(
     x = torch.randn((b, expert.cfg.chunk, expert.cfg.action_dim), generator=generator, device=p.device)
     xs, nexts, logps = [], [], []
     with torch.no_grad():
+        kv = expert.model.perceptual_kv(p)
         for tau in steps[:-k]:
-            x = _mean(expert, x, tau, p, c)
+            x = _mean(expert, x, tau, kv, c)
         for tau in steps[-k:]:
-            mean = _mean(expert, x, tau, p, c)
+            mean = _mean(expert, x, tau, kv, c)
             noise = torch.randn(mean.shape, generator=generator, device=mean.device)
             x_next = mean + cfg.min_std * noise
             xs.append(x)
@@ -102,9 +106,9 @@ def sample_chain(
 def chain_log_prob(expert, p: Tensor, c: Tensor, chain: TensorDictBase, cfg: DPPOConfig) -> Tensor:
     """log-probabilities [B, K] of a stored chain under the expert's current weights."""
     steps = _timesteps(expert)[-cfg.finetune_steps :]
-    out = []
+    out, kv = [], expert.model.perceptual_kv(p)
     for i, tau in enumerate(steps):
-        mean = _mean(expert, chain["x"][:, i], tau, p, c)
+        mean = _mean(expert, chain["x"][:, i], tau, kv, c)
         out.append(_gauss_log_prob(chain["x_next"][:, i], mean, cfg.min_std, cfg.act_steps))
     return torch.stack(out, 1)
 
