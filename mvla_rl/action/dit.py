@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mvla_rl.memory.retrieval import sinusoidal
+from mvla_rl.memory.retrieval import project_heads, sinusoidal
 
 KeysValues = list[tuple[Tensor, Tensor]]  # per block: keys, values [B, heads, N, width / heads]
 
@@ -49,23 +49,20 @@ class DiTBlock(nn.Module):
         self.norm3 = nn.LayerNorm(width)
         self.mlp = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width))
 
-    def _heads(self, y: Tensor) -> Tensor:
-        h = self.perception_attn.num_heads
-        return y.unflatten(-1, (h, -1)).transpose(1, 2)  # [B, N, w] -> [B, h, N, w / h]
-
     def perceptual_kv(self, perceptual: Tensor) -> tuple[Tensor, Tensor]:
         """Perception attention's keys and values of ``perceptual [B, N, d_p]``, each
         [B, heads, N, width / heads]: ``perception_attn``'s own projections."""
-        _, wk, wv = _in_projections(self.perception_attn)
-        bk, bv = self.perception_attn.in_proj_bias.chunk(3)[1:]
-        return self._heads(F.linear(perceptual, wk, bk)), self._heads(F.linear(perceptual, wv, bv))
+        attn = self.perception_attn
+        _, wk, wv = _in_projections(attn)
+        _, bk, bv = attn.in_proj_bias.chunk(3)
+        h = attn.num_heads
+        return project_heads(perceptual, wk, bk, h), project_heads(perceptual, wv, bv, h)
 
     def _perceive(self, q: Tensor, kv: tuple[Tensor, Tensor]) -> Tensor:
         """``perception_attn(q, perceptual, perceptual)`` from precomputed keys and values."""
-        wq = _in_projections(self.perception_attn)[0]
-        bq = self.perception_attn.in_proj_bias.chunk(3)[0]
-        out = F.scaled_dot_product_attention(self._heads(F.linear(q, wq, bq)), *kv)
-        return self.perception_attn.out_proj(out.transpose(1, 2).flatten(2))
+        attn = self.perception_attn
+        qh = project_heads(q, _in_projections(attn)[0], attn.in_proj_bias.chunk(3)[0], attn.num_heads)
+        return attn.out_proj(F.scaled_dot_product_attention(qh, *kv).transpose(1, 2).flatten(2))
 
     def forward(self, x: Tensor, kv: tuple[Tensor, Tensor], condition: Tensor) -> Tensor:
         mods = [(0.0, 0.0)] * 3

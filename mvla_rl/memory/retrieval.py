@@ -38,6 +38,12 @@ class TimestepEncoder(nn.Module):
         return self.mlp(_sinusoidal(t, self.freqs, self.width))
 
 
+def project_heads(x: Tensor, weight: Tensor, bias: Tensor, heads: int) -> Tensor:
+    """``x [B, N, D_in]`` -> ``F.linear(x, weight, bias)`` split into heads [B, H, N, D / H]:
+    one attention projection of ``nn.MultiheadAttention``'s, run outside the module."""
+    return F.linear(x, weight, bias).unflatten(-1, (heads, -1)).transpose(1, 2)
+
+
 class RetrievalLayer(nn.Module):
     """Cross-attention (query: current tokens; key: memory + TE; value: memory),
     residual + LayerNorm, FFN (D -> 4D -> D, GELU), residual + LayerNorm.
@@ -60,11 +66,6 @@ class RetrievalLayer(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width))
         self.norm2 = nn.LayerNorm(width)
 
-    def _heads(self, x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
-        """[B, N, D] -> projected, split into heads [B, H, N, D / H]."""
-        b, n, d = x.shape
-        return F.linear(x, weight, bias).view(b, n, self.heads, d // self.heads).transpose(1, 2)
-
     def forward(
         self, q: Tensor, k: Tensor, v: Tensor, ignore: Tensor | None, need_weights: bool = False
     ) -> tuple[Tensor, Tensor | None]:
@@ -72,10 +73,10 @@ class RetrievalLayer(nn.Module):
         queries and, if asked, the head-averaged attention [B, Nq, Nk]."""
         b, n, d = q.shape
         w, bias = self.attn.in_proj_weight, self.attn.in_proj_bias
-        qh = self._heads(q, w[:d], bias[:d])
+        qh = project_heads(q, w[:d], bias[:d], self.heads)
         rows = slice(0, d) if self.shared_qk else slice(d, 2 * d)
-        kh = self._heads(k, w[rows], bias[rows])
-        vh = self._heads(v, w[2 * d :], bias[2 * d :])
+        kh = project_heads(k, w[rows], bias[rows], self.heads)
+        vh = project_heads(v, w[2 * d :], bias[2 * d :], self.heads)
         keep = None if ignore is None else ~ignore[:, None, None, :]
         weights = None
         if need_weights:
