@@ -137,10 +137,17 @@ def set_aside_if_stale(out: Path, recipe: dict, steps: int, rerun: bool = False)
 
 
 def markdown(results: dict, tasks: list[str], stale: set[str] = frozenset()) -> str:
-    """The table; rows in ``stale`` (trained with another recipe than the preset's) marked †."""
+    """The table; rows in ``stale`` (trained with another recipe than the preset's) marked †.
+    A row's train minutes include its world model's adaptation (marked ‡)."""
     head = "| method | " + " | ".join(tasks) + " | average | train min |"
     lines = [head, "|" + "---|" * (len(tasks) + 3)]
+    adapted = False
     for name, m in results["methods"].items():
+        world_model = m.get("world_model_minutes")
+        adapted |= world_model is not None
+        minutes = f"{m['train_minutes'] + (world_model or 0):.1f}" + (
+            f" ‡ ({world_model:.1f} + {m['train_minutes']:.1f})" if world_model is not None else ""
+        )
         rates = [m["tasks"][t]["success"] for t in tasks]
         cells = [
             f"{100 * m['tasks'][t]['success']:.0f} [{100 * m['tasks'][t]['ci95'][0]:.0f}, "
@@ -151,10 +158,10 @@ def markdown(results: dict, tasks: list[str], stale: set[str] = frozenset()) -> 
             f" (table {m['from_table']}'s run)" if "from_table" in m else ""
         )
         lines.append(
-            f"| {name}{mark} | "
-            + " | ".join(cells)
-            + f" | {100 * sum(rates) / len(rates):.1f} | {m['train_minutes']:.1f} |"
+            f"| {name}{mark} | " + " | ".join(cells) + f" | {100 * sum(rates) / len(rates):.1f} | {minutes} |"
         )
+    if adapted:
+        lines.append("\n‡ the world model's adaptation on the same demos + the policy's training")
     if stale:
         lines.append(
             "\n† trained with another recipe than the preset's current one: "
@@ -189,8 +196,9 @@ def bar_chart(results: dict, tasks: list[str], path: Path) -> None:
     tmp.replace(path)
 
 
-def world_model_for(data: Path, out: Path, preset: DictConfig, progress: bool) -> None:
-    """Adapt (or resume) the world model on the table's demos into ``out``."""
+def world_model_for(data: Path, out: Path, preset: DictConfig, progress: bool) -> float:
+    """Adapt (or resume) the world model on the table's demos into ``out``; return its
+    training minutes (all of them, across resumes), part of the method's budget."""
     spec = OmegaConf.to_container(preset.get("world_model", {}), resolve=True)
     model = WorldModelConfig(**spec.pop("model", {}))
     metrics = adapt_world_model(
@@ -198,6 +206,7 @@ def world_model_for(data: Path, out: Path, preset: DictConfig, progress: bool) -
     )
     one, copy = metrics["world_model_1_step"], metrics["copy_current_frame"]
     print(f"world model: PSNR {one['psnr']:.2f} dB (copy the frame: {copy['psnr']:.2f}), {out}", flush=True)
+    return metrics["train_minutes"]
 
 
 @hydra.main(config_path="configs", config_name="benchmark", version_base="1.3")
@@ -263,8 +272,9 @@ def main(cfg: DictConfig) -> None:
             results["commit"] = commit()
             write_json(out_json, results)
             continue
-        if adapt:
-            world_model_for(data, Path(run["world_model"]).parent, p, cfg.progress)
+        world_model_minutes = (
+            world_model_for(data, Path(run["world_model"]).parent, p, cfg.progress) if adapt else None
+        )
         tcfg = TrainConfig(
             datasets=[str(data)],
             out_dir=str(root / cfg.table / name),
@@ -284,6 +294,8 @@ def main(cfg: DictConfig) -> None:
             "tasks": {},
             "recipe": run,
         }
+        if world_model_minutes is not None:
+            row["world_model_minutes"] = world_model_minutes
         for task in tasks:
             r = evaluate_policy(policy, task, ecfg, demo_seeds)
             row["tasks"][task] = {k: r[k] for k in ("success", "ci95", "episodes", "score")}

@@ -24,12 +24,17 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
         r = row["tasks"]["ShellGameTouch"]
         assert r["episodes"] == 2 and 0 <= r["ci95"][0] <= r["success"] <= r["ci95"][1] <= 1, name
         assert 0 <= r["score"] <= 100, name
+    assert results["methods"]["memoryvla_pp"]["world_model_minutes"] > 0  # part of its budget
+    assert "world_model_minutes" not in results["methods"]["reactive"]
     pp = results["methods"]["memoryvla_pp"]["recipe"]
     assert pp["world_model"].endswith("main/world_model/checkpoint.pt")
     assert (tmp_path / "runs/smoke/main/world_model/metrics.json").exists()
     assert "world model: PSNR" in first
     table = (tmp_path / "results/benchmark_main.md").read_text()
     assert table.count("\n") >= 4 and "memoryvla_pp" in table
+    wm = results["methods"]["memoryvla_pp"]
+    total = wm["world_model_minutes"] + wm["train_minutes"]
+    assert f"| {total:.1f} ‡ ({wm['world_model_minutes']:.1f} + {wm['train_minutes']:.1f}) |" in table
     assert (tmp_path / "results/benchmark_main.png").stat().st_size > 0
     again = run_recipe("benchmark.py", args)
     assert all(f"{name}: kept from" in again for name in results["methods"])

@@ -37,10 +37,18 @@ presets:
         methods:
           reactive: {policy: reactive}
           memoryvla: {policy: memoryvla}
+          memoryvla_pp: {policy: memoryvla_pp}   # world model adapted first on the same demos
           lstm: {policy: lstm, sampler: stream}
           framestack4: {policy: framestack4}
           sb3_ppo: {kind: sb3_ppo, minutes: 10}   # per task, reward-trained, no demos
           framestack8: {policy: framestack8}
+      main_seed1:            # the main table's rows again from another seed (initial weights, batches,
+        tasks: [ShellGameTouch, RememberColor3]   # diffusion draws), on its demos: the run-to-run spread
+        demos_of: main
+        methods:
+          memoryvla: {policy: memoryvla, seed: 1}
+          framestack4: {policy: framestack4, seed: 1}
+          reactive: {policy: reactive, seed: 1}
       shell:                 # one memory task alone (twice the main table's frames of it), and augmentation
         tasks: [ShellGameTouch]
         methods:
