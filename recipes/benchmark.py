@@ -141,13 +141,11 @@ def markdown(results: dict, tasks: list[str], stale: set[str] = frozenset()) -> 
     A row's train minutes include its world model's adaptation (marked ‡)."""
     head = "| method | " + " | ".join(tasks) + " | average | train min |"
     lines = [head, "|" + "---|" * (len(tasks) + 3)]
-    adapted = False
     for name, m in results["methods"].items():
-        world_model = m.get("world_model_minutes")
-        adapted |= world_model is not None
-        minutes = f"{m['train_minutes'] + (world_model or 0):.1f}" + (
-            f" ‡ ({world_model:.1f} + {m['train_minutes']:.1f})" if world_model is not None else ""
-        )
+        minutes = f"{m['train_minutes']:.1f}"
+        if "world_model_minutes" in m:
+            wm = m["world_model_minutes"]
+            minutes = f"{wm + m['train_minutes']:.1f} ‡ ({wm:.1f} + {minutes})"
         rates = [m["tasks"][t]["success"] for t in tasks]
         cells = [
             f"{100 * m['tasks'][t]['success']:.0f} [{100 * m['tasks'][t]['ci95'][0]:.0f}, "
@@ -160,7 +158,7 @@ def markdown(results: dict, tasks: list[str], stale: set[str] = frozenset()) -> 
         lines.append(
             f"| {name}{mark} | " + " | ".join(cells) + f" | {100 * sum(rates) / len(rates):.1f} | {minutes} |"
         )
-    if adapted:
+    if any("world_model_minutes" in m for m in results["methods"].values()):
         lines.append("\n‡ the world model's adaptation on the same demos + the policy's training")
     if stale:
         lines.append(
