@@ -3,6 +3,7 @@
     python recipes/evaluate.py policy=runs/imitation/memoryvla/final tasks=[ShellGameTouch]
     python recipes/evaluate.py ... episodes=100 num_envs=10 workers=2   # MultiSyncCollector, 2 processes
     python recipes/evaluate.py ... workers=2 backend=ray   # RayCollector (ray_address=auto: a cluster)
+    python recipes/evaluate.py ... +overrides.execution.ensemble_chunks=1   # each step's own chunk only
 
 Per task: success rate with a 95% Wilson interval and the mean final score, in a JSON
 file; mp4 videos of the first ``video_episodes`` episodes of scene 0; for policies with
@@ -15,7 +16,7 @@ import json
 from pathlib import Path
 
 import hydra
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data.atomic import write_json
@@ -39,7 +40,8 @@ def demo_seeds(policy_dir: Path) -> set[int]:
 @hydra.main(config_path="configs", config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     policy_dir = Path(cfg.policy)
-    policy = MemoryVLAPolicy.from_pretrained(policy_dir, seed=cfg.seed)
+    overrides = OmegaConf.to_container(cfg.overrides)
+    policy = MemoryVLAPolicy.from_pretrained(policy_dir, config_overrides=overrides, seed=cfg.seed)
     policy.record_memory_attention(cfg.figure and policy.memory is not None)
     out = Path(cfg.out_dir)
     ecfg = EvalConfig(
@@ -50,7 +52,12 @@ def main(cfg: DictConfig) -> None:
         ray_address=cfg.ray_address,
         video_episodes=cfg.video_episodes,
     )
-    report = {"policy": str(policy_dir), "episodes_per_task": cfg.episodes, "tasks": {}}
+    report = {
+        "policy": str(policy_dir),
+        "overrides": overrides,
+        "episodes_per_task": cfg.episodes,
+        "tasks": {},
+    }
     exclude = demo_seeds(policy_dir)
     for task in cfg.tasks:
         r = evaluate_policy(policy, task, ecfg, exclude)

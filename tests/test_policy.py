@@ -150,6 +150,12 @@ def test_save_and_load_give_the_same_policy_and_bad_checkpoints_are_clear_errors
     torch.testing.assert_close(policy(td.clone())["action"], loaded(td.clone())["action"])
     assert loaded.normalizer.low[0] == -2.0
     assert json.loads((path / "action_stats.json").read_text())["low"][0] == -2.0
+    single = MemoryVLAPolicy.from_pretrained(
+        path, config_overrides={"execution": {"ensemble_chunks": 1}}, seed=0
+    ).eval()
+    assert single.config.execution.ensemble_chunks == 1 and single.config.action == loaded.config.action
+    assert single.state_spec()["execution", "chunks"].shape[-3] == 1  # K = 1: the state holds one chunk
+    torch.testing.assert_close(single(td.clone())["action"], loaded(td.clone())["action"])
 
     meta = json.loads((path / "config.json").read_text())
     meta["config"]["action"]["width"] = 64

@@ -49,11 +49,13 @@ presets:
           memoryvla: {policy: memoryvla, seed: 1}
           framestack4: {policy: framestack4, seed: 1}
           reactive: {policy: reactive, seed: 1}
-      main_5000:             # MemoryVLA on the main table's demos with twice its steps (not the table's budget):
+      main_5000:             # main-table rows on its demos with twice its steps (not the table's budget):
         tasks: [ShellGameTouch, RememberColor3]   # is the joint table's unused memory a matter of frames per task?
         demos_of: main
         methods:
           memoryvla_5000: {policy: memoryvla, steps: 5000, eval_every: 1250}
+          framestack4_5000: {policy: framestack4, steps: 5000, eval_every: 1250}   # the best 2,500-step row, as long
+          reactive_5000: {policy: reactive, steps: 5000, eval_every: 1250}   # memory off, as long
       shell:                 # one memory task alone (twice the main table's frames of it), and augmentation
         tasks: [ShellGameTouch]
         methods:

@@ -14,6 +14,7 @@ ray_address: null          # ray: join a running cluster (auto, ray://host:10001
 video_episodes: 1
 figure: true               # the memory-attention figure (policies with memory)
 seed: 0                    # the policy's sampling seed
+overrides: {}              # config fields that leave the weights as they are, e.g. +overrides.execution.ensemble_chunks=1
 out_dir: ${policy}/eval
 
 hydra:
