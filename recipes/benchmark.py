@@ -139,8 +139,9 @@ def set_aside_if_stale(out: Path, recipe: dict, steps: int, rerun: bool = False)
 def markdown(results: dict, tasks: list[str], stale: set[str] = frozenset()) -> str:
     """The table; rows in ``stale`` (trained with another recipe than the preset's) marked †.
     A row's train minutes include its world model's adaptation (marked ‡)."""
-    head = "| method | " + " | ".join(tasks) + " | average | train min |"
-    lines = [head, "|" + "---|" * (len(tasks) + 3)]
+    chosen = any(len(m.get("execution", {}).get("candidates", [])) > 1 for m in results["methods"].values())
+    head = "| method | " + " | ".join(tasks) + " | average | train min |" + (" execution |" if chosen else "")
+    lines = [head, "|" + "---|" * (len(tasks) + 3 + chosen)]
     for name, m in results["methods"].items():
         minutes = f"{m['train_minutes']:.1f}"
         if "world_model_minutes" in m:
@@ -155,11 +156,21 @@ def markdown(results: dict, tasks: list[str], stale: set[str] = frozenset()) -> 
         mark = (" †" if name in stale else "") + (
             f" (table {m['from_table']}'s run)" if "from_table" in m else ""
         )
+        execution = m.get("execution", {"chosen": {}})
+        how = f" {describe(execution['chosen'])} |" if "execution" in m else " — |"
         lines.append(
-            f"| {name}{mark} | " + " | ".join(cells) + f" | {100 * sum(rates) / len(rates):.1f} | {minutes} |"
+            f"| {name}{mark} | "
+            + " | ".join(cells)
+            + f" | {100 * sum(rates) / len(rates):.1f} | {minutes} |"
+            + (how if chosen else "")
         )
     if any("world_model_minutes" in m for m in results["methods"].values()):
         lines.append("\n‡ the world model's adaptation on the same demos + the policy's training")
+    if chosen:
+        lines.append(
+            "\nexecution: how chunks become actions, chosen per row among the preset's `executions` "
+            "by success on validation seeds (neither demo nor test seeds); `as trained`: the policy's own"
+        )
     if stale:
         lines.append(
             "\n† trained with another recipe than the preset's current one: "
@@ -192,6 +203,58 @@ def bar_chart(results: dict, tasks: list[str], path: Path) -> None:
     fig.savefig(tmp, dpi=110, bbox_inches="tight")
     plt.close(fig)
     tmp.replace(path)
+
+
+def execution_choice(preset: DictConfig) -> dict:
+    """The preset's execution candidates (config overrides that keep the weights, ``{}``:
+    the checkpoint's own) and the validation episodes per task that choose among them."""
+    candidates = OmegaConf.to_container(preset.get("executions") or [{}], resolve=True)
+    return {"candidates": candidates, "episodes": int(preset.select_episodes) if len(candidates) > 1 else 0}
+
+
+def chosen_with(row: dict) -> dict:
+    """The execution choice a row was evaluated with (rows that predate it: their own)."""
+    execution = row.get("execution", {"candidates": [{}], "episodes": 0})
+    return {k: execution[k] for k in ("candidates", "episodes")}
+
+
+def describe(overrides: dict) -> str:
+    """``{"execution": {"ensemble_chunks": 1}}`` -> ``ensemble_chunks=1``; ``{}`` -> ``as trained``."""
+    return ", ".join(f"{k}={v}" for values in overrides.values() for k, v in values.items()) or "as trained"
+
+
+def evaluate_run(
+    name: str, out: Path, tasks: list[str], selection: dict, preset: DictConfig, demo_seeds: set[int]
+) -> dict:
+    """A trained method's row: its checkpoint (the best on validation seeds, if evaluated),
+    its execution chosen among the preset's candidates on validation seeds, then tested
+    on the held-out seeds with it."""
+    from mvla_rl import MemoryVLAPolicy
+    from mvla_rl.evaluation.selection import select_execution
+
+    chosen = out / ("best" if (out / "best").exists() else "final")
+    candidates = selection["candidates"]
+    if len(candidates) > 1:
+        execution = select_execution(
+            chosen, tasks, candidates, selection["episodes"], preset.eval_envs, demo_seeds
+        )
+        rates = " / ".join(
+            f"{describe(c)} {100 * r:.1f}" for c, r in zip(candidates, execution["validation"], strict=True)
+        )
+        print(f"{name:14s} execution {describe(execution['chosen'])} (validation {rates})", flush=True)
+    else:
+        execution = {"candidates": candidates, "episodes": 0, "validation": [], "chosen": candidates[0]}
+    policy = MemoryVLAPolicy.from_pretrained(chosen, config_overrides=execution["chosen"], seed=0)
+    ecfg = EvalConfig(episodes=preset.eval_episodes, num_envs=preset.eval_envs, video_episodes=0)
+    row = {"tasks": {}, "execution": execution}
+    for task in tasks:
+        r = evaluate_policy(policy, task, ecfg, demo_seeds)
+        row["tasks"][task] = {k: r[k] for k in ("success", "ci95", "episodes", "score")}
+        print(
+            f"{name:14s} {task:18s} success {r['success']:6.1%} [{r['ci95'][0]:.0%}, {r['ci95'][1]:.0%}]",
+            flush=True,
+        )
+    return row
 
 
 def world_model_for(data: Path, out: Path, preset: DictConfig, progress: bool) -> float:
@@ -253,13 +316,15 @@ def main(cfg: DictConfig) -> None:
         results["methods"] = (
             shared_rows(Path(cfg.results_dir), demos_of, cfg.preset, recipes) | results["methods"]
         )
+    selection = execution_choice(p)
     for name, spec in specs.items():
         if name not in only:
             continue
         run = recipes[name]
         adapt = run.get("world_model") == str(adapted)
         kept = results["methods"].get(name)
-        if kept and set(kept["tasks"]) >= set(tasks) and kept.get("recipe") == run and not cfg.rerun:
+        same = bool(kept) and set(kept["tasks"]) >= set(tasks) and kept.get("recipe") == run and not cfg.rerun
+        if same and (spec.get("kind") == "sb3_ppo" or chosen_with(kept) == selection):
             source = f"table {kept['from_table']}'s run" if "from_table" in kept else out_json
             print(f"{name}: kept from {source}")
             continue
@@ -270,38 +335,27 @@ def main(cfg: DictConfig) -> None:
             results["commit"] = commit()
             write_json(out_json, results)
             continue
-        world_model_minutes = (
-            world_model_for(data, Path(run["world_model"]).parent, p, cfg.progress) if adapt else None
-        )
-        tcfg = TrainConfig(
-            datasets=[str(data)],
-            out_dir=str(root / cfg.table / name),
-            progress=cfg.progress,
-            **(run | {"augment": AugmentConfig(**run.get("augment", {}))}),
-        )
-        set_aside_if_stale(Path(tcfg.out_dir), training_identity(tcfg), tcfg.steps, cfg.rerun)
-        summary = train(tcfg)
-        from mvla_rl import MemoryVLAPolicy
-
-        chosen = Path(tcfg.out_dir) / ("best" if (Path(tcfg.out_dir) / "best").exists() else "final")
-        policy = MemoryVLAPolicy.from_pretrained(chosen, seed=0)  # best on validation seeds, if evaluated
-        ecfg = EvalConfig(episodes=p.eval_episodes, num_envs=p.eval_envs, video_episodes=0)
-        row = {
-            "train_minutes": summary["train_minutes"],
-            "steps": summary["steps"],
-            "tasks": {},
-            "recipe": run,
-        }
-        if world_model_minutes is not None:
-            row["world_model_minutes"] = world_model_minutes
-        for task in tasks:
-            r = evaluate_policy(policy, task, ecfg, demo_seeds)
-            row["tasks"][task] = {k: r[k] for k in ("success", "ci95", "episodes", "score")}
-            print(
-                f"{name:14s} {task:18s} success {r['success']:6.1%} [{r['ci95'][0]:.0%}, {r['ci95'][1]:.0%}]",
-                flush=True,
+        out = root / kept.get("from_table", cfg.table) / name if same else None
+        if out is not None and (out / "summary.json").exists():  # trained: its execution is chosen again
+            print(f"{name}: trained as kept ({out}); its execution is chosen again", flush=True)
+            row = {k: v for k, v in kept.items() if k not in ("tasks", "execution")}
+        else:
+            out = root / cfg.table / name
+            world_model_minutes = (
+                world_model_for(data, Path(run["world_model"]).parent, p, cfg.progress) if adapt else None
             )
-        results["methods"][name] = row
+            tcfg = TrainConfig(
+                datasets=[str(data)],
+                out_dir=str(out),
+                progress=cfg.progress,
+                **(run | {"augment": AugmentConfig(**run.get("augment", {}))}),
+            )
+            set_aside_if_stale(out, training_identity(tcfg), tcfg.steps, cfg.rerun)
+            summary = train(tcfg)
+            row = {"train_minutes": summary["train_minutes"], "steps": summary["steps"], "recipe": run}
+            if world_model_minutes is not None:
+                row["world_model_minutes"] = world_model_minutes
+        results["methods"][name] = row | evaluate_run(name, out, tasks, selection, p, demo_seeds)
         results["commit"] = commit()
         write_json(out_json, results)
     order = [n for n in table.methods if n in results["methods"]]  # the preset's order, then any others

@@ -35,10 +35,16 @@ from tqdm import tqdm
 from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.sampling import GroupSampler
-from mvla_rl.evaluation.rollout import HELD_OUT_SEED, EvalConfig, evaluate_policy, make_collector
+from mvla_rl.evaluation.rollout import (
+    HELD_OUT_SEED,
+    VALIDATION_SEED,
+    EvalConfig,
+    evaluate_policy,
+    make_collector,
+)
 from mvla_rl.rl import REWARDS, TOKENS_KEY, DPPOConfig, DPPOLoss, ValueHead, rl_reward
 from mvla_rl.training.checkpoint import load_checkpoint, make_logger, save_checkpoint
-from mvla_rl.training.imitation import VALIDATION_SEED, BatchBuilder, FrameTable
+from mvla_rl.training.imitation import BatchBuilder, FrameTable
 
 
 class DemoBatches:

@@ -163,6 +163,19 @@ def test_ensemble_weights_chunks_by_agreement_with_the_newest():
     assert a2[0, 0] == 1.0
 
 
+def test_one_chunk_ensemble_acts_on_the_current_chunk_alone_and_two_carry_the_previous():
+    now = torch.tensor([[[0.5, 1.0], [0.0, 1.0], [0.0, 1.0]]])
+    actions = {}
+    for k in (1, 2):
+        ex = ChunkExecutor(ExecutionConfig(ensemble_chunks=k, binarize_gripper=False), chunk=3, action_dim=2)
+        for before in (-1.0, 1.0):  # two pasts (say the ball under cup 0 or cup 2), the same frame now
+            earlier = torch.tensor([[[before, 1.0], [before, 1.0], [before, 1.0]]])
+            _, state = ex.step(ex.empty((1,)), earlier, torch.tensor([True]), torch.tensor([True]))
+            actions[k, before] = ex.step(state, now, torch.tensor([False]), torch.tensor([True]))[0]
+    assert torch.equal(actions[1, -1.0], now[:, 0]) and torch.equal(actions[1, 1.0], now[:, 0])
+    assert actions[2, -1.0][0, 0] < 0.5 < actions[2, 1.0][0, 0]  # the past reaches the action
+
+
 def test_open_loop_runs_k_actions_then_asks_again():
     cfg = ExecutionConfig(mode="open_loop", open_loop_steps=2, binarize_gripper=False)
     ex = ChunkExecutor(cfg, chunk=4, action_dim=1)

@@ -24,6 +24,14 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
         r = row["tasks"]["ShellGameTouch"]
         assert r["episodes"] == 2 and 0 <= r["ci95"][0] <= r["success"] <= r["ci95"][1] <= 1, name
         assert 0 <= r["score"] <= 100, name
+    for name in ("reactive", "memoryvla_pp"):  # the execution chosen on validation seeds, then tested
+        execution = results["methods"][name]["execution"]
+        assert execution["candidates"] == [{}, {"execution": {"ensemble_chunks": 1}}], name
+        assert execution["episodes"] == 2 and len(execution["validation"]) == 2, name
+        best = max(execution["validation"])
+        assert execution["chosen"] == execution["candidates"][execution["validation"].index(best)], name
+        assert re.search(rf"^{name}\s+execution .*\(validation as trained .* ensemble_chunks=1 ", first, re.M)
+    assert "execution" not in results["methods"]["sb3_ppo"]
     assert results["methods"]["memoryvla_pp"]["world_model_minutes"] > 0  # part of its budget
     assert "world_model_minutes" not in results["methods"]["reactive"]
     pp = results["methods"]["memoryvla_pp"]["recipe"]
@@ -32,6 +40,8 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     assert "world model: PSNR" in first
     table = (tmp_path / "results/benchmark_main.md").read_text()
     assert table.count("\n") >= 4 and "memoryvla_pp" in table
+    assert table.startswith("| method | ShellGameTouch | average | train min | execution |")
+    assert re.search(r"^\| sb3_ppo \|.* \| — \|$", table, re.M)
     wm = results["methods"]["memoryvla_pp"]
     total = wm["world_model_minutes"] + wm["train_minutes"]
     assert f"| {total:.1f} ‡ ({wm['world_model_minutes']:.1f} + {wm['train_minutes']:.1f}) |" in table
@@ -77,6 +87,15 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     recount = run_recipe("benchmark.py", kept)
     assert "its rows were trained on 99 demos per task, not 3" in recount
     assert set(json.loads(path.read_text())["methods"]) == {"reactive"}
+    # another execution choice (more validation episodes) evaluates the trained run again, untrained
+    before = json.loads(path.read_text())["methods"]["reactive"]
+    chosen = run_recipe("benchmark.py", kept + ["presets.smoke.select_episodes=4"])
+    assert "reactive: trained as kept" in chosen and "its execution is chosen again" in chosen
+    after = json.loads(path.read_text())["methods"]["reactive"]
+    assert after["execution"]["episodes"] == 4 and len(after["execution"]["validation"]) == 2
+    assert {k: after[k] for k in ("train_minutes", "steps", "recipe")} == {
+        k: before[k] for k in ("train_minutes", "steps", "recipe")
+    }
 
 
 def test_benchmark_only_names_unknown_methods(tmp_path):

@@ -79,3 +79,29 @@ def test_memory_attention_is_recorded_in_the_tensordict_and_mapped_to_episode_st
         att[1:, :][torch.triu(torch.ones_like(torch.tensor(att[1:])), diagonal=1).bool()] == 0
     ).all()  # only the past
     assert slots[1, 0] == 0 and (slots[5, :4] == [0, 1, 2, 3]).all()  # L = 4, then consolidation keeps 4
+
+
+def test_execution_is_chosen_on_validation_seeds_and_a_tie_keeps_the_first(tmp_path, monkeypatch):
+    from mvla_rl.evaluation import selection
+    from mvla_rl.evaluation.rollout import HELD_OUT_SEED, VALIDATION_SEED
+
+    path = tiny_policy(with_memory=False).save_pretrained(tmp_path / "policy")
+    seen = []
+    rates = {"A": {2: 0.4, 1: 0.8}, "B": {2: 0.4, 1: 0.2}}
+
+    def fake_evaluate(policy, task, cfg, exclude):  # success by task and K, as a table of outcomes
+        k = policy.config.execution.ensemble_chunks
+        seen.append((task, k, cfg.seed, cfg.episodes, cfg.num_envs, policy.seed, exclude))
+        return {"success": rates[task][k]}
+
+    monkeypatch.setattr(selection, "evaluate_policy", fake_evaluate)
+    k1 = {"execution": {"ensemble_chunks": 1}}
+    got = selection.select_execution(path, ["A", "B"], [{}, k1], 6, 10, {7})
+    assert got["chosen"] == k1 and got["validation"] == pytest.approx([0.4, 0.5]) and got["episodes"] == 6
+    assert {s[2] for s in seen} == {VALIDATION_SEED} != {HELD_OUT_SEED}  # never the test episodes
+    assert {(s[3], s[4], s[5]) for s in seen} == {(6, 6, 0)} and all(s[6] == {7} for s in seen)
+    assert [(s[0], s[1]) for s in seen] == [("A", 2), ("B", 2), ("A", 1), ("B", 1)]
+    rates["B"][1] = 0.0  # 0.4 each: the earlier candidate (the policy's own) is kept
+    assert selection.select_execution(path, ["A", "B"], [{}, k1], 6, 10, set())["chosen"] == {}
+    with pytest.raises(ValueError, match="at least one candidate"):
+        selection.select_execution(path, ["A"], [], 6, 10, set())

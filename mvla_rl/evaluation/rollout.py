@@ -25,6 +25,7 @@ from mvla_rl.data.demos import episode_seed
 from mvla_rl.policy import ATTENTION_KEY, MemoryVLAPolicy
 
 HELD_OUT_SEED = 1_000_003  # evaluation seeds: episode_seed(HELD_OUT_SEED, task, i), never a demo seed
+VALIDATION_SEED = 2_000_003  # validation (the best checkpoint, the execution): neither demo nor test seeds
 
 
 @dataclass

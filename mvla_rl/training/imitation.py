@@ -39,7 +39,6 @@ from mvla_rl.training.augment import AugmentConfig, FrameAugmentation
 from mvla_rl.training.checkpoint import load_checkpoint, make_logger, save_checkpoint
 from mvla_rl.training.distributed import ImitationLoss
 
-VALIDATION_SEED = 2_000_003  # periodic evaluation during training; the final test uses another seed
 PRESETS = ("reactive", "memoryvla", "memoryvla_pp", "lstm", "framestack4", "framestack8")
 
 
@@ -269,20 +268,9 @@ def lr_lambda(cfg: TrainConfig):
 
 def validate(policy: MemoryVLAPolicy, tasks: list[str], cfg: TrainConfig, demo_seeds: set[int]) -> float:
     """Mean success over ``tasks`` on validation seeds (for the best checkpoint)."""
-    from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
+    from mvla_rl.evaluation.selection import validation_success
 
-    ecfg = EvalConfig(
-        episodes=cfg.eval_episodes,
-        num_envs=min(cfg.eval_envs, cfg.eval_episodes),
-        seed=VALIDATION_SEED,
-        video_episodes=0,
-    )
-    seed, policy.seed = policy.seed, 0  # sample as evaluate.py does: DDIM from a fixed noise seed
-    try:
-        rates = [evaluate_policy(policy, task, ecfg, demo_seeds)["success"] for task in tasks]
-    finally:
-        policy.seed = seed
-    return float(sum(rates) / len(rates))
+    return validation_success(policy, tasks, cfg.eval_episodes, cfg.eval_envs, demo_seeds)
 
 
 def train(cfg: TrainConfig) -> dict:
@@ -360,7 +348,7 @@ def train(cfg: TrainConfig) -> dict:
         range(start, cfg.steps), initial=start, total=cfg.steps, desc=cfg.policy, disable=not cfg.progress
     )
     t0 = time.perf_counter()
-    step = start
+    step = start - 1  # the last step done (none if already finished)
     policy.train()
     for step in bar:
         idx, is_init = sampler.sample()

@@ -18,6 +18,10 @@ presets:
     image_size: 32           # the cue and the cups stay visible at 32 px; training runs ~2x faster than at 64
     eval_episodes: 100       # per task, held-out seeds
     eval_envs: 10
+    executions:              # each row tests with the one of these (config overrides that keep the weights)
+      - {}                   # that validates best: the policy's own, CogACT's ensemble of K = 2 chunks,
+      - {execution: {ensemble_chunks: 1}}   # or each step's own chunk (the ensemble carries a step of the past)
+    select_episodes: 50      # validation episodes per task and candidate (validation seeds, not the test's)
     train:
       steps: 2500
       batch: 8               # 64 frames a step: on ShellGameTouch alone memory use emerged after ~80k frames (diagnose_fit's
@@ -117,6 +121,8 @@ presets:
     image_size: 32
     eval_episodes: 2
     eval_envs: 2
+    executions: [{}, {execution: {ensemble_chunks: 1}}]
+    select_episodes: 2
     train: {steps: 2, batch: 2, window: 2, lr: 5e-4, warmup: 1, checkpoint_every: 2, eval_every: 0,
             eval_episodes: 0, overrides: {action: {chunk: 4}}}
     world_model: {steps: 2, vae_steps: 1, batch: 2, eval_clips: 1, eval_steps_full: 1}
@@ -139,6 +145,8 @@ presets:
     image_size: 64
     eval_episodes: 100
     eval_envs: 20
+    executions: [{}, {execution: {ensemble_chunks: 1}}]
+    select_episodes: 100
     train: {steps: 20000, batch: 32, window: 16, lr: 3e-4, warmup: 500, checkpoint_every: 1000,
             eval_every: 5000, eval_episodes: 20}
     world_model: {steps: 3000, batch: 32}
