@@ -136,10 +136,15 @@ def set_aside_if_stale(out: Path, recipe: dict, steps: int, rerun: bool = False)
         set_aside(out, "rerun=true")
 
 
-def markdown(results: dict, tasks: list[str], stale: set[str] = frozenset()) -> str:
+def markdown(
+    results: dict, tasks: list[str], stale: set[str] = frozenset(), selection: dict | None = None
+) -> str:
     """The table; rows in ``stale`` (trained with another recipe than the preset's) marked †.
-    A row's train minutes include its world model's adaptation (marked ‡)."""
-    chosen = any(len(m.get("execution", {}).get("candidates", [])) > 1 for m in results["methods"].values())
+    A row's train minutes include its world model's adaptation (marked ‡). With more than one
+    execution candidate in ``selection``, a column says which each row was tested with (§: not
+    chosen among them, e.g. a row whose run is gone)."""
+    selection = selection or {"candidates": [{}], "episodes": 0}
+    chosen = len(selection["candidates"]) > 1
     head = "| method | " + " | ".join(tasks) + " | average | train min |" + (" execution |" if chosen else "")
     lines = [head, "|" + "---|" * (len(tasks) + 3 + chosen)]
     for name, m in results["methods"].items():
@@ -156,8 +161,11 @@ def markdown(results: dict, tasks: list[str], stale: set[str] = frozenset()) -> 
         mark = (" †" if name in stale else "") + (
             f" (table {m['from_table']}'s run)" if "from_table" in m else ""
         )
-        execution = m.get("execution", {"chosen": {}})
-        how = f" {describe(execution['chosen'])} |" if "execution" in m else " — |"
+        how = f" {describe(m.get('execution', {}).get('chosen', {}))}" + (
+            " |" if chosen_with(m) == selection else " § |"
+        )
+        if m.get("recipe", {}).get("kind") == "sb3_ppo":
+            how = " — |"  # acts through SB3, one action per step
         lines.append(
             f"| {name}{mark} | "
             + " | ".join(cells)
@@ -170,6 +178,7 @@ def markdown(results: dict, tasks: list[str], stale: set[str] = frozenset()) -> 
         lines.append(
             "\nexecution: how chunks become actions, chosen per row among the preset's `executions` "
             "by success on validation seeds (neither demo nor test seeds); `as trained`: the policy's own"
+            + ("; § not chosen among them" if any("§ |" in line for line in lines) else "")
         )
     if stale:
         lines.append(
@@ -324,9 +333,15 @@ def main(cfg: DictConfig) -> None:
         adapt = run.get("world_model") == str(adapted)
         kept = results["methods"].get(name)
         same = bool(kept) and set(kept["tasks"]) >= set(tasks) and kept.get("recipe") == run and not cfg.rerun
+        out = root / kept.get("from_table", cfg.table) / name if same else None
         if same and (spec.get("kind") == "sb3_ppo" or chosen_with(kept) == selection):
             source = f"table {kept['from_table']}'s run" if "from_table" in kept else out_json
             print(f"{name}: kept from {source}")
+            continue
+        if same and not (out / "summary.json").exists():  # nothing to evaluate again: never retrain silently
+            print(
+                f"{name}: kept; its run {out} is gone, so its execution is not chosen (rerun=true retrains)"
+            )
             continue
         if spec.get("kind") == "sb3_ppo":
             results["methods"][name] = sb3_row(
@@ -335,8 +350,7 @@ def main(cfg: DictConfig) -> None:
             results["commit"] = commit()
             write_json(out_json, results)
             continue
-        out = root / kept.get("from_table", cfg.table) / name if same else None
-        if out is not None and (out / "summary.json").exists():  # trained: its execution is chosen again
+        if same:  # trained as kept: only its execution is chosen again
             print(f"{name}: trained as kept ({out}); its execution is chosen again", flush=True)
             row = {k: v for k, v in kept.items() if k not in ("tasks", "execution")}
         else:
@@ -364,7 +378,7 @@ def main(cfg: DictConfig) -> None:
     }
     write_json(out_json, results)
     stale = {n for n, m in results["methods"].items() if m.get("recipe") != recipes.get(n)}
-    table_md = markdown(results, tasks, stale)
+    table_md = markdown(results, tasks, stale, selection)
     Path(out_json.with_suffix(".md")).write_text(table_md)
     bar_chart(results, tasks, out_json.with_suffix(".png"))
     print(table_md)

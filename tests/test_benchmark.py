@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 
 from tests.recipe_runner import run_recipe
 
@@ -96,6 +97,20 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     assert {k: after[k] for k in ("train_minutes", "steps", "recipe")} == {
         k: before[k] for k in ("train_minutes", "steps", "recipe")
     }
+    # a run that is gone is not trained again to choose its execution: the row is kept, marked §
+    shutil.rmtree(tmp_path / "runs/smoke/main/reactive")
+    gone = run_recipe("benchmark.py", kept + ["presets.smoke.select_episodes=6"])
+    assert (
+        "reactive: kept; its run" in gone
+        and "is gone" in gone
+        and not re.search(r"^reactive\s+\S+\s+success", gone, re.M)
+    )
+    assert json.loads(path.read_text())["methods"]["reactive"] == after
+    assert re.search(
+        r"^\| reactive \|.* \| (as trained|ensemble_chunks=1) § \|$",
+        (tmp_path / "results/benchmark_main.md").read_text(),
+        re.M,
+    )
 
 
 def test_benchmark_only_names_unknown_methods(tmp_path):

@@ -96,12 +96,13 @@ def test_execution_is_chosen_on_validation_seeds_and_a_tie_keeps_the_first(tmp_p
 
     monkeypatch.setattr(selection, "evaluate_policy", fake_evaluate)
     k1 = {"execution": {"ensemble_chunks": 1}}
-    got = selection.select_execution(path, ["A", "B"], [{}, k1], 6, 10, {7})
-    assert got["chosen"] == k1 and got["validation"] == pytest.approx([0.4, 0.5]) and got["episodes"] == 6
+    got = selection.select_execution(path, ["A", "B"], [{}, k1], 10, 20, {7})
+    assert got["chosen"] == k1 and got["validation"] == pytest.approx([0.4, 0.5]) and got["episodes"] == 10
     assert {s[2] for s in seen} == {VALIDATION_SEED} != {HELD_OUT_SEED}  # never the test episodes
-    assert {(s[3], s[4], s[5]) for s in seen} == {(6, 6, 0)} and all(s[6] == {7} for s in seen)
+    assert {(s[3], s[4], s[5]) for s in seen} == {(10, 10, 0)} and all(s[6] == {7} for s in seen)
     assert [(s[0], s[1]) for s in seen] == [("A", 2), ("B", 2), ("A", 1), ("B", 1)]
-    rates["B"][1] = 0.0  # 0.4 each: the earlier candidate (the policy's own) is kept
-    assert selection.select_execution(path, ["A", "B"], [{}, k1], 6, 10, set())["chosen"] == {}
+    rates.update(A={2: 0.16, 1: 0.2}, B={2: 0.18, 1: 0.14})  # 17 of 100 each (as floats, 0.34 > 0.33999...)
+    tie = selection.select_execution(path, ["A", "B"], [{}, k1], 50, 10, set())
+    assert tie["chosen"] == {} and tie["validation"] == [0.17, 0.17]  # the earlier (the policy's own) kept
     with pytest.raises(ValueError, match="at least one candidate"):
         selection.select_execution(path, ["A"], [], 6, 10, set())

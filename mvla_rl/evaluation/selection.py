@@ -19,16 +19,19 @@ def validation_success(
     policy: MemoryVLAPolicy, tasks: list[str], episodes: int, num_envs: int, demo_seeds: set[int]
 ) -> float:
     """Mean success over ``tasks`` on the first ``episodes`` validation seeds of each,
-    sampled as the test is (DDIM from noise seed 0)."""
+    sampled as the test is (DDIM from noise seed 0). Computed from the success count, so
+    that equal counts give the same float (a tie is a tie)."""
     ecfg = EvalConfig(
         episodes=episodes, num_envs=min(num_envs, episodes), seed=VALIDATION_SEED, video_episodes=0
     )
     seed, policy.seed = policy.seed, 0
     try:
-        rates = [evaluate_policy(policy, task, ecfg, demo_seeds)["success"] for task in tasks]
+        wins = [
+            round(evaluate_policy(policy, task, ecfg, demo_seeds)["success"] * episodes) for task in tasks
+        ]
     finally:
         policy.seed = seed
-    return float(sum(rates) / len(rates))
+    return sum(wins) / (episodes * len(tasks))
 
 
 def select_execution(
