@@ -14,7 +14,9 @@ the world model on the same demos (once per table, ``<runs>/<table>/world_model`
 preset's ``world_model`` settings), then train with it frozen. A table with ``demos_of:
 OTHER`` trains on table OTHER's demos (the same tasks) and keeps OTHER's rows of the same
 recipe, marked as OTHER's runs, instead of training them again. A table's ``demo_episodes``
-(per task) replaces the preset's for its demos.
+(per task) replaces the preset's for its demos. Each row's execution (how chunks become
+actions) is chosen among the preset's ``executions`` on validation seeds before its test; a
+kept row chosen otherwise is evaluated again from its run, without training.
 """
 
 from __future__ import annotations
@@ -145,6 +147,11 @@ def markdown(
     chosen among them, e.g. a row whose run is gone)."""
     selection = selection or {"candidates": [{}], "episodes": 0}
     chosen = len(selection["candidates"]) > 1
+    unchosen = {
+        n
+        for n, m in results["methods"].items()
+        if m.get("recipe", {}).get("kind") != "sb3_ppo" and chosen_with(m) != selection
+    }
     head = "| method | " + " | ".join(tasks) + " | average | train min |" + (" execution |" if chosen else "")
     lines = [head, "|" + "---|" * (len(tasks) + 3 + chosen)]
     for name, m in results["methods"].items():
@@ -161,11 +168,9 @@ def markdown(
         mark = (" †" if name in stale else "") + (
             f" (table {m['from_table']}'s run)" if "from_table" in m else ""
         )
-        how = f" {describe(m.get('execution', {}).get('chosen', {}))}" + (
-            " |" if chosen_with(m) == selection else " § |"
-        )
-        if m.get("recipe", {}).get("kind") == "sb3_ppo":
-            how = " — |"  # acts through SB3, one action per step
+        sb3 = m.get("recipe", {}).get("kind") == "sb3_ppo"  # acts through SB3: no execution to choose
+        how = " —" if sb3 else f" {describe(m.get('execution', {}).get('chosen', {}))}"  # none: as trained
+        how += " § |" if name in unchosen else " |"
         lines.append(
             f"| {name}{mark} | "
             + " | ".join(cells)
@@ -178,7 +183,7 @@ def markdown(
         lines.append(
             "\nexecution: how chunks become actions, chosen per row among the preset's `executions` "
             "by success on validation seeds (neither demo nor test seeds); `as trained`: the policy's own"
-            + ("; § not chosen among them" if any("§ |" in line for line in lines) else "")
+            + ("; § not chosen among them" if unchosen else "")
         )
     if stale:
         lines.append(
@@ -241,11 +246,11 @@ def evaluate_run(
     from mvla_rl import MemoryVLAPolicy
     from mvla_rl.evaluation.selection import select_execution
 
-    chosen = out / ("best" if (out / "best").exists() else "final")
+    checkpoint = out / ("best" if (out / "best").exists() else "final")
     candidates = selection["candidates"]
     if len(candidates) > 1:
         execution = select_execution(
-            chosen, tasks, candidates, selection["episodes"], preset.eval_envs, demo_seeds
+            checkpoint, tasks, candidates, selection["episodes"], preset.eval_envs, demo_seeds
         )
         rates = " / ".join(
             f"{describe(c)} {100 * r:.1f}" for c, r in zip(candidates, execution["validation"], strict=True)
@@ -253,7 +258,7 @@ def evaluate_run(
         print(f"{name:14s} execution {describe(execution['chosen'])} (validation {rates})", flush=True)
     else:
         execution = {"candidates": candidates, "episodes": 0, "validation": [], "chosen": candidates[0]}
-    policy = MemoryVLAPolicy.from_pretrained(chosen, config_overrides=execution["chosen"], seed=0)
+    policy = MemoryVLAPolicy.from_pretrained(checkpoint, config_overrides=execution["chosen"], seed=0)
     ecfg = EvalConfig(episodes=preset.eval_episodes, num_envs=preset.eval_envs, video_episodes=0)
     row = {"tasks": {}, "execution": execution}
     for task in tasks:

@@ -32,6 +32,7 @@ from mvla_rl.config import PolicyConfig
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.demos import DemoDataset
 from mvla_rl.data.sampling import SAMPLERS, chunk_indices, history_indices, keyframe_weights
+from mvla_rl.evaluation.selection import validation_success
 from mvla_rl.imagination.cache import FEATURES_KEY, FRAMES_KEY
 from mvla_rl.policy import CHUNK_KEY, MemoryVLAPolicy
 from mvla_rl.training import distributed
@@ -266,13 +267,6 @@ def lr_lambda(cfg: TrainConfig):
     return factor
 
 
-def validate(policy: MemoryVLAPolicy, tasks: list[str], cfg: TrainConfig, demo_seeds: set[int]) -> float:
-    """Mean success over ``tasks`` on validation seeds (for the best checkpoint)."""
-    from mvla_rl.evaluation.selection import validation_success
-
-    return validation_success(policy, tasks, cfg.eval_episodes, cfg.eval_envs, demo_seeds)
-
-
 def train(cfg: TrainConfig) -> dict:
     """Train (or resume) per ``cfg``; returns a summary. Writes ``cfg.out_dir``."""
     out = Path(cfg.out_dir)
@@ -383,7 +377,9 @@ def train(cfg: TrainConfig) -> dict:
             torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
             done = bool(flag.item())
         if rank == 0 and cfg.eval_every and cfg.eval_episodes and ((step + 1) % cfg.eval_every == 0 or done):
-            rate = validate(final_policy, table.tasks, cfg, table.demo_seeds)
+            rate = validation_success(
+                final_policy, table.tasks, cfg.eval_episodes, cfg.eval_envs, table.demo_seeds
+            )
             logger.log_scalar("val_success", rate, step=step)
             if rate > best:
                 best = rate
