@@ -142,16 +142,17 @@ def markdown(
     results: dict, tasks: list[str], stale: set[str] = frozenset(), selection: dict | None = None
 ) -> str:
     """The table; rows in ``stale`` (trained with another recipe than the preset's) marked †.
-    A row's train minutes include its world model's adaptation (marked ‡). With more than one
-    execution candidate in ``selection``, a column says which each row was tested with (§: not
-    chosen among them, e.g. a row whose run is gone)."""
+    A row's train minutes include its world model's adaptation (marked ‡). Unless every row
+    is tested as trained, a column says which execution each row was tested with (§: not the
+    preset's, or not chosen among its candidates, e.g. a row whose run is gone)."""
     selection = selection or {"candidates": [{}], "episodes": 0}
-    chosen = len(selection["candidates"]) > 1
+    many = len(selection["candidates"]) > 1
     unchosen = {
         n
         for n, m in results["methods"].items()
         if m.get("recipe", {}).get("kind") != "sb3_ppo" and chosen_with(m) != selection
     }
+    chosen = many or selection["candidates"] != [{}] or bool(unchosen)
     head = "| method | " + " | ".join(tasks) + " | average | train min |" + (" execution |" if chosen else "")
     lines = [head, "|" + "---|" * (len(tasks) + 3 + chosen)]
     for name, m in results["methods"].items():
@@ -180,10 +181,19 @@ def markdown(
     if any("world_model_minutes" in m for m in results["methods"].values()):
         lines.append("\n‡ the world model's adaptation on the same demos + the policy's training")
     if chosen:
+        how = (
+            "chosen per row among the preset's `executions` by success on validation seeds "
+            "(neither demo nor test seeds)"
+            if many
+            else f"the preset's for every row, `{describe(selection['candidates'][0])}`"
+        )
         lines.append(
-            "\nexecution: how chunks become actions, chosen per row among the preset's `executions` "
-            "by success on validation seeds (neither demo nor test seeds); `as trained`: the policy's own"
-            + ("; § not chosen among them" if unchosen else "")
+            f"\nexecution: how chunks become actions, {how}; `as trained`: the policy's own"
+            + (
+                f"; § {'not chosen among them' if many else 'not that one'} (its run is gone)"
+                if unchosen
+                else ""
+            )
         )
     if stale:
         lines.append(
@@ -356,7 +366,7 @@ def main(cfg: DictConfig) -> None:
             write_json(out_json, results)
             continue
         if same:  # trained as kept: only its execution is chosen again
-            print(f"{name}: trained as kept ({out}); its execution is chosen again", flush=True)
+            print(f"{name}: trained as kept ({out}); evaluated again with the preset's execution", flush=True)
             row = {k: v for k, v in kept.items() if k not in ("tasks", "execution")}
         else:
             out = root / cfg.table / name

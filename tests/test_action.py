@@ -176,6 +176,21 @@ def test_one_chunk_ensemble_acts_on_the_current_chunk_alone_and_two_carry_the_pr
     assert actions[2, -1.0][0, 0] < 0.5 < actions[2, 1.0][0, 0]  # the past reaches the action
 
 
+def test_a_small_alpha_averages_disagreeing_chunks_and_a_large_one_follows_the_newest():
+    earlier = torch.tensor([[[-1.0, 0.0], [-1.0, 0.0], [-1.0, 0.0]]])  # planned towards one cup
+    now = torch.tensor([[[1.0, 0.0], [1.0, 0.0], [1.0, 0.0]]])  # and now towards another
+    moves = {}
+    for alpha in (0.1, 10.0):
+        cfg = ExecutionConfig(ensemble_chunks=2, ensemble_alpha=alpha, binarize_gripper=False)
+        ex = ChunkExecutor(cfg, chunk=3, action_dim=2)
+        _, state = ex.step(ex.empty((1,)), earlier, torch.tensor([True]), torch.tensor([True]))
+        moves[alpha] = ex.step(state, now, torch.tensor([False]), torch.tensor([True]))[0][0, 0].item()
+    assert moves[0.1] == pytest.approx(
+        torch.tanh(torch.tensor(0.1)).item()
+    )  # (e^.1 - e^-.1) / (e^.1 + e^-.1)
+    assert moves[10.0] == pytest.approx(1.0, abs=1e-8)  # cos -1: weight e^-10 against e^10
+
+
 def test_open_loop_runs_k_actions_then_asks_again():
     cfg = ExecutionConfig(mode="open_loop", open_loop_steps=2, binarize_gripper=False)
     ex = ChunkExecutor(cfg, chunk=4, action_dim=1)

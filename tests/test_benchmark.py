@@ -4,11 +4,16 @@ the results JSON in the documented schema, the table and the chart; a rerun keep
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import re
 import shutil
 
-from tests.recipe_runner import run_recipe
+from tests.recipe_runner import ROOT, run_recipe
+
+spec = importlib.util.spec_from_file_location("benchmark", ROOT / "recipes/benchmark.py")
+benchmark = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(benchmark)
 
 
 def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_path):
@@ -91,7 +96,7 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     # another execution choice (more validation episodes) evaluates the trained run again, untrained
     before = json.loads(path.read_text())["methods"]["reactive"]
     chosen = run_recipe("benchmark.py", kept + ["presets.smoke.select_episodes=4"])
-    assert "reactive: trained as kept" in chosen and "its execution is chosen again" in chosen
+    assert "reactive: trained as kept" in chosen and "evaluated again with the preset's execution" in chosen
     after = json.loads(path.read_text())["methods"]["reactive"]
     assert after["execution"]["episodes"] == 4 and len(after["execution"]["validation"]) == 2
     assert {k: after[k] for k in ("train_minutes", "steps", "recipe")} == {
@@ -117,3 +122,26 @@ def test_benchmark_only_names_unknown_methods(tmp_path):
     args = ["preset=smoke", f"runs_dir={tmp_path}/runs", f"results_dir={tmp_path}/results"]
     out = run_recipe("benchmark.py", args + ["only=[reactiv]"], check=False)
     assert "only=['reactiv']: not methods of table 'main'" in out
+
+
+def test_markdown_names_the_one_execution_and_marks_a_row_tested_with_another():
+    k1 = {"execution": {"ensemble_chunks": 1}}
+
+    def row(candidates, chosen, **extra):
+        task = {"success": 0.5, "ci95": [0.25, 0.75], "episodes": 4, "score": 50.0}
+        execution = {"candidates": candidates, "episodes": 0, "validation": [], "chosen": chosen}
+        return {"train_minutes": 2.0, "tasks": {"A": task}, "execution": execution, **extra}
+
+    methods = {
+        "new": row([k1], k1),
+        "old": row([{}, k1], {}) | {"execution": {"candidates": [{}, k1], "episodes": 50, "chosen": {}}},
+        "sb3_ppo": {"train_minutes": 1.0, "tasks": row([], {})["tasks"], "recipe": {"kind": "sb3_ppo"}},
+    }
+    table = benchmark.markdown({"methods": methods}, ["A"], selection={"candidates": [k1], "episodes": 0})
+    assert table.startswith("| method | A | average | train min | execution |\n")
+    assert "| new | 50 [25, 75] | 50.0 | 2.0 | ensemble_chunks=1 |" in table
+    assert "| old | 50 [25, 75] | 50.0 | 2.0 | as trained § |" in table  # chosen among others, before
+    assert "| sb3_ppo | 50 [25, 75] | 50.0 | 1.0 | — |" in table
+    assert "the preset's for every row, `ensemble_chunks=1`" in table and "§ not that one" in table
+    as_trained = benchmark.markdown({"methods": {"new": row([{}], {})}}, ["A"])
+    assert as_trained.startswith("| method | A | average | train min |\n") and "§" not in as_trained

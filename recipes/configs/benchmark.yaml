@@ -18,10 +18,12 @@ presets:
     image_size: 32           # the cue and the cups stay visible at 32 px; training runs ~2x faster than at 64
     eval_episodes: 100       # per task, held-out seeds
     eval_envs: 10
-    executions:              # each row tests with the one of these (config overrides that keep the weights)
-      - {}                   # that validates best: the policy's own, CogACT's ensemble of K = 2 chunks,
-      - {execution: {ensemble_chunks: 1}}   # or each step's own chunk (the ensemble carries a step of the past)
-    select_episodes: 50      # validation episodes per task and candidate (validation seeds, not the test's)
+    # how chunks become actions (config overrides that keep the weights; with several, each row
+    # tests with the one that validates best): each step's own chunk, no action ensemble, the
+    # paper's Mikasa-Robo and Libero protocol. CogACT's ensemble (the policy's own, K = 2, alpha
+    # 0.1) averages in the chunk planned a step before, a memory outside the network that lifts
+    # the reactive policy and costs MemoryVLA (recipes/diagnose_execution.py, README)
+    executions: [{execution: {ensemble_chunks: 1}}]
     train:
       steps: 2500
       batch: 8               # 64 frames a step: on ShellGameTouch alone memory use emerged after ~80k frames (diagnose_fit's
@@ -60,6 +62,7 @@ presets:
           memoryvla_5000: {policy: memoryvla, steps: 5000, eval_every: 1250}
           framestack4_5000: {policy: framestack4, steps: 5000, eval_every: 1250}   # the best 2,500-step row, as long
           reactive_5000: {policy: reactive, steps: 5000, eval_every: 1250}   # memory off, as long
+          memoryvla_5000_seed1: {policy: memoryvla, steps: 5000, eval_every: 1250, seed: 1}   # its run-to-run spread
       shell:                 # one memory task alone (twice the main table's frames of it), and augmentation
         tasks: [ShellGameTouch]
         methods:
@@ -121,7 +124,7 @@ presets:
     image_size: 32
     eval_episodes: 2
     eval_envs: 2
-    executions: [{}, {execution: {ensemble_chunks: 1}}]
+    executions: [{}, {execution: {ensemble_chunks: 1}}]   # two, so the choice on validation seeds runs
     select_episodes: 2
     train: {steps: 2, batch: 2, window: 2, lr: 5e-4, warmup: 1, checkpoint_every: 2, eval_every: 0,
             eval_episodes: 0, overrides: {action: {chunk: 4}}}
@@ -145,8 +148,7 @@ presets:
     image_size: 64
     eval_episodes: 100
     eval_envs: 20
-    executions: [{}, {execution: {ensemble_chunks: 1}}]
-    select_episodes: 100
+    executions: [{execution: {ensemble_chunks: 1}}]   # as the CPU preset's
     train: {steps: 20000, batch: 32, window: 16, lr: 3e-4, warmup: 500, checkpoint_every: 1000,
             eval_every: 5000, eval_episodes: 20}
     world_model: {steps: 3000, batch: 32}

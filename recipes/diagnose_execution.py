@@ -1,0 +1,68 @@
+"""What the action ensemble does to trained policies: success per task on validation seeds
+for each run and each execution candidate (config overrides that keep the weights).
+
+    python recipes/diagnose_execution.py                  # the main_5000 MemoryVLA and reactive runs
+    python recipes/diagnose_execution.py "runs=[runs/benchmark/cpu/main/memoryvla]" episodes=20
+
+CogACT's adaptive ensemble averages each step's entry of the last K chunks with weights
+exp(alpha * cos(entry, newest entry)). At alpha = 0.1 those weights lie within e^±0.1 of
+each other: a chunk planned a step before, on the frame before, moves the action about as
+much as the newest one, whether they agree or not. A larger alpha keeps the average where
+they agree and follows the newest where they do not; K = 1 is the newest alone. A policy
+whose network forgets gains from that carry, one that remembers can lose by it. Sampled
+as the benchmark's validation is (DDIM from noise seed 0), never on the test seeds.
+Writes ``out`` (JSON): ``{"episodes", "tasks", "candidates", "runs": {RUN: [{TASK: success}
+per candidate]}}``.
+"""
+
+from __future__ import annotations
+
+import mvla_rl  # noqa: F401
+
+# isort: split
+import json
+import time
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from mvla_rl import MemoryVLAPolicy
+from mvla_rl.data.atomic import write_json
+from mvla_rl.data.demos import DemoDataset
+from mvla_rl.evaluation.selection import validation_success
+
+
+def checkpoint_of(run: str | Path) -> Path:
+    """A run's tested checkpoint, as the benchmark's: ``best/`` (on validation seeds), else ``final/``."""
+    run = Path(run)
+    for name in ("best", "final"):
+        if (run / name).is_dir():
+            return run / name
+    raise FileNotFoundError(f"{run}: no best/ or final/ checkpoint (is it a training run's directory?)")
+
+
+@hydra.main(config_path="configs", config_name="diagnose_execution", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    t0 = time.perf_counter()
+    candidates = OmegaConf.to_container(cfg.candidates, resolve=True)
+    checkpoints = {str(run): checkpoint_of(run) for run in cfg.runs}  # all found before any rollout
+    demo_seeds = {e["seed"] for e in DemoDataset(cfg.demos).card["episodes"]} if cfg.demos else set()
+    report = {"episodes": cfg.episodes, "tasks": list(cfg.tasks), "candidates": candidates, "runs": {}}
+    for run, checkpoint in checkpoints.items():
+        report["runs"][run] = []
+        for overrides in candidates:
+            policy = MemoryVLAPolicy.from_pretrained(checkpoint, config_overrides=overrides)
+            rates = {
+                task: validation_success(policy, [task], cfg.episodes, cfg.num_envs, demo_seeds)
+                for task in cfg.tasks
+            }
+            report["runs"][run].append(rates)
+            shown = "  ".join(f"{task} {100 * r:5.1f}%" for task, r in rates.items())
+            print(f"{run}  {json.dumps(overrides)}:  {shown}", flush=True)
+    write_json(Path(cfg.out), report)
+    print(f"wrote {cfg.out} in {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
