@@ -187,13 +187,15 @@ def markdown(
             if many
             else f"the preset's for every row, `{describe(selection['candidates'][0])}`"
         )
+        own = any(
+            describe(m.get("execution", {}).get("chosen", {})) == "as trained"
+            for m in results["methods"].values()
+            if m.get("recipe", {}).get("kind") != "sb3_ppo"
+        )
         lines.append(
-            f"\nexecution: how chunks become actions, {how}; `as trained`: the policy's own"
-            + (
-                f"; § {'not chosen among them' if many else 'not that one'} (its run is gone)"
-                if unchosen
-                else ""
-            )
+            f"\nexecution: how chunks become actions, {how}"
+            + ("; `as trained`: the policy's own" if own else "")
+            + ("; § tested otherwise, before (its run is gone, or `only` left it out)" if unchosen else "")
         )
     if stale:
         lines.append(
@@ -251,8 +253,8 @@ def evaluate_run(
     name: str, out: Path, tasks: list[str], selection: dict, preset: DictConfig, demo_seeds: set[int]
 ) -> dict:
     """A trained method's row: its checkpoint (the best on validation seeds, if evaluated),
-    its execution chosen among the preset's candidates on validation seeds, then tested
-    on the held-out seeds with it."""
+    tested on the held-out seeds with the preset's execution (of several candidates, the
+    one that validates best)."""
     from mvla_rl import MemoryVLAPolicy
     from mvla_rl.evaluation.selection import select_execution
 

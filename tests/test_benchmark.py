@@ -142,6 +142,10 @@ def test_markdown_names_the_one_execution_and_marks_a_row_tested_with_another():
     assert "| new | 50 [25, 75] | 50.0 | 2.0 | ensemble_chunks=1 |" in table
     assert "| old | 50 [25, 75] | 50.0 | 2.0 | as trained § |" in table  # chosen among others, before
     assert "| sb3_ppo | 50 [25, 75] | 50.0 | 1.0 | — |" in table
-    assert "the preset's for every row, `ensemble_chunks=1`" in table and "§ not that one" in table
+    assert "the preset's for every row, `ensemble_chunks=1`; `as trained`: the policy's own" in table
+    assert "§ tested otherwise, before" in table
+    assert "as trained" not in benchmark.markdown(
+        {"methods": {"new": methods["new"]}}, ["A"], selection={"candidates": [k1], "episodes": 0}
+    )
     as_trained = benchmark.markdown({"methods": {"new": row([{}], {})}}, ["A"])
     assert as_trained.startswith("| method | A | average | train min |\n") and "§" not in as_trained
