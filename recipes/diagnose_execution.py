@@ -3,6 +3,7 @@ for each run and each execution candidate (config overrides that keep the weight
 
     python recipes/diagnose_execution.py                  # the main_5000 MemoryVLA and reactive runs
     python recipes/diagnose_execution.py "runs=[runs/benchmark/cpu/main/memoryvla]" episodes=20
+    python recipes/diagnose_execution.py "runs=[RUN/final]" "candidates=[{execution:{ensemble_chunks:1}}]"
 
 CogACT's adaptive ensemble averages each step's entry of the last K chunks with weights
 exp(alpha * cos(entry, newest entry)). At alpha = 0.1 those weights lie within e^±0.1 of
@@ -31,15 +32,19 @@ from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.demos import DemoDataset
 from mvla_rl.evaluation.selection import validation_success
+from mvla_rl.policy import CONFIG_FILE
 
 
 def checkpoint_of(run: str | Path) -> Path:
-    """A run's tested checkpoint, as the benchmark's: ``best/`` (on validation seeds), else ``final/``."""
+    """A run's tested checkpoint, as the benchmark's: ``best/`` (on validation seeds), else
+    ``final/``; a checkpoint directory itself (e.g. a run's ``final/``) is taken as it is."""
     run = Path(run)
+    if (run / CONFIG_FILE).is_file():
+        return run
     for name in ("best", "final"):
         if (run / name).is_dir():
             return run / name
-    raise FileNotFoundError(f"{run}: no best/ or final/ checkpoint (is it a training run's directory?)")
+    raise FileNotFoundError(f"{run}: no best/ or final/ checkpoint, and not a checkpoint itself")
 
 
 @hydra.main(config_path="configs", config_name="diagnose_execution", version_base="1.3")
