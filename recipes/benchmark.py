@@ -14,9 +14,9 @@ the world model on the same demos (once per table, ``<runs>/<table>/world_model`
 preset's ``world_model`` settings), then train with it frozen. A table with ``demos_of:
 OTHER`` trains on table OTHER's demos (the same tasks) and keeps OTHER's rows of the same
 recipe, marked as OTHER's runs, instead of training them again. A table's ``demo_episodes``
-(per task) replaces the preset's for its demos. Each row's execution (how chunks become
-actions) is chosen among the preset's ``executions`` on validation seeds before its test; a
-kept row chosen otherwise is evaluated again from its run, without training.
+(per task) replaces the preset's for its demos. Each row is tested with the preset's
+``executions`` (how chunks become actions; of several, the one that validates best); a kept
+row tested otherwise is evaluated again from its run, without training.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
 from mvla_rl.imagination.world_model import WorldModelConfig
 from mvla_rl.training.augment import AugmentConfig
 from mvla_rl.training.checkpoint import with_defaults
-from mvla_rl.training.imitation import TrainConfig, train, training_identity
+from mvla_rl.training.imitation import TrainConfig, tested_checkpoint, train, training_identity
 from mvla_rl.training.world_model import WorldModelTrainConfig, adapt_world_model
 
 
@@ -147,12 +147,15 @@ def markdown(
     preset's, or not chosen among its candidates, e.g. a row whose run is gone)."""
     selection = selection or {"candidates": [{}], "episodes": 0}
     many = len(selection["candidates"]) > 1
-    unchosen = {
-        n
+    # what each policy row was tested with (rows that predate the choice: as trained); SB3
+    # acts through its own policy, with no execution
+    tested = {
+        n: describe(m.get("execution", {}).get("chosen", {}))
         for n, m in results["methods"].items()
-        if m.get("recipe", {}).get("kind") != "sb3_ppo" and chosen_with(m) != selection
+        if m.get("recipe", {}).get("kind") != "sb3_ppo"
     }
-    chosen = many or selection["candidates"] != [{}] or bool(unchosen)
+    unchosen = {n for n in tested if chosen_with(results["methods"][n]) != selection}
+    chosen = selection["candidates"] != [{}] or bool(unchosen)
     head = "| method | " + " | ".join(tasks) + " | average | train min |" + (" execution |" if chosen else "")
     lines = [head, "|" + "---|" * (len(tasks) + 3 + chosen)]
     for name, m in results["methods"].items():
@@ -169,9 +172,7 @@ def markdown(
         mark = (" †" if name in stale else "") + (
             f" (table {m['from_table']}'s run)" if "from_table" in m else ""
         )
-        sb3 = m.get("recipe", {}).get("kind") == "sb3_ppo"  # acts through SB3: no execution to choose
-        how = " —" if sb3 else f" {describe(m.get('execution', {}).get('chosen', {}))}"  # none: as trained
-        how += " § |" if name in unchosen else " |"
+        how = f" {tested.get(name, '—')}" + (" § |" if name in unchosen else " |")
         lines.append(
             f"| {name}{mark} | "
             + " | ".join(cells)
@@ -187,14 +188,9 @@ def markdown(
             if many
             else f"the preset's for every row, `{describe(selection['candidates'][0])}`"
         )
-        own = any(
-            describe(m.get("execution", {}).get("chosen", {})) == "as trained"
-            for m in results["methods"].values()
-            if m.get("recipe", {}).get("kind") != "sb3_ppo"
-        )
         lines.append(
             f"\nexecution: how chunks become actions, {how}"
-            + ("; `as trained`: the policy's own" if own else "")
+            + ("; `as trained`: the policy's own" if "as trained" in tested.values() else "")
             + ("; § tested otherwise, before (its run is gone, or `only` left it out)" if unchosen else "")
         )
     if stale:
@@ -258,7 +254,7 @@ def evaluate_run(
     from mvla_rl import MemoryVLAPolicy
     from mvla_rl.evaluation.selection import select_execution
 
-    checkpoint = out / ("best" if (out / "best").exists() else "final")
+    checkpoint = tested_checkpoint(out)
     candidates = selection["candidates"]
     if len(candidates) > 1:
         execution = select_execution(
@@ -356,9 +352,7 @@ def main(cfg: DictConfig) -> None:
             print(f"{name}: kept from {source}")
             continue
         if same and not (out / "summary.json").exists():  # nothing to evaluate again: never retrain silently
-            print(
-                f"{name}: kept; its run {out} is gone, so its execution is not chosen (rerun=true retrains)"
-            )
+            print(f"{name}: kept; its run {out} is gone, so it is not evaluated again (rerun=true retrains)")
             continue
         if spec.get("kind") == "sb3_ppo":
             results["methods"][name] = sb3_row(
@@ -367,7 +361,7 @@ def main(cfg: DictConfig) -> None:
             results["commit"] = commit()
             write_json(out_json, results)
             continue
-        if same:  # trained as kept: only its execution is chosen again
+        if same:  # trained as kept: only evaluated again
             print(f"{name}: trained as kept ({out}); evaluated again with the preset's execution", flush=True)
             row = {k: v for k, v in kept.items() if k not in ("tasks", "execution")}
         else:

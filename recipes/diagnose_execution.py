@@ -33,18 +33,13 @@ from mvla_rl.data.atomic import write_json
 from mvla_rl.data.demos import DemoDataset
 from mvla_rl.evaluation.selection import validation_success
 from mvla_rl.policy import CONFIG_FILE
+from mvla_rl.training.imitation import tested_checkpoint
 
 
 def checkpoint_of(run: str | Path) -> Path:
-    """A run's tested checkpoint, as the benchmark's: ``best/`` (on validation seeds), else
-    ``final/``; a checkpoint directory itself (e.g. a run's ``final/``) is taken as it is."""
-    run = Path(run)
-    if (run / CONFIG_FILE).is_file():
-        return run
-    for name in ("best", "final"):
-        if (run / name).is_dir():
-            return run / name
-    raise FileNotFoundError(f"{run}: no best/ or final/ checkpoint, and not a checkpoint itself")
+    """A checkpoint directory as it is (e.g. a run's ``final/``), else the run's tested one,
+    as the benchmark's."""
+    return Path(run) if (Path(run) / CONFIG_FILE).is_file() else tested_checkpoint(run)
 
 
 @hydra.main(config_path="configs", config_name="diagnose_execution", version_base="1.3")

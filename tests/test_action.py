@@ -185,9 +185,8 @@ def test_a_small_alpha_averages_disagreeing_chunks_and_a_large_one_follows_the_n
         ex = ChunkExecutor(cfg, chunk=3, action_dim=2)
         _, state = ex.step(ex.empty((1,)), earlier, torch.tensor([True]), torch.tensor([True]))
         moves[alpha] = ex.step(state, now, torch.tensor([False]), torch.tensor([True]))[0][0, 0].item()
-    assert moves[0.1] == pytest.approx(
-        torch.tanh(torch.tensor(0.1)).item()
-    )  # (e^.1 - e^-.1) / (e^.1 + e^-.1)
+    # weights e^.1 (the newest) and e^-.1 (cos -1): (e^.1 - e^-.1) / (e^.1 + e^-.1) = tanh(.1)
+    assert moves[0.1] == pytest.approx(torch.tanh(torch.tensor(0.1)).item())
     assert moves[10.0] == pytest.approx(1.0, abs=1e-8)  # cos -1: weight e^-10 against e^10
 
 

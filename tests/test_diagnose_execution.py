@@ -30,9 +30,8 @@ def test_diagnose_execution_reports_each_candidate_per_task(tmp_path):
     assert all(r["ShellGameTouch"] in (0.0, 0.5, 1.0) for r in rows)  # 2 episodes: a count over 2
     assert rows[0] == rows[1]  # the checkpoint's own execution is K = 2: the same episodes, the same draws
     assert printed.count("ShellGameTouch") == 3
-    direct = (
-        tmp_path / "direct.json"
-    )  # the checkpoint directory itself: the same checkpoint, the same episodes
+    # the checkpoint directory itself: the same checkpoint, the same episodes
+    direct = tmp_path / "direct.json"
     run_recipe("diagnose_execution.py", [f"runs=[{tmp_path}/run/final]", *args[1:-1], f"out={direct}"])
     assert json.loads(direct.read_text())["runs"][str(tmp_path / "run/final")] == rows
     missing = run_recipe("diagnose_execution.py", [f"runs=[{tmp_path}/none]", *args[1:]], check=False)

@@ -267,6 +267,16 @@ def lr_lambda(cfg: TrainConfig):
     return factor
 
 
+def tested_checkpoint(out_dir: str | Path) -> Path:
+    """A training run's checkpoint to test: ``best/`` (on validation seeds) if it was
+    validated, else ``final/``."""
+    out_dir = Path(out_dir)
+    for name in ("best", "final"):
+        if (out_dir / name).is_dir():
+            return out_dir / name
+    raise FileNotFoundError(f"{out_dir}: no best/ or final/ checkpoint (is it a training run's directory?)")
+
+
 def train(cfg: TrainConfig) -> dict:
     """Train (or resume) per ``cfg``; returns a summary. Writes ``cfg.out_dir``."""
     out = Path(cfg.out_dir)
