@@ -15,8 +15,10 @@ preset's ``world_model`` settings), then train with it frozen. A table with ``de
 OTHER`` trains on table OTHER's demos (the same tasks) and keeps OTHER's rows of the same
 recipe, marked as OTHER's runs, instead of training them again. A table's ``demo_episodes``
 (per task) replaces the preset's for its demos. Each row is tested with the preset's
-``executions`` (how chunks become actions; of several, the one that validates best); a kept
-row tested otherwise is evaluated again from its run, without training.
+``executions`` (how chunks become actions) on one of its run's ``checkpoints`` (``best/``,
+kept during training by validating with the policy's own execution, and ``final/``): of
+several pairs, the one that validates best. A kept row tested otherwise is evaluated again
+from its run, without training.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
 from mvla_rl.imagination.world_model import WorldModelConfig
 from mvla_rl.training.augment import AugmentConfig
 from mvla_rl.training.checkpoint import with_defaults
-from mvla_rl.training.imitation import TrainConfig, tested_checkpoint, train, training_identity
+from mvla_rl.training.imitation import TrainConfig, train, training_identity
 from mvla_rl.training.world_model import WorldModelTrainConfig, adapt_world_model
 
 
@@ -143,20 +145,21 @@ def markdown(
 ) -> str:
     """The table; rows in ``stale`` (trained with another recipe than the preset's) marked †.
     A row's train minutes include its world model's adaptation (marked ‡). Unless every row
-    is tested as trained, a column says which execution each row was tested with (§: not the
-    preset's, or not chosen among its candidates, e.g. a row whose run is gone)."""
-    selection = selection or {"candidates": [{}], "episodes": 0}
+    is tested as trained (its run's best, else final, checkpoint with its own execution), a
+    column says which checkpoint and execution each row was tested with (§: not chosen as
+    the preset's ``selection``, e.g. a row whose run is gone)."""
+    selection = selection or {"candidates": [{}], "checkpoints": None, "episodes": 0}
     many = len(selection["candidates"]) > 1
     # what each policy row was tested with (rows that predate the choice: as trained); SB3
     # acts through its own policy, with no execution
     tested = {
-        n: describe(m.get("execution", {}).get("chosen", {}))
+        n: tested_with(m.get("execution", {}))
         for n, m in results["methods"].items()
         if m.get("recipe", {}).get("kind") != "sb3_ppo"
     }
     unchosen = {n for n in tested if chosen_with(results["methods"][n]) != selection}
-    chosen = selection["candidates"] != [{}] or bool(unchosen)
-    head = "| method | " + " | ".join(tasks) + " | average | train min |" + (" execution |" if chosen else "")
+    chosen = selection["candidates"] != [{}] or selection["checkpoints"] is not None or bool(unchosen)
+    head = "| method | " + " | ".join(tasks) + " | average | train min |" + (" tested |" if chosen else "")
     lines = [head, "|" + "---|" * (len(tasks) + 3 + chosen)]
     for name, m in results["methods"].items():
         minutes = f"{m['train_minutes']:.1f}"
@@ -183,14 +186,26 @@ def markdown(
         lines.append("\n‡ the world model's adaptation on the same demos + the policy's training")
     if chosen:
         how = (
-            "chosen per row among the preset's `executions` by success on validation seeds "
-            "(neither demo nor test seeds)"
+            "chosen per row among the preset's `executions`"
             if many
             else f"the preset's for every row, `{describe(selection['candidates'][0])}`"
         )
+        which = selection["checkpoints"] or []
+        pick = (
+            f"; the checkpoint, of the run's {' and '.join(f'`{c}/`' for c in which)} (`best/` kept during "
+            "training by validating with the policy's own execution), the one that validates best with it"
+            if len(which) > 1
+            else ""
+        )
+        where = (
+            f", by success on the first {selection['episodes']} validation seeds per task (neither demo "
+            "nor test seeds)"
+            if selection["episodes"]
+            else ""
+        )
         lines.append(
-            f"\nexecution: how chunks become actions, {how}"
-            + ("; `as trained`: the policy's own" if "as trained" in tested.values() else "")
+            f"\ntested: how chunks become actions (the execution), {how}{pick}{where}"
+            + ("; `as trained`: the policy's own" if any("as trained" in t for t in tested.values()) else "")
             + ("; § tested otherwise, before (its run is gone, or `only` left it out)" if unchosen else "")
         )
     if stale:
@@ -229,15 +244,33 @@ def bar_chart(results: dict, tasks: list[str], path: Path) -> None:
 
 def execution_choice(preset: DictConfig) -> dict:
     """The preset's execution candidates (config overrides that keep the weights, ``{}``:
-    the checkpoint's own) and the validation episodes per task that choose among them."""
+    the checkpoint's own), the run's checkpoints to test one of (default ``best``, ``final``)
+    and the validation episodes per task that choose among the pairs."""
     candidates = OmegaConf.to_container(preset.get("executions") or [{}], resolve=True)
-    return {"candidates": candidates, "episodes": int(preset.select_episodes) if len(candidates) > 1 else 0}
+    checkpoints = list(preset.get("checkpoints") or ["best", "final"])
+    many = len(candidates) * len(checkpoints) > 1
+    return {
+        "candidates": candidates,
+        "checkpoints": checkpoints,
+        "episodes": int(preset.select_episodes) if many else 0,
+    }
 
 
 def chosen_with(row: dict) -> dict:
-    """The execution choice a row was evaluated with (rows that predate it: their own)."""
+    """The choice a row was evaluated with (rows that predate it: their own execution; rows
+    that predate the checkpoint choice: ``checkpoints`` None, the run's best, else final)."""
     execution = row.get("execution", {"candidates": [{}], "episodes": 0})
-    return {k: execution[k] for k in ("candidates", "episodes")}
+    return {
+        "candidates": execution["candidates"],
+        "checkpoints": execution.get("checkpoints"),
+        "episodes": execution["episodes"],
+    }
+
+
+def tested_with(execution: dict) -> str:
+    """A row's tested checkpoint and execution, e.g. ``final/, ensemble_chunks=1``."""
+    how = describe(execution.get("chosen", {}))
+    return f"{execution['checkpoint']}/, {how}" if "checkpoint" in execution else how
 
 
 def describe(overrides: dict) -> str:
@@ -248,24 +281,30 @@ def describe(overrides: dict) -> str:
 def evaluate_run(
     name: str, out: Path, tasks: list[str], selection: dict, preset: DictConfig, demo_seeds: set[int]
 ) -> dict:
-    """A trained method's row: its checkpoint (the best on validation seeds, if evaluated),
-    tested on the held-out seeds with the preset's execution (of several candidates, the
-    one that validates best)."""
+    """A trained method's row: one of its run's checkpoints with one of the preset's
+    executions, the pair that validates best (of one, that one), tested on the held-out
+    seeds."""
     from mvla_rl import MemoryVLAPolicy
     from mvla_rl.evaluation.selection import select_execution
 
-    checkpoint = tested_checkpoint(out)
     candidates = selection["candidates"]
-    if len(candidates) > 1:
+    present = {c: out / c for c in selection["checkpoints"] if (out / c).is_dir()}
+    if not present:
+        raise FileNotFoundError(f"{out}: none of the checkpoints {selection['checkpoints']} (is it a run?)")
+    if len(present) * len(candidates) > 1:
         execution = select_execution(
-            checkpoint, tasks, candidates, selection["episodes"], preset.eval_envs, demo_seeds
+            present, tasks, candidates, selection["episodes"], preset.eval_envs, demo_seeds
         )
         rates = " / ".join(
-            f"{describe(c)} {100 * r:.1f}" for c, r in zip(candidates, execution["validation"], strict=True)
+            f"{c}/ {describe(x)} {100 * r:.1f}"
+            for c, rs in execution["validation"].items()
+            for x, r in zip(candidates, rs, strict=True)
         )
-        print(f"{name:14s} execution {describe(execution['chosen'])} (validation {rates})", flush=True)
+        print(f"{name:14s} tested {tested_with(execution)} (validation {rates})", flush=True)
     else:
-        execution = {"candidates": candidates, "episodes": 0, "validation": [], "chosen": candidates[0]}
+        execution = {"validation": {}, "checkpoint": next(iter(present)), "chosen": candidates[0]}
+    execution = {**execution, **selection}  # the preset's choice, whichever of its checkpoints the run has
+    checkpoint = present[execution["checkpoint"]]
     policy = MemoryVLAPolicy.from_pretrained(checkpoint, config_overrides=execution["chosen"], seed=0)
     ecfg = EvalConfig(episodes=preset.eval_episodes, num_envs=preset.eval_envs, video_episodes=0)
     row = {"tasks": {}, "execution": execution}

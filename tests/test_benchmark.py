@@ -33,10 +33,15 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     for name in ("reactive", "memoryvla_pp"):  # the execution chosen on validation seeds, then tested
         execution = results["methods"][name]["execution"]
         assert execution["candidates"] == [{}, {"execution": {"ensemble_chunks": 1}}], name
-        assert execution["episodes"] == 2 and len(execution["validation"]) == 2, name
-        best = max(execution["validation"])
-        assert execution["chosen"] == execution["candidates"][execution["validation"].index(best)], name
-        assert re.search(rf"^{name}\s+execution .*\(validation as trained .* ensemble_chunks=1 ", first, re.M)
+        assert execution["checkpoints"] == ["best", "final"] and execution["episodes"] == 2, name
+        rates = execution["validation"]["final"]  # no validation in training here: final/ alone
+        assert list(execution["validation"]) == ["final"] and execution["checkpoint"] == "final", name
+        assert execution["chosen"] == execution["candidates"][rates.index(max(rates))], name
+        assert re.search(
+            rf"^{name}\s+tested final/, .*\(validation final/ as trained .* / final/ ensemble_chunks=1 ",
+            first,
+            re.M,
+        )
     assert "execution" not in results["methods"]["sb3_ppo"]
     assert results["methods"]["memoryvla_pp"]["world_model_minutes"] > 0  # part of its budget
     assert "world_model_minutes" not in results["methods"]["reactive"]
@@ -46,7 +51,7 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     assert "world model: PSNR" in first
     table = (tmp_path / "results/benchmark_main.md").read_text()
     assert table.count("\n") >= 4 and "memoryvla_pp" in table
-    assert table.startswith("| method | ShellGameTouch | average | train min | execution |")
+    assert table.startswith("| method | ShellGameTouch | average | train min | tested |")
     assert re.search(r"^\| sb3_ppo \|.* \| — \|$", table, re.M)
     wm = results["methods"]["memoryvla_pp"]
     total = wm["world_model_minutes"] + wm["train_minutes"]
@@ -98,7 +103,7 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     chosen = run_recipe("benchmark.py", kept + ["presets.smoke.select_episodes=4"])
     assert "reactive: trained as kept" in chosen and "evaluated again with the preset's execution" in chosen
     after = json.loads(path.read_text())["methods"]["reactive"]
-    assert after["execution"]["episodes"] == 4 and len(after["execution"]["validation"]) == 2
+    assert after["execution"]["episodes"] == 4 and len(after["execution"]["validation"]["final"]) == 2
     assert {k: after[k] for k in ("train_minutes", "steps", "recipe")} == {
         k: before[k] for k in ("train_minutes", "steps", "recipe")
     }
@@ -112,7 +117,7 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     )
     assert json.loads(path.read_text())["methods"]["reactive"] == after
     assert re.search(
-        r"^\| reactive \|.* \| (as trained|ensemble_chunks=1) § \|$",
+        r"^\| reactive \|.* \| final/, (as trained|ensemble_chunks=1) § \|$",
         (tmp_path / "results/benchmark_main.md").read_text(),
         re.M,
     )
@@ -124,28 +129,36 @@ def test_benchmark_only_names_unknown_methods(tmp_path):
     assert "only=['reactiv']: not methods of table 'main'" in out
 
 
-def test_markdown_names_the_one_execution_and_marks_a_row_tested_with_another():
+def test_markdown_names_the_tested_checkpoint_and_execution_and_marks_a_row_tested_otherwise():
     k1 = {"execution": {"ensemble_chunks": 1}}
+    preset = {"candidates": [k1], "checkpoints": ["best", "final"], "episodes": 50}
+    chose = {"chosen": k1}
 
-    def row(candidates, chosen, **extra):
+    def row(execution):
         task = {"success": 0.5, "ci95": [0.25, 0.75], "episodes": 4, "score": 50.0}
-        execution = {"candidates": candidates, "episodes": 0, "validation": [], "chosen": chosen}
-        return {"train_minutes": 2.0, "tasks": {"A": task}, "execution": execution, **extra}
+        return {"train_minutes": 2.0, "tasks": {"A": task}, "execution": execution}
 
     methods = {
-        "new": row([k1], k1),
-        "old": row([{}, k1], {}) | {"execution": {"candidates": [{}, k1], "episodes": 50, "chosen": {}}},
-        "sb3_ppo": {"train_minutes": 1.0, "tasks": row([], {})["tasks"], "recipe": {"kind": "sb3_ppo"}},
+        "new": row(preset | {"validation": {"best": [0.4], "final": [0.5]}, "checkpoint": "final"} | chose),
+        # before the checkpoint choice: the run's best, else final
+        "before": row({"candidates": [k1], "episodes": 0, "validation": [], "chosen": k1}),
+        "old": row({"candidates": [{}, k1], "episodes": 50, "chosen": {}}),
+        "sb3_ppo": {"train_minutes": 1.0, "tasks": row({})["tasks"], "recipe": {"kind": "sb3_ppo"}},
     }
-    table = benchmark.markdown({"methods": methods}, ["A"], selection={"candidates": [k1], "episodes": 0})
-    assert table.startswith("| method | A | average | train min | execution |\n")
-    assert "| new | 50 [25, 75] | 50.0 | 2.0 | ensemble_chunks=1 |" in table
+    table = benchmark.markdown({"methods": methods}, ["A"], selection=preset)
+    assert table.startswith("| method | A | average | train min | tested |\n")
+    assert "| new | 50 [25, 75] | 50.0 | 2.0 | final/, ensemble_chunks=1 |" in table
+    assert "| before | 50 [25, 75] | 50.0 | 2.0 | ensemble_chunks=1 § |" in table
     assert "| old | 50 [25, 75] | 50.0 | 2.0 | as trained § |" in table  # chosen among others, before
     assert "| sb3_ppo | 50 [25, 75] | 50.0 | 1.0 | — |" in table
-    assert "the preset's for every row, `ensemble_chunks=1`; `as trained`: the policy's own" in table
+    footnote = table.split("\ntested: ")[1]
+    assert footnote.startswith("how chunks become actions (the execution), the preset's for every row, `e")
+    assert "; the checkpoint, of the run's `best/` and `final/` (`best/` kept during training" in footnote
+    assert "on the first 50 validation seeds per task" in table and "`as trained`: the policy's own" in table
     assert "§ tested otherwise, before" in table
-    assert "as trained" not in benchmark.markdown(
-        {"methods": {"new": methods["new"]}}, ["A"], selection={"candidates": [k1], "episodes": 0}
+    only_new = benchmark.markdown({"methods": {"new": methods["new"]}}, ["A"], selection=preset)
+    assert "as trained" not in only_new and "§" not in only_new
+    as_trained = benchmark.markdown(
+        {"methods": {"new": row({"candidates": [{}], "episodes": 0, "validation": [], "chosen": {}})}}, ["A"]
     )
-    as_trained = benchmark.markdown({"methods": {"new": row([{}], {})}}, ["A"])
     assert as_trained.startswith("| method | A | average | train min |\n") and "§" not in as_trained

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import pytest
 import torch
 
@@ -9,6 +11,7 @@ import envs
 from mvla_rl.data import episode_seed
 from mvla_rl.evaluation.attention import attention_maps
 from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy, held_out_seeds, wilson_interval
+from mvla_rl.policy import MemoryVLAPolicy
 from tests.policy_utils import tiny_policy
 
 
@@ -96,13 +99,48 @@ def test_execution_is_chosen_on_validation_seeds_and_a_tie_keeps_the_first(tmp_p
 
     monkeypatch.setattr(selection, "evaluate_policy", fake_evaluate)
     k1 = {"execution": {"ensemble_chunks": 1}}
-    got = selection.select_execution(path, ["A", "B"], [{}, k1], 10, 20, {7})
-    assert got["chosen"] == k1 and got["validation"] == pytest.approx([0.4, 0.5]) and got["episodes"] == 10
+    got = selection.select_execution({"best": path}, ["A", "B"], [{}, k1], 10, 20, {7})
+    assert got["chosen"] == k1 and got["checkpoint"] == "best" and got["episodes"] == 10
+    assert got["validation"] == {"best": pytest.approx([0.4, 0.5])} and got["checkpoints"] == ["best"]
     assert {s[2] for s in seen} == {VALIDATION_SEED} != {HELD_OUT_SEED}  # never the test episodes
     assert {(s[3], s[4], s[5]) for s in seen} == {(10, 10, 0)} and all(s[6] == {7} for s in seen)
     assert [(s[0], s[1]) for s in seen] == [("A", 2), ("B", 2), ("A", 1), ("B", 1)]
     rates.update(A={2: 0.16, 1: 0.2}, B={2: 0.18, 1: 0.14})  # 17 of 100 each (as floats, 0.34 > 0.33999...)
-    tie = selection.select_execution(path, ["A", "B"], [{}, k1], 50, 10, set())
-    assert tie["chosen"] == {} and tie["validation"] == [0.17, 0.17]  # the earlier (the policy's own) kept
-    with pytest.raises(ValueError, match="at least one candidate"):
-        selection.select_execution(path, ["A"], [], 6, 10, set())
+    tie = selection.select_execution({"best": path}, ["A", "B"], [{}, k1], 50, 10, set())
+    assert tie["chosen"] == {} and tie["validation"]["best"] == [0.17, 0.17]  # the earlier (its own) kept
+    with pytest.raises(ValueError, match="needs a checkpoint and a candidate"):
+        selection.select_execution({"best": path}, ["A"], [], 6, 10, set())
+
+
+def test_the_checkpoint_is_chosen_with_the_execution_and_identical_weights_are_validated_once(
+    tmp_path, monkeypatch
+):
+    from mvla_rl.evaluation import selection
+
+    def key(policy):  # the weights tell the checkpoints apart
+        return round(float(next(policy.parameters()).sum()), 4)
+
+    best = tiny_policy(with_memory=False).save_pretrained(tmp_path / "best")
+    final = tiny_policy(with_memory=False, seed=1).save_pretrained(tmp_path / "final")
+    same = shutil.copytree(best, tmp_path / "same")  # a best/ saved at the last validation
+    which = {key(MemoryVLAPolicy.from_pretrained(d)): n for n, d in (("best", best), ("final", final))}
+    # best/ validates best with its own ensemble (K = 2), final/ better than any without it
+    rates = {("best", 2): 0.6, ("best", 1): 0.3, ("final", 2): 0.2, ("final", 1): 0.7}
+    seen = []
+
+    def fake_evaluate(policy, task, cfg, exclude):
+        seen.append((which[key(policy)], policy.config.execution.ensemble_chunks))
+        return {"success": rates[seen[-1]]}
+
+    monkeypatch.setattr(selection, "evaluate_policy", fake_evaluate)
+    k1 = {"execution": {"ensemble_chunks": 1}}
+    pick = {"best": best, "final": final}
+    assert selection.same_weights(best, same) and not selection.same_weights(best, final)
+    got = selection.select_execution(pick, ["A"], [{}, k1], 10, 10, set())
+    assert got["validation"] == {"best": [0.6, 0.3], "final": [0.2, 0.7]}
+    assert got["checkpoint"] == "final" and got["chosen"] == k1  # the best pair, not per checkpoint
+    assert seen == [("best", 2), ("best", 1), ("final", 2), ("final", 1)]
+    seen.clear()
+    twice = selection.select_execution({"best": best, "final": same}, ["A"], [{}, k1], 10, 10, set())
+    assert twice["validation"] == {"best": [0.6, 0.3], "final": [0.6, 0.3]} and twice["checkpoint"] == "best"
+    assert seen == [("best", 2), ("best", 1)]  # identical weights validated once

@@ -24,6 +24,10 @@ presets:
     # 0.1) averages in the chunk planned a step before, a memory outside the network that lifts
     # the reactive policy and costs MemoryVLA (recipes/diagnose_execution.py, README)
     executions: [{execution: {ensemble_chunks: 1}}]
+    # the run's checkpoint to test with it: best/ is kept during training by validating with the
+    # policy's own execution (the ensemble), so tested without it final/ may validate better
+    checkpoints: [best, final]
+    select_episodes: 50      # validation seeds per task that choose the (checkpoint, execution) pair
     train:
       steps: 2500
       batch: 8               # 64 frames a step: on ShellGameTouch alone memory use emerged after ~80k frames (diagnose_fit's
@@ -125,6 +129,7 @@ presets:
     eval_episodes: 2
     eval_envs: 2
     executions: [{}, {execution: {ensemble_chunks: 1}}]   # two, so the choice on validation seeds runs
+    checkpoints: [best, final]   # runs here keep only final/ (no validation while training)
     select_episodes: 2
     train: {steps: 2, batch: 2, window: 2, lr: 5e-4, warmup: 1, checkpoint_every: 2, eval_every: 0,
             eval_episodes: 0, overrides: {action: {chunk: 4}}}
@@ -149,6 +154,8 @@ presets:
     eval_episodes: 100
     eval_envs: 20
     executions: [{execution: {ensemble_chunks: 1}}]   # as the CPU preset's
+    checkpoints: [best, final]
+    select_episodes: 50
     train: {steps: 20000, batch: 32, window: 16, lr: 3e-4, warmup: 500, checkpoint_every: 1000,
             eval_every: 5000, eval_episodes: 20}
     world_model: {steps: 3000, batch: 32}
