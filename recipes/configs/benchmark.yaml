@@ -67,6 +67,7 @@ presets:
           framestack4_5000: {policy: framestack4, steps: 5000, eval_every: 1250}   # the best 2,500-step row, as long
           reactive_5000: {policy: reactive, steps: 5000, eval_every: 1250}   # memory off, as long
           memoryvla_5000_seed1: {policy: memoryvla, steps: 5000, eval_every: 1250, seed: 1}   # its run-to-run spread
+          memoryvla_5000_seed2: {policy: memoryvla, steps: 5000, eval_every: 1250, seed: 2}
       shell:                 # one memory task alone (twice the main table's frames of it), and augmentation
         tasks: [ShellGameTouch]
         methods:
