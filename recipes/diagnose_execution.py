@@ -33,13 +33,13 @@ from mvla_rl.data.atomic import write_json
 from mvla_rl.data.demos import DemoDataset
 from mvla_rl.evaluation.selection import validation_success
 from mvla_rl.policy import CONFIG_FILE
-from mvla_rl.training.imitation import tested_checkpoint
+from mvla_rl.training.imitation import best_checkpoint
 
 
 def checkpoint_of(run: str | Path) -> Path:
-    """A checkpoint directory as it is (e.g. a run's ``final/``), else the run's tested one,
-    as the benchmark's."""
-    return Path(run) if (Path(run) / CONFIG_FILE).is_file() else tested_checkpoint(run)
+    """A checkpoint directory as it is (e.g. a run's ``final/``), else the run's ``best/``
+    (else ``final/``)."""
+    return Path(run) if (Path(run) / CONFIG_FILE).is_file() else best_checkpoint(run)
 
 
 @hydra.main(config_path="configs", config_name="diagnose_execution", version_base="1.3")

@@ -267,9 +267,10 @@ def lr_lambda(cfg: TrainConfig):
     return factor
 
 
-def tested_checkpoint(out_dir: str | Path) -> Path:
-    """A training run's checkpoint to test: ``best/`` (on validation seeds) if it was
-    validated, else ``final/``."""
+def best_checkpoint(out_dir: str | Path) -> Path:
+    """A training run's best checkpoint by its own validation: ``best/`` (validated with
+    the policy's own execution) if it was validated, else ``final/``. The benchmark tests
+    whichever of the two validates best with its protocol instead (``select_execution``)."""
     out_dir = Path(out_dir)
     for name in ("best", "final"):
         if (out_dir / name).is_dir():
