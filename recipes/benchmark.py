@@ -373,10 +373,12 @@ def main(cfg: DictConfig) -> None:
     base = OmegaConf.to_container(p.train, resolve=True)
     adapted = root / cfg.table / "world_model" / "checkpoint.pt"
     recipes = {name: recipe_of(spec, base, adapted) for name, spec in specs.items()}
-    if demos_of != cfg.table:
-        results["methods"] = (
-            shared_rows(Path(cfg.results_dir), demos_of, cfg.preset, recipes) | results["methods"]
-        )
+    if demos_of != cfg.table:  # rows copied from that table follow it (retrained or tested again there)
+        shared = shared_rows(Path(cfg.results_dir), demos_of, cfg.preset, recipes)
+        own = {
+            n: r for n, r in results["methods"].items() if n not in shared or r.get("from_table") != demos_of
+        }
+        results["methods"] = shared | own
     selection = execution_choice(p)
     for name, spec in specs.items():
         if name not in only:

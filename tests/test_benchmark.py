@@ -67,6 +67,16 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     assert ablations["fusion_add"]["recipe"]["overrides"]["memory"] == {"fusion": "add"}
     assert not (tmp_path / "runs/smoke/demos_ablations_32px").exists()
     assert "| reactive (table main's run) |" in (tmp_path / "results/benchmark_ablations.md").read_text()
+    # that table's row tested again there: the copy follows it
+    main_json = tmp_path / "results/benchmark_main.json"
+    original = main_json.read_text()
+    retested = json.loads(original)
+    retested["methods"]["reactive"]["tasks"]["ShellGameTouch"]["score"] = 42.0
+    main_json.write_text(json.dumps(retested))
+    run_recipe("benchmark.py", args + ["table=ablations"])
+    ablations = json.loads((tmp_path / "results/benchmark_ablations.json").read_text())["methods"]
+    assert ablations["reactive"] == retested["methods"]["reactive"] | {"from_table": "main"}
+    main_json.write_text(original)
     # a changed preset with only=[reactive]: that row retrains, the other stale row is marked
     changed = args + ["presets.smoke.train.lr=1e-3", "only=[reactive]"]
     third = run_recipe("benchmark.py", changed)
