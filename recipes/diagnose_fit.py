@@ -122,6 +122,7 @@ def fit_probe(cfg: DictConfig, table: FrameTable) -> dict:
     )
     print(f"mean-action MAE (x, y, z) {[round(b, 3) for b in baseline]}")
     return {
+        "policy": cfg.policy,
         "frames": cfg.frames,
         "batch": cfg.batch,
         "lr": cfg.lr,
@@ -190,6 +191,7 @@ def memory_probe(cfg: DictConfig, table: FrameTable) -> dict:
     )
     print(f"median-action MAE (x, y, z) {[round(b, 3) for b in baseline]}")
     return {
+        "policy": cfg.policy,
         "task": cfg.task,
         "train_episodes": len(train_ids),
         "held_out_episodes": len(test_decision),
@@ -393,7 +395,7 @@ def checkpoint_probes(cfg: DictConfig, table: FrameTable) -> dict:
 @hydra.main(config_path="configs", config_name="diagnose_fit", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     table = FrameTable([cfg.dataset])
-    report = {"dataset": cfg.dataset, "policy": cfg.policy}
+    report = {"dataset": cfg.dataset}  # each fresh-policy probe names its policy; a checkpoint runs its own
     if cfg.steps > 0:
         report["fit"] = fit_probe(cfg, table)
     if cfg.memory.steps > 0:

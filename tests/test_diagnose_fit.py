@@ -38,7 +38,9 @@ def test_diagnose_fit_reports_the_fit_curve_and_the_training_layout_outcomes(tmp
     ]
     run_recipe("diagnose_fit.py", args)
     report = json.loads(out.read_text())
+    assert "policy" not in report  # the checkpoint's probes run the checkpoint's own policy
     fit = report["fit"]
+    assert fit["policy"] == "reactive"  # the config's default, trained fresh by the fit probe
     assert [c["step"] for c in fit["curve"]] == [1, 2] and all(len(c["mae"]) == 3 for c in fit["curve"])
     table = FrameTable([str(demos)])  # the baseline: predicting the mean first action of the 4 frames
     frames = torch.linspace(0, len(table) - 1, 4).long()
@@ -81,7 +83,7 @@ def test_the_memory_probe_scores_held_out_decision_frames(tmp_path):
     args += ["memory.rows=2", "memory.window=4", "memory.keyframe_weight=1", "eval_every=1", f"out={out}"]
     run_recipe("diagnose_fit.py", args)
     probe = json.loads(out.read_text())["memory"]
-    assert probe["train_episodes"] == 2 and probe["held_out_episodes"] == 1
+    assert probe["policy"] == "memoryvla" and probe["train_episodes"] == 2 and probe["held_out_episodes"] == 1
     assert [c["step"] for c in probe["curve"]] == [1, 2] and all(len(c["mae"]) == 3 for c in probe["curve"])
     table = FrameTable([str(demos)])  # one held-out episode: the median baseline is 0
     assert probe["median_action_mae"] == [0.0, 0.0, 0.0]
