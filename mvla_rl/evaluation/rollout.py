@@ -176,6 +176,44 @@ def _ray_collector(factories, policy, frames_per_batch: int, total_frames: int, 
     )
 
 
+def episode_traces(
+    policy, task: str, seeds: list[int], num_envs: int, image_size: int, keys: list
+) -> list[dict]:
+    """Per-step ``keys`` of the batch (e.g. ``"privileged"``, ``"action"``, ``("next",
+    "score")``) for one episode per seed, in ``seeds``' order, each ``{key: array [T, ...]}``;
+    scene ``i`` of ``num_envs`` plays ``seeds[i::num_envs]``. For diagnostics that need what
+    happened at each step, not only the outcome."""
+    import envs
+
+    if len(seeds) % num_envs:
+        raise ValueError(f"{len(seeds)} seeds must be a multiple of num_envs={num_envs}")
+    per_scene = len(seeds) // num_envs
+    frames_per_batch = num_envs * 16
+    total = -(-num_envs * (per_scene * envs.max_steps(task) + 1) // frames_per_batch) * frames_per_batch
+    policy.eval()
+    collector = make_collector(policy, task, num_envs, 0, seeds, image_size, frames_per_batch, total)
+    done_eps: list[list[dict]] = [[] for _ in range(num_envs)]
+    open_eps: list[list[dict]] = [[] for _ in range(num_envs)]
+    with torch.no_grad():
+        for batch in collector:
+            batch = batch.reshape(num_envs, -1)
+            done = batch["next", "done"].reshape(num_envs, -1).numpy()
+            values = {k: batch[k].numpy() for k in keys}
+            for i in range(num_envs):
+                start = 0
+                for end in np.flatnonzero(done[i]) + 1:  # an episode ends at each done step
+                    parts = [*open_eps[i], {k: v[i, start:end] for k, v in values.items()}]
+                    if len(done_eps[i]) < per_scene:
+                        done_eps[i].append({k: np.concatenate([p[k] for p in parts]) for k in values})
+                    open_eps[i], start = [], end
+                if start < done.shape[1]:  # the rest goes on in the next batch
+                    open_eps[i].append({k: v[i, start:] for k, v in values.items()})
+            if all(len(d) >= per_scene for d in done_eps):
+                break
+    collector.shutdown()
+    return [done_eps[i][k] for k in range(per_scene) for i in range(num_envs)]
+
+
 def evaluate_policy(
     policy, task: str, cfg: EvalConfig, exclude_seeds: set[int] | None = None, image_size: int | None = None
 ) -> dict:
