@@ -179,7 +179,7 @@ def _ray_collector(factories, policy, frames_per_batch: int, total_frames: int, 
 def episode_traces(
     policy, task: str, seeds: list[int], num_envs: int, image_size: int, keys: list
 ) -> list[dict]:
-    """Per-step ``keys`` of the batch (e.g. ``"privileged"``, ``"action"``, ``("next",
+    """Per-step tensor ``keys`` of the batch (e.g. ``"privileged"``, ``"action"``, ``("next",
     "score")``) for one episode per seed, in ``seeds``' order, each ``{key: array [T, ...]}``;
     scene ``i`` of ``num_envs`` plays ``seeds[i::num_envs]``. For diagnostics that need what
     happened at each step, not only the outcome."""
