@@ -176,6 +176,12 @@ def _ray_collector(factories, policy, frames_per_batch: int, total_frames: int, 
     )
 
 
+def frame_budget(num_envs: int, per_scene: int, max_steps: int, frames_per_batch: int) -> int:
+    """Total frames for a collector to play ``per_scene`` episodes of at most ``max_steps`` on
+    each of ``num_envs`` scenes, rounded up to whole batches."""
+    return -(-num_envs * (per_scene * max_steps + 1) // frames_per_batch) * frames_per_batch
+
+
 def episode_traces(
     policy, task: str, seeds: list[int], num_envs: int, image_size: int, keys: list
 ) -> list[dict]:
@@ -189,7 +195,7 @@ def episode_traces(
         raise ValueError(f"{len(seeds)} seeds must be a multiple of num_envs={num_envs}")
     per_scene = len(seeds) // num_envs
     frames_per_batch = num_envs * 16
-    total = -(-num_envs * (per_scene * envs.max_steps(task) + 1) // frames_per_batch) * frames_per_batch
+    total = frame_budget(num_envs, per_scene, envs.max_steps(task), frames_per_batch)
     policy.eval()
     collector = make_collector(policy, task, num_envs, 0, seeds, image_size, frames_per_batch, total)
     done_eps: list[list[dict]] = [[] for _ in range(num_envs)]
@@ -231,7 +237,7 @@ def evaluate_policy(
     max_steps = envs.max_steps(task)
     size = policy.config.vision.image_size if isinstance(policy, MemoryVLAPolicy) else image_size or 64
     frames_per_batch = cfg.frames_per_batch or cfg.num_envs * 16
-    total = -(-cfg.num_envs * (per_scene * max_steps + 1) // frames_per_batch) * frames_per_batch
+    total = frame_budget(cfg.num_envs, per_scene, max_steps, frames_per_batch)
     policy.eval()
     start = time.perf_counter()
     collector = make_collector(
