@@ -68,6 +68,7 @@ presets:
           reactive_5000: {policy: reactive, steps: 5000, eval_every: 1250}   # memory off, as long
           memoryvla_5000_seed1: {policy: memoryvla, steps: 5000, eval_every: 1250, seed: 1}   # its run-to-run spread
           memoryvla_5000_seed2: {policy: memoryvla, steps: 5000, eval_every: 1250, seed: 2}
+          memoryvla_pp_5000: {policy: memoryvla_pp, steps: 5000, eval_every: 1250}   # imagination too, as long
       shell:                 # one memory task alone (twice the main table's frames of it), and augmentation
         tasks: [ShellGameTouch]
         methods:
