@@ -69,6 +69,7 @@ presets:
           memoryvla_5000_seed1: {policy: memoryvla, steps: 5000, eval_every: 1250, seed: 1}   # its run-to-run spread
           memoryvla_5000_seed2: {policy: memoryvla, steps: 5000, eval_every: 1250, seed: 2}
           memoryvla_pp_5000: {policy: memoryvla_pp, steps: 5000, eval_every: 1250}   # imagination too, as long
+          lstm_5000: {policy: lstm, sampler: stream, steps: 5000, eval_every: 1250}   # the recurrent baseline, as long
       shell:                 # one memory task alone (twice the main table's frames of it), and augmentation
         tasks: [ShellGameTouch]
         methods:
