@@ -70,6 +70,7 @@ presets:
           memoryvla_5000_seed2: {policy: memoryvla, steps: 5000, eval_every: 1250, seed: 2}
           memoryvla_pp_5000: {policy: memoryvla_pp, steps: 5000, eval_every: 1250}   # imagination too, as long
           lstm_5000: {policy: lstm, sampler: stream, steps: 5000, eval_every: 1250}   # the recurrent baseline, as long
+          framestack8_5000: {policy: framestack8, steps: 5000, eval_every: 1250}
       shell:                 # one memory task alone (twice the main table's frames of it), and augmentation
         tasks: [ShellGameTouch]
         methods:
