@@ -1,4 +1,4 @@
-"""A training step's cost, with and without this code's two savings, side by side.
+"""A training step's cost, with and without this code's savings, side by side.
 
     python recipes/bench_train_step.py [policy=framestack8 out=results/bench_train_step.json]
 
@@ -12,7 +12,11 @@ weights, same batch, same diffusion draws):
 - ``per_chunk_keys``: the DiT's perception attention given each training repeat's own
   copy of the perceptual tokens, so their keys and values are projected once per chunk,
   not once per frame (``DiT``);
-- ``before``: both, the code before the two savings.
+- ``full_lm``: the LM's last block run at every position, not only at the end-of-sequence
+  one whose hidden state is the cognitive token (``CausalLM``; the built-in LM);
+- ``every_slot``: memory retrieval over all L slots of the bank, not only up to its last
+  entry (``MemoryStream``; a training window fills a bank that starts empty);
+- ``before``: all of them, the code before these savings.
 Rounds alternate between the copies; the median is kept. Writes JSON.
 """
 
@@ -23,6 +27,8 @@ import statistics
 import time
 import types
 from pathlib import Path
+from typing import Any
+from unittest import mock
 
 import hydra
 import torch
@@ -34,7 +40,10 @@ from mvla_rl import MemoryVLAPolicy
 from mvla_rl.action.dit import DiT
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.sampling import GroupSampler, history_indices
+from mvla_rl.encoders.cognitive import CausalLM
 from mvla_rl.encoders.vlc import VisionLanguageCognition
+from mvla_rl.memory import retrieval
+from mvla_rl.memory.retrieval import MemoryStream
 from mvla_rl.training.imitation import policy_config
 
 
@@ -56,22 +65,52 @@ def per_chunk_keys(dit: DiT) -> None:
     dit.forward = repeated
 
 
+def full_lm(lm: CausalLM) -> None:
+    """The reference: every position through the last block, then the one read."""
+    forward = lm.forward
+
+    def everywhere(embeds: Tensor, at: Tensor | None = None) -> Tensor:
+        h = forward(embeds)
+        return h if at is None else h[torch.arange(h.shape[0]), at]
+
+    lm.forward = everywhere
+
+
+def every_slot(stream: MemoryStream) -> None:
+    """The reference: retrieval reads all the bank's slots, the empty ones masked."""
+    forward = stream.forward
+
+    def all_slots(*args: Any, **kwargs: Any) -> Any:
+        with mock.patch.object(retrieval, "occupied", lambda valid: valid.shape[1]):
+            return forward(*args, **kwargs)
+
+    stream.forward = all_slots
+
+
 def variants(policy: MemoryVLAPolicy) -> dict[str, MemoryVLAPolicy]:
-    """``policy`` and its copies with one or both savings undone (see the module doc)."""
+    """``policy`` and its copies with one or all savings undone (see the module doc);
+    a saving the policy cannot use (the towers' for a single frame, the LM's for an HF
+    LM, the bank's without memory) is left out."""
+    lm = getattr(policy.encoder.cognition, "lm", None)
+    usable = {
+        "every_frame": policy.config.vision.history > 1,
+        "per_chunk_keys": True,
+        "full_lm": isinstance(lm, CausalLM),
+        "every_slot": policy.memory is not None,
+    }
+    undo = [name for name, ok in usable.items() if ok]
     out = {"current": policy}
-    stack = policy.config.vision.history > 1
-    for name, towers, keys in (
-        ("every_frame", True, False),
-        ("per_chunk_keys", False, True),
-        ("before", True, True),
-    ):
-        if towers and not stack:
-            continue
+    for name, undone in [(n, {n}) for n in undo] + [("before", set(undo))]:
         copy_ = copy.deepcopy(policy)
-        if towers:
+        if "every_frame" in undone:
             copy_.encoder._distinct = types.MethodType(every_frame, copy_.encoder)
-        if keys:
+        if "per_chunk_keys" in undone:
             per_chunk_keys(copy_.expert.model)
+        if "full_lm" in undone:
+            full_lm(copy_.encoder.cognition.lm)
+        if "every_slot" in undone:
+            for stream in copy_.memory.stream.values():
+                every_slot(stream)
         out[name] = copy_
     return out
 

@@ -9,7 +9,7 @@ import pytest
 from tests.recipe_runner import run_recipe
 
 
-@pytest.mark.parametrize(("policy", "variants"), [("framestack4", 4), ("reactive", 2)])
+@pytest.mark.parametrize(("policy", "variants"), [("framestack4", 5), ("reactive", 4)])
 def test_every_variant_computes_the_same_loss(tmp_path, policy, variants):
     out = tmp_path / "step.json"
     run_recipe(

@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDict
 
 from mvla_rl.config import MemoryConfig
-from mvla_rl.memory import PerceptualCognitiveMemory, bank
+from mvla_rl.memory import PerceptualCognitiveMemory, bank, retrieval
 from mvla_rl.memory.retrieval import MemoryStream, RetrievalLayer
 
 
@@ -133,6 +133,32 @@ def test_a_full_bank_retrieves_the_same_without_the_attention_mask():
         # row 1's two entries alone form a full bank: the mask left them exactly these
         partial, _ = stream(x[1:2], entries[1:2, :2], times[1:2, :2], valid[1:2, :2])
         torch.testing.assert_close(partial, mixed[1:2])
+
+
+def test_a_filling_bank_reads_its_used_slots_only_with_the_same_result_weights_and_gradients(monkeypatch):
+    """Retrieval skips the slots past every row's last entry; against reading all L slots
+    (masked) the output, the attention per entry and every gradient are the same, for
+    rows with gaps (not compact) and an empty row, and garbage in the skipped slots."""
+    torch.manual_seed(0)
+    stream = MemoryStream(16, layers=2, heads=4, fusion="gate", timestep_encoding=True)
+    x = torch.randn(3, 5, 16, requires_grad=True)
+    entries, times = torch.randn(3, 8, 5, 16, requires_grad=True), torch.rand(3, 8) * 10
+    valid = torch.zeros(3, 8, dtype=torch.bool)
+    valid[0, :3] = True
+    valid[1, [0, 4]] = True  # a gap: the used slots run to the last valid one
+    assert retrieval.occupied(valid) == 5 and retrieval.occupied(valid[2:]) == 1
+
+    def run() -> tuple[torch.Tensor, ...]:
+        out, weights = stream(x, entries, times, valid, need_weights=True)
+        return out, weights, *torch.autograd.grad(out.square().sum(), [x, entries, *stream.parameters()])
+
+    fast = run()
+    monkeypatch.setattr(retrieval, "occupied", lambda v: v.shape[1])
+    every = run()
+    assert fast[1].shape == (3, 8) and fast[1][:, 5:].abs().max() == 0
+    for a, b in zip(fast, every, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert fast[3][:, 5:].abs().max() == 0  # no gradient reaches a skipped slot
 
 
 def test_is_init_clears_only_the_environments_that_reset():

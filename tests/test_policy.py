@@ -13,6 +13,7 @@ from torchrl.envs.utils import step_mdp
 
 import envs
 from mvla_rl import MemoryVLAPolicy
+from mvla_rl.encoders.cognitive import CausalLM
 from tests.policy_utils import obs, tiny_policy
 
 
@@ -267,6 +268,27 @@ def test_cognitive_token_does_not_depend_on_the_other_prompts_in_the_batch():
     _, alone = policy.encode(obs(images[:1], [short], [True]))
     _, mixed = policy.encode(obs(images, [short, "touch the cup that hides the ball, then wait"], [True] * 2))
     torch.testing.assert_close(mixed[:1], alone, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("depth", [1, 3])
+def test_the_lm_read_at_the_eos_positions_equals_the_full_pass_there_with_its_gradients(depth):
+    """``CausalLM(embeds, at)`` runs the last block at ``at`` only: its values and every
+    gradient are the full pass's at those positions (rows of different lengths)."""
+    torch.manual_seed(0)
+    lm = CausalLM(vocab=259, width=32, depth=depth, heads=4, max_len=40)
+    for p in lm.parameters():  # away from the initialisation, so every branch matters
+        p.data += 0.1 * torch.randn_like(p)
+    embeds = torch.randn(4, 30, 32, requires_grad=True)
+    at = torch.tensor([29, 3, 17, 0])
+    fast = lm(embeds, at)
+    full = lm(embeds)[torch.arange(4), at]
+    torch.testing.assert_close(fast, full, rtol=1e-5, atol=1e-5)
+    weights, inputs = torch.randn_like(full), [embeds, lm.pos, *lm.blocks.parameters(), *lm.norm.parameters()]
+    grads = torch.autograd.grad((fast * weights).sum(), inputs)
+    ref = torch.autograd.grad((full * weights).sum(), inputs)
+    for g, r in zip(grads, ref, strict=True):
+        torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-5)
+    assert grads[0][1, 4:].abs().max() == 0  # causal: nothing after row 1's position reaches it
 
 
 def test_a_frame_stack_reads_every_frames_perceptual_tokens_and_the_newest_frames_cognition():

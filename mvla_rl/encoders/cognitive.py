@@ -4,13 +4,19 @@ the end-of-sequence position is the cognitive token c [B, d_c]."""
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mvla_rl.encoders.tokenizer import ByteTokenizer
 
 
 class CausalLM(nn.Module):
-    """A nanoGPT-sized decoder over input embeddings (no LM head: we read hidden states)."""
+    """A nanoGPT-sized decoder over input embeddings (no LM head: we read hidden states).
+
+    ``forward(embeds, at)`` returns the final hidden state at one position per row only:
+    the last block then needs keys and values everywhere but queries, attention output
+    and MLP at that position alone, which is most of that block's arithmetic (the same
+    function as ``forward(embeds)[rows, at]``, up to float rounding)."""
 
     def __init__(self, vocab: int, width: int, depth: int, heads: int, max_len: int):
         super().__init__()
@@ -22,10 +28,35 @@ class CausalLM(nn.Module):
         self.blocks = nn.TransformerEncoder(layer, depth, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(width)
 
-    def forward(self, embeds: Tensor) -> Tensor:
+    def forward(self, embeds: Tensor, at: Tensor | None = None) -> Tensor:
+        """``embeds [B, S, w]`` -> hidden states [B, S, w], or [B, w] at positions ``at [B]``."""
         n = embeds.shape[1]
         mask = torch.triu(torch.full((n, n), float("-inf"), device=embeds.device), diagonal=1)
-        return self.norm(self.blocks(embeds + self.pos[:, :n], mask=mask, is_causal=True))
+        x = embeds + self.pos[:, :n]
+        if at is None:
+            return self.norm(self.blocks(x, mask=mask, is_causal=True))
+        *first, last = self.blocks.layers
+        for layer in first:
+            x = layer(x, src_mask=mask, is_causal=True)
+        return self.norm(_block_at(last, x, at))
+
+
+def _block_at(layer: nn.TransformerEncoderLayer, x: Tensor, at: Tensor) -> Tensor:
+    """``layer(x, causal mask)[rows, at]`` for a pre-LN GELU layer without dropout: the
+    query at row b's position ``at[b]`` attends to that row's positions up to it."""
+    attn = layer.self_attn
+    b, n, w = x.shape
+    heads = attn.num_heads
+    rows = torch.arange(b, device=x.device)
+    h = layer.norm1(x)
+    wq, wkv = attn.in_proj_weight.split([w, 2 * w])
+    bq, bkv = attn.in_proj_bias.split([w, 2 * w])
+    q = F.linear(h[rows, at], wq, bq).view(b, heads, 1, w // heads)
+    k, v = F.linear(h, wkv, bkv).view(b, n, 2, heads, w // heads).permute(2, 0, 3, 1, 4)
+    visible = torch.arange(n, device=x.device) <= at[:, None]  # [B, S]
+    y = F.scaled_dot_product_attention(q, k, v, attn_mask=visible[:, None, None])
+    y = x[rows, at] + attn.out_proj(y.view(b, w))
+    return y + layer.linear2(F.gelu(layer.linear1(layer.norm2(y))))
 
 
 class BuiltinCognition(nn.Module):
@@ -47,5 +78,4 @@ class BuiltinCognition(nn.Module):
         ids, eos = self.tokenizer.encode(prompts)
         ids, eos = ids.to(visual.device), eos.to(visual.device)
         x = torch.cat([self.visual_proj(visual), self.lm.embed(ids)], 1)
-        h = self.lm(x)
-        return h[torch.arange(h.shape[0], device=h.device), visual.shape[1] + eos]
+        return self.lm(x, at=visual.shape[1] + eos)

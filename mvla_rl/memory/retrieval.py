@@ -92,6 +92,13 @@ class RetrievalLayer(nn.Module):
         return self.norm2(q + self.ffn(q)), weights
 
 
+def occupied(valid: Tensor) -> int:
+    """The slots up to the last valid entry of any row of ``valid [B, L]`` (at least one):
+    a bank filling up (a training window, an episode's first L steps) needs no more."""
+    last = (valid * torch.arange(1, valid.shape[1] + 1, device=valid.device)).amax()
+    return max(int(last), 1)
+
+
 class MemoryStream(nn.Module):
     """Retrieval over one stream's bank, then fusion with the current tokens.
 
@@ -99,7 +106,8 @@ class MemoryStream(nn.Module):
     the memory-augmented tokens [B, N, D] and, with ``need_weights``, the last layer's
     attention mass per entry [B, L] (averaged over heads and queries; zeros for an
     empty bank), else None. An empty bank retrieves the current tokens, so both fusions
-    then return them unchanged.
+    then return them unchanged. Only the slots up to the last entry are read (the same
+    attention: the empty ones are masked out).
     """
 
     def __init__(
@@ -125,6 +133,10 @@ class MemoryStream(nn.Module):
     def forward(
         self, x: Tensor, entries: Tensor, times: Tensor, valid: Tensor, need_weights: bool = False
     ) -> tuple[Tensor, Tensor | None]:
+        capacity = entries.shape[1]
+        used = occupied(valid)
+        if used < capacity:  # slots past every row's last entry: no keys to project or attend to
+            entries, times, valid = entries[:, :used], times[:, :used], valid[:, :used]
         b, cap, n, d = entries.shape
         values = entries.flatten(1, 2)
         keys = values if self.te is None else (entries + self.te(times)[:, :, None]).flatten(1, 2)
@@ -139,6 +151,7 @@ class MemoryStream(nn.Module):
             h, weights = layer(h, keys, values, ignore, need_weights and i == len(self.layers) - 1)
         if weights is not None:
             weights = weights.mean(1).view(b, cap, n).sum(-1) * (~empty)[:, None]
+            weights = F.pad(weights, (0, capacity - cap))
         retrieved = torch.where(empty[:, None, None], x, h) if any_empty else h
         if self.fusion == "add":  # nothing to add from an empty bank
             added = torch.where(empty[:, None, None], torch.zeros_like(h), h) if any_empty else h

@@ -71,6 +71,7 @@ presets:
           memoryvla_pp_5000: {policy: memoryvla_pp, steps: 5000, eval_every: 1250}   # imagination too, as long
           lstm_5000: {policy: lstm, sampler: stream, steps: 5000, eval_every: 1250}   # the recurrent baseline, as long
           framestack8_5000: {policy: framestack8, steps: 5000, eval_every: 1250}
+          memoryvla_pp_5000_seed1: {policy: memoryvla_pp, steps: 5000, eval_every: 1250, seed: 1}   # its spread
       shell:                 # one memory task alone (twice the main table's frames of it), and augmentation
         tasks: [ShellGameTouch]
         methods:
@@ -116,6 +117,12 @@ presets:
         methods:
           memoryvla: {policy: memoryvla}
           memoryvla_pp: {policy: memoryvla_pp}   # world model adapted first on the same demos
+      imagination_5000:      # table imagination's rows on its demos with twice its steps (as main_5000)
+        tasks: [InterceptMedium, ConveyorPickMid]
+        demos_of: imagination
+        methods:
+          memoryvla_5000: {policy: memoryvla, steps: 5000, eval_every: 1250}
+          memoryvla_pp_5000: {policy: memoryvla_pp, steps: 5000, eval_every: 1250}
       ablations:
         tasks: [ShellGameTouch, RememberColor3]
         methods:
