@@ -17,7 +17,8 @@ weights, same batch, same diffusion draws):
 - ``every_slot``: memory retrieval over all L slots of the bank, not only up to its last
   entry (``MemoryStream``; a training window fills a bank that starts empty);
 - ``before``: all of them, the code before these savings.
-Rounds alternate between the copies; the median is kept. Writes JSON.
+Rounds alternate between the copies; the median is kept. Each copy's loss and gradient
+norm on the batch are written too (the same, up to float rounding). Writes JSON.
 """
 
 from __future__ import annotations
@@ -142,13 +143,15 @@ def training_batch(cfg: DictConfig, policy: MemoryVLAPolicy) -> TensorDict:
     return td
 
 
-def step(policy: MemoryVLAPolicy, batch: TensorDict) -> float:
-    """Loss and backward; the same diffusion draws for every copy. Returns the loss."""
+def step(policy: MemoryVLAPolicy, batch: TensorDict) -> tuple[float, float]:
+    """Loss and backward; the same diffusion draws for every copy. Returns the loss and
+    the gradients' global norm."""
     torch.manual_seed(0)
     loss, _ = policy.loss(batch)
     policy.zero_grad(set_to_none=True)
     loss.backward()
-    return loss.item()
+    grads = [p.grad for p in policy.parameters() if p.grad is not None]
+    return loss.item(), torch.linalg.vector_norm(torch.stack([g.norm() for g in grads])).item()
 
 
 @hydra.main(config_path="configs", config_name="bench_train_step", version_base="1.3")
@@ -156,10 +159,16 @@ def main(cfg: DictConfig) -> None:
     torch.set_num_threads(cfg.threads)
     overrides = OmegaConf.to_container(cfg.overrides, resolve=True)
     overrides["vision"] = {**overrides.get("vision", {}), "image_size": cfg.image_size}
-    policies = variants(MemoryVLAPolicy(policy_config(cfg.policy, overrides)).train())
+    policy = MemoryVLAPolicy(policy_config(cfg.policy, overrides)).train()
+    # off the zero-initialised output layer, so the loss and every gradient depend on the
+    # whole network (at initialisation the loss is the chunks' square alone): the
+    # variants' losses and gradient norms are then a check that they compute the same
+    out = policy.expert.model.out.weight
+    torch.nn.init.normal_(out, std=0.05, generator=torch.Generator().manual_seed(0))
+    policies = variants(policy)
     batch = training_batch(cfg, policies["current"])
     rounds: dict[str, list[float]] = {name: [] for name in policies}
-    losses = {name: step(policy, batch) for name, policy in policies.items()}  # warm-up; all the same
+    checks = {name: step(policy, batch) for name, policy in policies.items()}  # warm-up; all the same
     for _ in range(cfg.repeats):
         for name, policy in policies.items():
             start = time.perf_counter()
@@ -180,7 +189,8 @@ def main(cfg: DictConfig) -> None:
         "step_s": s,
         "rounds_s": rounds,
         "over_current": {name: v / s["current"] for name, v in s.items()},
-        "loss": losses,
+        "loss": {name: v[0] for name, v in checks.items()},
+        "grad_norm": {name: v[1] for name, v in checks.items()},
     }
     print(
         f"{cfg.policy} training step ({cfg.batch} x {cfg.window} rows, {results['frames_in_batch']} frames, "

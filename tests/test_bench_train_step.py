@@ -18,7 +18,10 @@ def test_every_variant_computes_the_same_loss(tmp_path, policy, variants):
     )
     result = json.loads(out.read_text())
     assert len(result["loss"]) == variants == len(result["step_s"])
-    assert max(result["loss"].values()) - min(result["loss"].values()) < 1e-5
+    for check in ("loss", "grad_norm"):  # the same computation, the whole network in both
+        values = list(result[check].values())
+        assert len(values) == variants and max(values) - min(values) < 1e-5 * max(values), (check, values)
+    assert result["grad_norm"]["current"] > 0
     assert result["frames_in_batch"] == 2 * 3 * (4 if policy == "framestack4" else 1)
     if policy == "framestack4":  # the windows' stacks share frames
         assert result["distinct_frames"] < result["frames_in_batch"]
