@@ -42,8 +42,8 @@ class CausalLM(nn.Module):
 
 
 def _block_at(layer: nn.TransformerEncoderLayer, x: Tensor, at: Tensor) -> Tensor:
-    """``layer(x, causal mask)[rows, at]`` for a pre-LN GELU layer without dropout: the
-    query at row b's position ``at[b]`` attends to that row's positions up to it."""
+    """``layer(x, causal mask)[rows, at]`` for a pre-LN layer without dropout (``CausalLM``'s):
+    the query at row b's position ``at[b]`` attends to that row's positions up to it."""
     attn = layer.self_attn
     b, n, w = x.shape
     heads = attn.num_heads
@@ -56,7 +56,7 @@ def _block_at(layer: nn.TransformerEncoderLayer, x: Tensor, at: Tensor) -> Tenso
     visible = torch.arange(n, device=x.device) <= at[:, None]  # [B, S]
     y = F.scaled_dot_product_attention(q, k, v, attn_mask=visible[:, None, None])
     y = x[rows, at] + attn.out_proj(y.view(b, w))
-    return y + layer.linear2(F.gelu(layer.linear1(layer.norm2(y))))
+    return y + layer.linear2(layer.activation(layer.linear1(layer.norm2(y))))
 
 
 class BuiltinCognition(nn.Module):
