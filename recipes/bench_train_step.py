@@ -4,8 +4,9 @@
 
 The benchmark's training batch (``batch`` rows of ``window`` frames in time order, each
 frame with its last k frames for a frame stack: ``BatchBuilder``'s sliding windows over
-an episode) through ``policy.loss`` and backward, for four copies of one policy (same
-weights, same batch, same diffusion draws):
+an episode; each episode one of its task's own instructions, ``tasks`` taking turns)
+through ``policy.loss`` and backward, for four copies of one policy (same weights, same
+batch, same diffusion draws):
 - ``current``: the code as it is;
 - ``every_frame``: the vision towers run on every frame of every stack, not once per
   distinct frame (``VisionLanguageCognition._distinct``; frame stacks only);
@@ -18,7 +19,11 @@ weights, same batch, same diffusion draws):
   entry (``MemoryStream``; a training window fills a bank that starts empty);
 - ``before``: all of them, the code before these savings.
 Rounds alternate between the copies; the median is kept. Each copy's loss and gradient
-norm on the batch are written too (the same, up to float rounding). Writes JSON.
+norm on the batch are written too (the same, up to float rounding). Then the optimiser's
+update on the current copy's gradients: ``torch.optim.AdamW``'s default against
+``adamw``'s fused kernel (``mvla_rl.training.optim``), alternating. A copy whose LM reads
+the instruction alone (``bare_prompt``, the main table's setting) is timed in the rounds
+too, not checked (another input). Writes JSON.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import NonTensorStack, TensorDict
 from torch import Tensor
 
+import envs
 from mvla_rl import MemoryVLAPolicy
 from mvla_rl.action.dit import DiT
 from mvla_rl.data.atomic import write_json
@@ -46,6 +52,7 @@ from mvla_rl.encoders.vlc import VisionLanguageCognition
 from mvla_rl.memory import retrieval
 from mvla_rl.memory.retrieval import MemoryStream
 from mvla_rl.training.imitation import policy_config
+from mvla_rl.training.optim import adamw
 
 
 def every_frame(self: VisionLanguageCognition, image: Tensor, frames: int) -> tuple[Tensor, Tensor]:
@@ -139,8 +146,57 @@ def training_batch(cfg: DictConfig, policy: MemoryVLAPolicy) -> TensorDict:
         },
         batch_size=[b, t],
     )
-    td.set("language_instruction", NonTensorStack.from_list([["touch the red cube"] * t] * b))
+    # each episode one of its task's instructions (the tasks take turns), as in their demos:
+    # the byte LM's sequence is as long as in training
+    instructions = [envs.task_class(cfg.tasks[e % len(cfg.tasks)]).INSTRUCTIONS for e in range(cfg.episodes)]
+    said = [i[int(torch.randint(len(i), (), generator=g))] for i in instructions]
+    texts = [[said[int(e)] for e in row] for row in episode[idx]]
+    td.set("language_instruction", NonTensorStack.from_list(texts))
     return td
+
+
+def bare_prompt(policy: MemoryVLAPolicy) -> MemoryVLAPolicy:
+    """A copy whose LM reads the instruction alone, not inside the config's template (the
+    main table's setting, ``cognition.prompt="{instruction}"``): another input, so it is
+    timed beside the variants but not checked against them."""
+    copy_ = copy.deepcopy(policy)
+    copy_.encoder.prompt = "{instruction}"
+    return copy_
+
+
+def optimizer_steps(policy: MemoryVLAPolicy, steps: int, repeats: int) -> dict[str, Any]:
+    """``torch.optim.AdamW``'s default update (on CPU one tensor at a time) against
+    ``adamw``'s (fused where it applies) on ``policy``'s gradients, alternating rounds of
+    ``steps`` updates; the median of ``repeats`` rounds per kind, and how far apart the
+    two leave the weights after one update from the same state (float rounding)."""
+    params = [p for p in policy.parameters() if p.grad is not None]
+    start = [p.detach().clone() for p in params]
+    kinds = {"default": lambda: torch.optim.AdamW(params), "fused": lambda: adamw(params)}
+    after, rounds = {}, {k: [] for k in kinds}
+    for kind, make in kinds.items():
+        opt = make()
+        opt.step()
+        after[kind] = [p.detach().clone() for p in params]
+        with torch.no_grad():
+            for p, s in zip(params, start, strict=True):
+                p.copy_(s)
+    opts = {kind: make() for kind, make in kinds.items()}
+    for _ in range(repeats):
+        for kind, opt in opts.items():
+            t = time.perf_counter()
+            for _ in range(steps):
+                opt.step()
+            rounds[kind].append((time.perf_counter() - t) / steps)
+    with torch.no_grad():
+        for p, s in zip(params, start, strict=True):
+            p.copy_(s)
+    diff = max(float((a - b).abs().max()) for a, b in zip(after["default"], after["fused"], strict=True))
+    return {
+        "tensors": len(params),
+        "fused": opts["fused"].defaults["fused"] is True,
+        "step_s": {kind: statistics.median(v) for kind, v in rounds.items()},
+        "max_weight_difference": diff,
+    }
 
 
 def step(policy: MemoryVLAPolicy, batch: TensorDict) -> tuple[float, float]:
@@ -167,15 +223,19 @@ def main(cfg: DictConfig) -> None:
     torch.nn.init.normal_(out, std=0.05, generator=torch.Generator().manual_seed(0))
     policies = variants(policy)
     batch = training_batch(cfg, policies["current"])
-    rounds: dict[str, list[float]] = {name: [] for name in policies}
+    timed = policies | {"bare_prompt": bare_prompt(policies["current"])}
+    rounds: dict[str, list[float]] = {name: [] for name in timed}
     checks = {name: step(policy, batch) for name, policy in policies.items()}  # warm-up; all the same
+    step(timed["bare_prompt"], batch)
     for _ in range(cfg.repeats):
-        for name, policy in policies.items():
+        for name, policy in timed.items():
             start = time.perf_counter()
             for _ in range(cfg.steps):
                 step(policy, batch)
             rounds[name].append((time.perf_counter() - start) / cfg.steps)
-    s = {name: statistics.median(v) for name, v in rounds.items()}
+    s = {name: statistics.median(rounds[name]) for name in policies}
+    bare_s = statistics.median(rounds["bare_prompt"])
+    optimizer = optimizer_steps(policies["current"], cfg.steps, cfg.repeats)
     frames = batch["observation", "image"].reshape(-1, 3, *batch["observation", "image"].shape[-2:])
     results = {
         "policy": cfg.policy,
@@ -191,11 +251,27 @@ def main(cfg: DictConfig) -> None:
         "over_current": {name: v / s["current"] for name, v in s.items()},
         "loss": {name: v[0] for name, v in checks.items()},
         "grad_norm": {name: v[1] for name, v in checks.items()},
+        "optimizer": optimizer,
+        "prompt": policy.config.cognition.prompt,
+        "bare_prompt_s": bare_s,
+        "current_over_bare_prompt": s["current"] / bare_s,
     }
     print(
         f"{cfg.policy} training step ({cfg.batch} x {cfg.window} rows, {results['frames_in_batch']} frames, "
         f"{results['distinct_frames']} distinct): "
         + " | ".join(f"{name} {v:.3f} s ({results['over_current'][name]:.2f}x)" for name, v in s.items()),
+        flush=True,
+    )
+    print(
+        f"the LM given the instruction alone, without {policy.config.cognition.prompt!r}: {bare_s:.3f} s "
+        f"(the current step {results['current_over_bare_prompt']:.2f}x that)",
+        flush=True,
+    )
+    o = optimizer["step_s"]
+    print(
+        f"AdamW update of {optimizer['tensors']} tensors: default {1e3 * o['default']:.1f} ms, "
+        f"fused {1e3 * o['fused']:.1f} ms ({o['default'] / o['fused']:.2f}x), weights within "
+        f"{optimizer['max_weight_difference']:.1e} after one update",
         flush=True,
     )
     write_json(Path(cfg.out), results)

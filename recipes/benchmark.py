@@ -14,11 +14,12 @@ the world model on the same demos (once per table, ``<runs>/<table>/world_model`
 preset's ``world_model`` settings), then train with it frozen. A table with ``demos_of:
 OTHER`` trains on table OTHER's demos (the same tasks) and keeps OTHER's rows of the same
 recipe, marked as OTHER's runs, instead of training them again. A table's ``demo_episodes``
-(per task) replaces the preset's for its demos. Each row is tested with the preset's
-``executions`` (how chunks become actions) on one of its run's ``checkpoints`` (``best/``,
-kept during training by validating with the policy's own execution, and ``final/``): of
-several pairs, the one that validates best. A kept row tested otherwise is evaluated again
-from its run, without training.
+(per task) replaces the preset's for its demos, its ``train`` is merged into the preset's,
+and its ``executions``, ``checkpoints`` and ``select_episodes`` replace the preset's. Each
+row is tested with the preset's ``executions`` (how chunks become actions) on one of its
+run's ``checkpoints`` (``best/``, kept during training by validating with the policy's own
+execution, and ``final/``): of several pairs, the one that validates best. A kept row
+tested otherwise is evaluated again from its run, without training.
 """
 
 from __future__ import annotations
@@ -242,6 +243,21 @@ def bar_chart(results: dict, tasks: list[str], path: Path) -> None:
     tmp.replace(path)
 
 
+TABLE_SETTINGS = ("executions", "checkpoints", "select_episodes")  # a table's own replace the preset's
+
+
+def preset_for(preset: DictConfig, table: str) -> DictConfig:
+    """The preset as table ``table`` runs it: the table's own ``train`` settings merged
+    into the preset's (nested, as a method's ``overrides``), and its own ``executions``,
+    ``checkpoints`` and ``select_episodes``, where it has them, instead of the preset's."""
+    own = preset.tables[table]
+    out = OmegaConf.merge(preset, {"train": own.get("train") or {}})
+    for key in TABLE_SETTINGS:
+        if key in own:
+            out[key] = own[key]
+    return out
+
+
 def execution_choice(preset: DictConfig) -> dict:
     """The preset's execution candidates (config overrides that keep the weights, ``{}``:
     the checkpoint's own), the run's checkpoints to test one of (default ``best``, ``final``)
@@ -333,7 +349,9 @@ def world_model_for(data: Path, out: Path, preset: DictConfig, progress: bool) -
 
 @hydra.main(config_path="configs", config_name="benchmark", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    p = cfg.presets[cfg.preset]
+    if cfg.table not in cfg.presets[cfg.preset].tables:
+        raise ValueError(f"table {cfg.table!r} is not one of {sorted(cfg.presets[cfg.preset].tables)}")
+    p = preset_for(cfg.presets[cfg.preset], cfg.table)
     table = p.tables[cfg.table]
     tasks = list(table.tasks)
     root = Path(cfg.runs_dir) / cfg.preset

@@ -45,6 +45,7 @@ from mvla_rl.evaluation.rollout import (
 from mvla_rl.rl import REWARDS, TOKENS_KEY, DPPOConfig, DPPOLoss, ValueHead, rl_reward
 from mvla_rl.training.checkpoint import load_checkpoint, make_logger, save_checkpoint
 from mvla_rl.training.imitation import BatchBuilder, FrameTable
+from mvla_rl.training.optim import adamw
 
 
 class DemoBatches:
@@ -89,7 +90,7 @@ def main(cfg: DictConfig) -> None:
         policy.requires_grad_(False)
         policy.expert.requires_grad_(True)
     actor_params = [p for p in policy.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(
+    opt = adamw(
         [{"params": actor_params, "lr": cfg.lr_actor}, {"params": critic.parameters(), "lr": cfg.lr_critic}]
     )
     ckpt = out / "checkpoint.pt"

@@ -77,8 +77,9 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     ablations = json.loads((tmp_path / "results/benchmark_ablations.json").read_text())["methods"]
     assert ablations["reactive"] == retested["methods"]["reactive"] | {"from_table": "main"}
     main_json.write_text(original)
-    # a changed preset with only=[reactive]: that row retrains, the other stale row is marked
-    changed = args + ["presets.smoke.train.lr=1e-3", "only=[reactive]"]
+    # a changed recipe with only=[reactive] (through the table's own train settings): that row
+    # retrains, the other stale row is marked
+    changed = args + ["+presets.smoke.tables.main.train.lr=1e-3", "only=[reactive]"]
     third = run_recipe("benchmark.py", changed)
     assert "reactive: kept from" not in third and "memoryvla_pp: kept from" not in third
     assert "reactive: its checkpoint was trained with another recipe" in third
@@ -89,7 +90,8 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     redone = json.loads((tmp_path / "results/benchmark_main.json").read_text())["methods"]
     assert redone["reactive"]["recipe"]["lr"] == 1e-3
     assert redone["memoryvla_pp"] == results["methods"]["memoryvla_pp"]
-    # a run that trains nothing keeps the commit its rows were trained at; rerun=true retrains
+    # a run that trains nothing keeps the commit its rows were trained at; rerun=true retrains.
+    # The preset's lr of 1e-3 is the same recipe as the table's above: the row is kept
     path = tmp_path / "results/benchmark_main.json"
     path.write_text(json.dumps(json.loads(path.read_text()) | {"commit": "0000000"}))
     kept = args + ["presets.smoke.train.lr=1e-3", "only=[reactive]"]
@@ -137,6 +139,42 @@ def test_benchmark_only_names_unknown_methods(tmp_path):
     args = ["preset=smoke", f"runs_dir={tmp_path}/runs", f"results_dir={tmp_path}/results"]
     out = run_recipe("benchmark.py", args + ["only=[reactiv]"], check=False)
     assert "only=['reactiv']: not methods of table 'main'" in out
+
+
+def test_a_tables_own_settings_replace_the_presets_for_its_rows_only():
+    from omegaconf import OmegaConf
+
+    preset = OmegaConf.create(
+        {
+            "executions": [{}],
+            "checkpoints": ["best", "final"],
+            "select_episodes": 50,
+            "train": {"steps": 10, "lr": 1e-3, "overrides": {"action": {"chunk": 8}}},
+            "tables": {
+                "main": {
+                    "tasks": ["A"],
+                    "train": {"lr": 5e-4, "overrides": {"cognition": {"prompt": "{instruction}"}}},
+                    "checkpoints": ["best"],
+                },
+                "other": {"tasks": ["A"]},
+            },
+        }
+    )
+    main = benchmark.preset_for(preset, "main")
+    assert OmegaConf.to_container(main.train) == {
+        "steps": 10,
+        "lr": 5e-4,
+        "overrides": {"action": {"chunk": 8}, "cognition": {"prompt": "{instruction}"}},
+    }
+    assert benchmark.execution_choice(main) == {"candidates": [{}], "checkpoints": ["best"], "episodes": 0}
+    assert benchmark.recipe_of({"policy": "reactive"}, OmegaConf.to_container(main.train), "wm")[
+        "overrides"
+    ] == {"action": {"chunk": 8}, "cognition": {"prompt": "{instruction}"}}
+    other = benchmark.preset_for(preset, "other")
+    assert other.train == preset.train
+    assert benchmark.execution_choice(other)["checkpoints"] == ["best", "final"]
+    assert benchmark.execution_choice(other)["episodes"] == 50
+    assert preset.train.lr == 1e-3 and preset.checkpoints == ["best", "final"]  # not changed in place
 
 
 def test_markdown_names_the_tested_checkpoint_and_execution_and_marks_a_row_tested_otherwise():

@@ -6,7 +6,7 @@ the instruction, the next ``chunk`` actions with a padding mask, ``is_init`` and
 episode step; ``policy.loss`` runs the memory in sequence mode. With ``stream``
 sampling the bank's final state is carried (detached) into the next step.
 
-AdamW with linear warm-up and a cosine (or constant) schedule, grad-norm clip, EMA
+AdamW (fused where it applies) with linear warm-up and a cosine (or constant) schedule, grad-norm clip, EMA
 weights (``torch.optim.swa_utils``), bf16 autocast on GPU, optional ``torch.compile``.
 ``checkpoint.pt`` (atomic, every ``checkpoint_every`` steps and at the end) holds the
 model, optimiser, scheduler, EMA, sampler position, carried memory and RNG, so
@@ -39,6 +39,7 @@ from mvla_rl.training import distributed
 from mvla_rl.training.augment import AugmentConfig, FrameAugmentation
 from mvla_rl.training.checkpoint import load_checkpoint, make_logger, save_checkpoint
 from mvla_rl.training.distributed import ImitationLoss
+from mvla_rl.training.optim import adamw
 
 PRESETS = ("reactive", "memoryvla", "memoryvla_pp", "lstm", "framestack4", "framestack8")
 
@@ -319,7 +320,7 @@ def train(cfg: TrainConfig) -> dict:
         policy.expert.compile()
     loss_fn = distributed.wrap(ImitationLoss(policy), device, parallel=cfg.parallel)
     params = [p for p in policy.parameters() if p.requires_grad]  # FSDP's shards after wrap
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = adamw(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
     ckpt = out / ("checkpoint.pt" if rank == 0 else f"checkpoint.rank{rank}.pt")
     start, elapsed, best, carry = 0, 0.0, -1.0, None

@@ -37,6 +37,7 @@ from mvla_rl.imagination.metrics import flow_epe, future_clips, mse, psnr_of_mse
 from mvla_rl.imagination.world_model import LatentVideoWorldModel, WorldModelConfig
 from mvla_rl.training import distributed
 from mvla_rl.training.checkpoint import load_checkpoint, make_logger, save_checkpoint
+from mvla_rl.training.optim import adamw
 
 
 @dataclass
@@ -166,7 +167,7 @@ def adapt_world_model(cfg: WorldModelTrainConfig) -> dict[str, Any]:
         )
 
     wm = LatentVideoWorldModel(mcfg)
-    opt = torch.optim.AdamW(wm.parameters(), lr=cfg.lr)
+    opt = adamw(wm.parameters(), lr=cfg.lr)
     out = Path(cfg.out_dir)
     ckpt = out / ("checkpoint.pt" if rank == 0 else f"checkpoint.rank{rank}.pt")
     recipe = {k: v for k, v in asdict(cfg).items() if k not in _RESUMABLE} | {"model": asdict(mcfg)}

@@ -10,6 +10,7 @@ batch: 8               # the CPU benchmark's 8 rows of 8 frames
 window: 8
 episodes: 100
 episode_lengths: [6, 16]   # the memory tasks' demo episodes
+tasks: [ShellGameTouch, RememberColor3]   # whose instructions the episodes get (the main table's)
 overrides: {action: {chunk: 8}}
 steps: 3               # timed steps per round
 repeats: 5             # alternating rounds; the median is reported

@@ -44,6 +44,12 @@ presets:
     tables:
       main:
         tasks: [ShellGameTouch, RememberColor3]
+        # issue 5's 2-hour budget: the byte LM reads the instruction alone (the paper's template
+        # adds 38 constant bytes to each frame's ~100-token sequence, 1.18-1.29x a training step,
+        # README), and training validates at the test's execution, so the best/ it keeps (of its
+        # four validations, the last one final/'s) is tested without validating best/ and final/ again
+        train: &main_train {overrides: {cognition: {prompt: "{instruction}"}, execution: {ensemble_chunks: 1}}}
+        checkpoints: [best]
         methods:
           reactive: {policy: reactive}
           memoryvla: {policy: memoryvla}
@@ -55,6 +61,8 @@ presets:
       main_seed1:            # the main table's rows again from another seed (initial weights, batches,
         tasks: [ShellGameTouch, RememberColor3]   # diffusion draws), on its demos: the run-to-run spread
         demos_of: main
+        train: *main_train   # and its settings
+        checkpoints: [best]
         methods:
           memoryvla: {policy: memoryvla, seed: 1}
           framestack4: {policy: framestack4, seed: 1}
@@ -62,6 +70,8 @@ presets:
       main_5000:             # main-table rows on its demos with twice its steps (not the table's budget):
         tasks: [ShellGameTouch, RememberColor3]   # is the joint table's unused memory a matter of frames per task?
         demos_of: main
+        train: *main_train
+        checkpoints: [best]
         methods:
           memoryvla_5000: {policy: memoryvla, steps: 5000, eval_every: 1250}
           framestack4_5000: {policy: framestack4, steps: 5000, eval_every: 1250}   # the best 2,500-step row, as long
@@ -80,6 +90,8 @@ presets:
           memoryvla_clip_aug: {policy: memoryvla, augment: {per: clip}}     # one draw per training row
           reactive_frame_aug: {policy: reactive, augment: {per: frame}}     # the paper's per-frame draws
           memoryvla_frame_aug: {policy: memoryvla, augment: {per: frame}}
+          # the byte LM given the instruction alone, without the paper's template (table main's budget)
+          memoryvla_bare_prompt: {policy: memoryvla, overrides: {cognition: {prompt: "{instruction}"}}}
       ablations_shell:       # the memory ablations where the memory is learned: ShellGameTouch alone,
         tasks: [ShellGameTouch]   # on table shell's demos (rows of the same recipe there are kept, not rerun)
         demos_of: shell
