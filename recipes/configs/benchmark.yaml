@@ -92,6 +92,8 @@ presets:
           memoryvla_frame_aug: {policy: memoryvla, augment: {per: frame}}
           # the byte LM given the instruction alone, without the paper's template (table main's budget)
           memoryvla_bare_prompt: {policy: memoryvla, overrides: {cognition: {prompt: "{instruction}"}}}
+          memoryvla_seed1: {policy: memoryvla, seed: 1}   # the pair again from another seed
+          memoryvla_bare_prompt_seed1: {policy: memoryvla, seed: 1, overrides: {cognition: {prompt: "{instruction}"}}}
       ablations_shell:       # the memory ablations where the memory is learned: ShellGameTouch alone,
         tasks: [ShellGameTouch]   # on table shell's demos (rows of the same recipe there are kept, not rerun)
         demos_of: shell
