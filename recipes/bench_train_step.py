@@ -22,8 +22,8 @@ Rounds alternate between the copies; the median is kept. Each copy's loss and gr
 norm on the batch are written too (the same, up to float rounding). Then the optimiser's
 update on the current copy's gradients: ``torch.optim.AdamW``'s default against
 ``adamw``'s fused kernel (``mvla_rl.training.optim``), alternating. A copy whose LM reads
-the instruction alone (``bare_prompt``, the main table's setting) is timed in the rounds
-too, not checked (another input). Writes JSON.
+the instruction alone (``bare_prompt``, without the paper's template) is timed in the
+rounds too, not checked (another input). Writes JSON.
 """
 
 from __future__ import annotations
@@ -156,9 +156,9 @@ def training_batch(cfg: DictConfig, policy: MemoryVLAPolicy) -> TensorDict:
 
 
 def bare_prompt(policy: MemoryVLAPolicy) -> MemoryVLAPolicy:
-    """A copy whose LM reads the instruction alone, not inside the config's template (the
-    main table's setting, ``cognition.prompt="{instruction}"``): another input, so it is
-    timed beside the variants but not checked against them."""
+    """A copy whose LM reads the instruction alone, not inside the config's template
+    (``cognition.prompt="{instruction}"``): another input, so it is timed beside the
+    variants but not checked against them."""
     copy_ = copy.deepcopy(policy)
     copy_.encoder.prompt = "{instruction}"
     return copy_

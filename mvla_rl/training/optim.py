@@ -1,9 +1,9 @@
 """The recipes' optimiser: AdamW with PyTorch's fused kernel wherever it applies.
 
 PyTorch's default AdamW on CPU updates the parameters one tensor at a time in Python; the
-fused kernel does all of them in one call. On the default policy's 196 tensors that is
-29 ms against 5 ms a step on 2 CPU cores, about 6% of a training step
-(``recipes/bench_train_step.py``'s ``optimizer_s``). The update is the same up to float
+fused kernel does all of them in one call. On the default policies' 196-256 tensors that
+is 14-29 ms against 3-6 ms an update on 2 CPU cores, 3-6% of a CPU benchmark training step
+(``recipes/bench_train_step.py``'s ``optimizer``). The update is the same up to float
 rounding.
 """
 

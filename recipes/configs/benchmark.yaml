@@ -44,11 +44,11 @@ presets:
     tables:
       main:
         tasks: [ShellGameTouch, RememberColor3]
-        # issue 5's 2-hour budget: the byte LM reads the instruction alone (the paper's template
-        # adds 38 constant bytes to each frame's ~100-token sequence, 1.18-1.29x a training step,
-        # README), and training validates at the test's execution, so the best/ it keeps (of its
-        # four validations, the last one final/'s) is tested without validating best/ and final/ again
-        train: &main_train {overrides: {cognition: {prompt: "{instruction}"}, execution: {ensemble_chunks: 1}}}
+        # issue 5's 2-hour budget: training validates at the test's execution, so the best/ it
+        # keeps (of its four validations, the last one final/'s) is tested without validating
+        # best/ and final/ again. The byte LM keeps the paper's prompt template: without it a step
+        # is 1.12-1.24x cheaper, but the shell game's memory was learned less (table shell, README)
+        train: &main_train {overrides: {execution: {ensemble_chunks: 1}}}
         checkpoints: [best]
         methods:
           reactive: {policy: reactive}
@@ -90,7 +90,7 @@ presets:
           memoryvla_clip_aug: {policy: memoryvla, augment: {per: clip}}     # one draw per training row
           reactive_frame_aug: {policy: reactive, augment: {per: frame}}     # the paper's per-frame draws
           memoryvla_frame_aug: {policy: memoryvla, augment: {per: frame}}
-          # the byte LM given the instruction alone, without the paper's template (table main's budget)
+          # the byte LM given the instruction alone, without the paper's template (cheaper: README)
           memoryvla_bare_prompt: {policy: memoryvla, overrides: {cognition: {prompt: "{instruction}"}}}
           memoryvla_seed1: {policy: memoryvla, seed: 1}   # the pair again from another seed
           memoryvla_bare_prompt_seed1: {policy: memoryvla, seed: 1, overrides: {cognition: {prompt: "{instruction}"}}}
