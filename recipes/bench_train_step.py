@@ -171,15 +171,18 @@ def optimizer_steps(policy: MemoryVLAPolicy, steps: int, repeats: int) -> dict[s
     two leave the weights after one update from the same state (float rounding)."""
     params = [p for p in policy.parameters() if p.grad is not None]
     start = [p.detach().clone() for p in params]
+
+    @torch.no_grad()
+    def restore() -> None:
+        for p, s in zip(params, start, strict=True):
+            p.copy_(s)
+
     kinds = {"default": lambda: torch.optim.AdamW(params), "fused": lambda: adamw(params)}
     after, rounds = {}, {k: [] for k in kinds}
     for kind, make in kinds.items():
-        opt = make()
-        opt.step()
+        make().step()
         after[kind] = [p.detach().clone() for p in params]
-        with torch.no_grad():
-            for p, s in zip(params, start, strict=True):
-                p.copy_(s)
+        restore()
     opts = {kind: make() for kind, make in kinds.items()}
     for _ in range(repeats):
         for kind, opt in opts.items():
@@ -187,9 +190,7 @@ def optimizer_steps(policy: MemoryVLAPolicy, steps: int, repeats: int) -> dict[s
             for _ in range(steps):
                 opt.step()
             rounds[kind].append((time.perf_counter() - t) / steps)
-    with torch.no_grad():
-        for p, s in zip(params, start, strict=True):
-            p.copy_(s)
+    restore()
     diff = max(float((a - b).abs().max()) for a, b in zip(after["default"], after["fused"], strict=True))
     return {
         "tensors": len(params),
