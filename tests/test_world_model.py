@@ -2,11 +2,27 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import pytest
 import torch
 from diffusers import AutoencoderKLTemporalDecoder, UNetSpatioTemporalConditionModel
 
 from mvla_rl.imagination.world_model import FeaturePyramid, LatentVideoWorldModel, WorldModelConfig
+
+
+def test_the_policy_imports_without_diffusers_models_until_a_world_model_is_built():
+    """diffusers' model packages import every model they hold (about 4 s a process here)."""
+    code = (
+        "import sys, mvla_rl;"
+        "from mvla_rl.imagination.world_model import LatentVideoWorldModel, WorldModelConfig;"
+        "print('diffusers.models.autoencoders' in sys.modules);"
+        "LatentVideoWorldModel(WorldModelConfig(horizon=2, image_size=16, vae_channels=(8, 8)));"
+        "print('diffusers.models.autoencoders' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "True"]
 
 
 def _model() -> LatentVideoWorldModel:
@@ -161,6 +177,10 @@ def test_svd_weights_load_from_a_local_directory(tmp_path):
             wm.encode(frames[:, 1]),
             vae.encode(frames[:, 1].float() / 127.5 - 1).latent_dist.mean * vae.config.scaling_factor,
         )
+        # SVD's temporal decoder is told each clip's length (3 frames), not handed them one by one
+        z = torch.randn(2, 3, 4, 8, 8, generator=torch.Generator().manual_seed(3))
+        theirs = vae.decode(z.flatten(0, 1) / vae.config.scaling_factor, num_frames=3).sample
+        torch.testing.assert_close(wm.decode(z), ((theirs.clamp(-1, 1) + 1) / 2).view(2, 3, 3, 32, 32))
     wm.train()
     (wm.vae_loss(_frames(2, 3)) + wm.loss(frames, _frames(2, 3, seed=1), ["a", "b"])).backward()
     assert wm.unet.conv_in.weight.grad[:, 4:8].abs().sum() > 0  # adaptation can learn to read it

@@ -29,22 +29,21 @@ forward hooks) of the last step: the input of the imagination FPN.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
-from diffusers import (
-    AutoencoderKL,
-    AutoencoderKLTemporalDecoder,
-    DDIMScheduler,
-    DDPMScheduler,
-    UNetSpatioTemporalConditionModel,
-)
+from diffusers import DDIMScheduler, DDPMScheduler
 from torch import Tensor, nn
 
 from mvla_rl.encoders.tokenizer import PAD, ByteTokenizer
+
+if TYPE_CHECKING:  # diffusers' model packages import every model they hold (seconds): loaded when built
+    from diffusers import AutoencoderKL, UNetSpatioTemporalConditionModel
 
 
 @dataclass
@@ -72,6 +71,8 @@ def _load_svd(root: str, past_frames: int) -> tuple[nn.Module, UNetSpatioTempora
     SVD conditions on one image latent; the ``past_frames`` latents read before it get new
     ``conv_in`` input channels initialised to zero, so the loaded UNet computes exactly what
     it did until adaptation teaches it to use them."""
+    from diffusers import AutoencoderKL, AutoencoderKLTemporalDecoder, UNetSpatioTemporalConditionModel
+
     path = Path(root)
     for part in ("unet", "vae"):
         if not (path / part / "config.json").exists():
@@ -117,6 +118,8 @@ class LatentVideoWorldModel(nn.Module):
             )
         else:
             self.vae, self.unet = self._small(cfg)
+        # SVD's temporal decoder mixes a clip's frames, so it is told how many a clip holds
+        self._clip_decoder = "num_frames" in inspect.signature(self.vae.decode).parameters
         self.cfg = cfg
         self.latent_size = cfg.image_size // 2 ** (len(cfg.vae_channels) - 1)
         self.tokenizer = ByteTokenizer(cfg.max_prompt_bytes)
@@ -132,6 +135,8 @@ class LatentVideoWorldModel(nn.Module):
 
     @staticmethod
     def _small(cfg: WorldModelConfig) -> tuple[AutoencoderKL, UNetSpatioTemporalConditionModel]:
+        from diffusers import AutoencoderKL, UNetSpatioTemporalConditionModel
+
         n = len(cfg.vae_channels)
         vae = AutoencoderKL(
             in_channels=3,
@@ -173,7 +178,7 @@ class LatentVideoWorldModel(nn.Module):
 
     def _vae_decode(self, z: Tensor, frames: int) -> Tensor:
         """Unscaled latents [N, C, h, w] (clips of ``frames`` in a row) -> images in [-1, 1]-ish."""
-        if isinstance(self.vae, AutoencoderKLTemporalDecoder):  # SVD's decoder mixes a clip's frames
+        if self._clip_decoder:
             return self.vae.decode(z, num_frames=frames).sample
         return self.vae.decode(z).sample
 

@@ -157,7 +157,7 @@ presets:
     checkpoints: [best, final]   # runs here keep only final/ (no validation while training)
     select_episodes: 2
     train: {steps: 2, batch: 2, window: 2, lr: 5e-4, warmup: 1, checkpoint_every: 2, eval_every: 0,
-            eval_episodes: 0, overrides: {action: {chunk: 4}}}
+            eval_episodes: 0, overrides: {action: {chunk: 4, inference_steps: 2}}}   # 2 denoising steps: a quick rollout
     world_model: {steps: 2, vae_steps: 1, batch: 2, eval_clips: 1, eval_steps_full: 1}
     tables:
       main:
