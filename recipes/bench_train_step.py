@@ -23,7 +23,10 @@ norm on the batch are written too (the same, up to float rounding). Then the opt
 update on the current copy's gradients: ``torch.optim.AdamW``'s default against
 ``adamw``'s fused kernel (``mvla_rl.training.optim``), alternating. A copy whose LM reads
 the instruction alone (``bare_prompt``, without the paper's template) is timed in the
-rounds too, not checked (another input). Writes JSON.
+rounds too, not checked (another input). ``compile=true`` adds a ``compiled`` copy of
+``current`` (``compile_for_training``: the encoder and the DiT through ``torch.compile``),
+checked and timed with the others; its first step, the compilation, is reported apart.
+Writes JSON.
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ from mvla_rl.encoders.cognitive import CausalLM
 from mvla_rl.encoders.vlc import VisionLanguageCognition
 from mvla_rl.memory import retrieval
 from mvla_rl.memory.retrieval import MemoryStream
-from mvla_rl.training.imitation import policy_config
+from mvla_rl.training.imitation import compile_for_training, policy_config
 from mvla_rl.training.optim import adamw
 
 
@@ -224,6 +227,13 @@ def main(cfg: DictConfig) -> None:
     torch.nn.init.normal_(out, std=0.05, generator=torch.Generator().manual_seed(0))
     policies = variants(policy)
     batch = training_batch(cfg, policies["current"])
+    compile_s = None
+    if cfg.compile:
+        policies["compiled"] = copy.deepcopy(policies["current"])
+        compile_for_training(policies["compiled"])
+        start = time.perf_counter()
+        step(policies["compiled"], batch)
+        compile_s = time.perf_counter() - start
     timed = policies | {"bare_prompt": bare_prompt(policies["current"])}
     rounds: dict[str, list[float]] = {name: [] for name in timed}
     checks = {name: step(policy, batch) for name, policy in policies.items()}  # warm-up; all the same
@@ -256,6 +266,7 @@ def main(cfg: DictConfig) -> None:
         "prompt": policy.config.cognition.prompt,
         "bare_prompt_s": bare_s,
         "current_over_bare_prompt": s["current"] / bare_s,
+        "compile_s": compile_s,
     }
     print(
         f"{cfg.policy} training step ({cfg.batch} x {cfg.window} rows, {results['frames_in_batch']} frames, "
@@ -268,6 +279,8 @@ def main(cfg: DictConfig) -> None:
         f"(the current step {results['current_over_bare_prompt']:.2f}x that)",
         flush=True,
     )
+    if compile_s is not None:
+        print(f"compiling the encoder and the DiT took {compile_s:.1f} s (the first step)", flush=True)
     o = optimizer["step_s"]
     print(
         f"AdamW update of {optimizer['tensors']} tensors: default {1e3 * o['default']:.1f} ms, "

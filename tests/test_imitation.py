@@ -3,9 +3,12 @@ rollouts, augmentation on uint8 frames."""
 
 from __future__ import annotations
 
+from unittest import mock
+
 import pytest
 import torch
 from safetensors.torch import load_file
+from tensordict import NonTensorStack, TensorDict
 from torchrl.envs import Compose, TransformedEnv
 
 import envs
@@ -18,11 +21,12 @@ from mvla_rl.training.imitation import (
     BatchBuilder,
     FrameTable,
     TrainConfig,
+    compile_for_training,
     policy_config,
     policy_for,
     train,
 )
-from tests.policy_utils import tiny_config
+from tests.policy_utils import tiny_config, tiny_policy
 
 TINY = {
     k: v
@@ -76,6 +80,28 @@ def test_keyframe_weights_reach_the_loss(demos, tmp_path):
     torch.manual_seed(0)
     assert torch.allclose(uniform, policy.loss(batch.exclude("loss_weight"))[0])
     assert not torch.allclose(weighted, uniform)
+
+
+def test_compile_takes_the_modules_the_loss_calls_the_dit_among_them():
+    """The action expert has no forward of its own: compiling it would compile nothing."""
+    policy = tiny_policy(with_memory=True).train()
+    with mock.patch.object(torch.nn.Module, "compile", autospec=True) as compile_:
+        modules = compile_for_training(policy)
+    assert [call.args[0] for call in compile_.call_args_list] == modules
+    assert any(m is policy.expert.model for m in modules) and not any(m is policy.expert for m in modules)
+    called = []
+    for m in modules:
+        m.register_forward_hook(lambda module, *_: called.append(module))
+    batch = TensorDict(
+        {
+            "observation": {"image": torch.randint(0, 256, (2, 2, 3, 32, 32), dtype=torch.uint8)},
+            ("vla_action", "chunk"): torch.rand(2, 2, 4, 7),
+        },
+        batch_size=[2, 2],
+    )
+    batch.set("language_instruction", NonTensorStack.from_list([["touch the cup"] * 2] * 2))
+    policy.loss(batch)[0].backward()
+    assert all(any(c is m for c in called) for m in modules)
 
 
 def test_resume_continues_exactly(demos, tmp_path):

@@ -279,6 +279,17 @@ def best_checkpoint(out_dir: str | Path) -> Path:
     raise FileNotFoundError(f"{out_dir}: no best/ or final/ checkpoint (is it a training run's directory?)")
 
 
+def compile_for_training(policy: MemoryVLAPolicy) -> list[torch.nn.Module]:
+    """``torch.compile`` the modules ``policy.loss`` calls that carry its compute: the
+    encoder (vision towers, bottleneck, LM) and the DiT. The action expert itself has no
+    forward (its ``loss`` calls the DiT), so it is the DiT that is compiled. On this
+    project's 2-core CPU it does not pay: 154 s to compile, the step no faster (README)."""
+    modules = [policy.encoder, policy.expert.model]
+    for module in modules:
+        module.compile()
+    return modules
+
+
 def train(cfg: TrainConfig) -> dict:
     """Train (or resume) per ``cfg``; returns a summary. Writes ``cfg.out_dir``."""
     out = Path(cfg.out_dir)
@@ -316,8 +327,7 @@ def train(cfg: TrainConfig) -> dict:
         else None
     )
     if cfg.compile:
-        policy.encoder.compile()
-        policy.expert.compile()
+        compile_for_training(policy)
     loss_fn = distributed.wrap(ImitationLoss(policy), device, parallel=cfg.parallel)
     params = [p for p in policy.parameters() if p.requires_grad]  # FSDP's shards after wrap
     opt = adamw(params, lr=cfg.lr, weight_decay=cfg.weight_decay)

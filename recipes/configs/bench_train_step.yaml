@@ -15,6 +15,7 @@ overrides: {action: {chunk: 8}}
 steps: 3               # timed steps per round
 repeats: 5             # alternating rounds; the median is reported
 threads: 2
+compile: false         # true: a torch.compile'd copy of the current step too (minutes to compile)
 out: results/bench_train_step.json
 
 hydra:
