@@ -6,11 +6,19 @@ import shutil
 
 import pytest
 import torch
+from tensordict.nn import TensorDictModule
 
 import envs
+from envs.robot import ACTION_DIM, STATE_DIM
 from mvla_rl.data import episode_seed
 from mvla_rl.evaluation.attention import attention_maps
-from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy, held_out_seeds, wilson_interval
+from mvla_rl.evaluation.rollout import (
+    EvalConfig,
+    evaluate_policy,
+    held_out_seeds,
+    make_collector,
+    wilson_interval,
+)
 from mvla_rl.policy import MemoryVLAPolicy
 from tests.policy_utils import tiny_policy
 
@@ -47,6 +55,28 @@ def test_two_worker_processes_play_the_same_episodes():
     )
     key = lambda r: sorted((e.seed, e.success, e.length) for e in r["results"])  # noqa: E731
     assert key(one) == key(two)
+
+
+def test_worker_processes_act_on_their_own_weights_until_they_are_sent():
+    """An in-place optimiser step reaches the workers only through update_policy_weights_()
+    (RL fine-tuning's), never in the middle of their calls."""
+    linear = torch.nn.Linear(STATE_DIM, ACTION_DIM)
+    with torch.no_grad():
+        linear.weight.zero_()
+        linear.bias.fill_(0.1)
+    policy = TensorDictModule(linear, in_keys=[("observation", "state")], out_keys=["action"])
+    seeds = held_out_seeds("ShellGameTouch", 8)
+    collector = make_collector(policy, "ShellGameTouch", 2, 2, seeds, 32, frames_per_batch=4, total_frames=-1)
+    try:
+        batches = iter(collector)
+        assert (next(batches)["action"] == torch.tensor(0.1)).all()
+        with torch.no_grad():
+            linear.bias.fill_(0.2)  # updated in place, not sent
+        assert (next(batches)["action"] == torch.tensor(0.1)).all()
+        collector.update_policy_weights_()
+        assert (next(batches)["action"] == torch.tensor(0.2)).all()
+    finally:
+        collector.shutdown()
 
 
 def test_ray_workers_play_the_same_episodes():

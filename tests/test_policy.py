@@ -10,6 +10,7 @@ import torch
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import Compose, ParallelEnv, StepCounter, TransformedEnv
 from torchrl.envs.utils import step_mdp
+from torchrl.weight_update import SharedMemWeightSyncScheme
 
 import envs
 from mvla_rl import MemoryVLAPolicy
@@ -132,7 +133,12 @@ def test_parallel_env_and_multisync_collector_carry_the_memory():
 
     make = functools.partial(_env, policy)  # picklable for the spawned workers
     collector = MultiSyncCollector(
-        [make, make], policy, frames_per_batch=8, total_frames=8, auto_register_policy_transforms=False
+        [make, make],
+        policy,
+        frames_per_batch=8,
+        total_frames=8,
+        auto_register_policy_transforms=False,
+        weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
     )
     try:
         batch = next(iter(collector))

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import Compose, SerialEnv, TransformedEnv
+from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from mvla_rl.data.demos import episode_seed
 from mvla_rl.policy import ATTENTION_KEY, MemoryVLAPolicy
@@ -153,6 +154,9 @@ def make_collector(
         cat_results=cat_results,
         num_sub_threads=threads or 1,
         auto_register_policy_transforms=False,
+        # each worker acts on its own copy of the weights, replaced whole by
+        # update_policy_weights_(): never a call on a mix of two versions mid-update
+        weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
     )
 
 
