@@ -40,6 +40,7 @@ from mvla_rl.imagination.world_model import WorldModelConfig
 from mvla_rl.training.augment import AugmentConfig
 from mvla_rl.training.checkpoint import with_defaults
 from mvla_rl.training.imitation import TrainConfig, train, training_identity
+from mvla_rl.training.jobs import Job, run_jobs
 from mvla_rl.training.world_model import WorldModelTrainConfig, adapt_world_model
 
 
@@ -167,6 +168,8 @@ def markdown(
         if "world_model_minutes" in m:
             wm = m["world_model_minutes"]
             minutes = f"{wm + m['train_minutes']:.1f} ‡ ({wm:.1f} + {minutes})"
+        if m.get("jobs", 1) > 1:
+            minutes += f" ×{m['jobs']}"
         rates = [m["tasks"][t]["success"] for t in tasks]
         cells = [
             f"{100 * m['tasks'][t]['success']:.0f} [{100 * m['tasks'][t]['ci95'][0]:.0f}, "
@@ -185,6 +188,11 @@ def markdown(
         )
     if any("world_model_minutes" in m for m in results["methods"].values()):
         lines.append("\n‡ the world model's adaptation on the same demos + the policy's training")
+    if any(m.get("jobs", 1) > 1 for m in results["methods"].values()):
+        lines.append(
+            "\n×N: trained with up to N rows at a time, each in its own process, the cores dealt out "
+            "among the running ones (train min are wall clock)"
+        )
     if chosen:
         how = (
             "chosen per row among the preset's `executions`"
@@ -243,15 +251,18 @@ def bar_chart(results: dict, tasks: list[str], path: Path) -> None:
     tmp.replace(path)
 
 
+WORLD_MODEL = "world model"  # the job adapting a table's world model (no method's name has a space)
 TABLE_SETTINGS = ("executions", "checkpoints", "select_episodes")  # a table's own replace the preset's
 
 
 def preset_for(preset: DictConfig, table: str) -> DictConfig:
     """The preset as table ``table`` runs it: the table's own ``train`` settings merged
     into the preset's (nested, as a method's ``overrides``), and its own ``executions``,
-    ``checkpoints`` and ``select_episodes``, where it has them, instead of the preset's."""
+    ``checkpoints`` and ``select_episodes``, where it has them, instead of the preset's.
+    The table's may add keys the preset's lack (Hydra's config is in struct mode, which
+    refuses new keys), so the merge is into a plain copy."""
     own = preset.tables[table]
-    out = OmegaConf.merge(preset, {"train": own.get("train") or {}})
+    out = OmegaConf.merge(OmegaConf.create(OmegaConf.to_container(preset)), {"train": own.get("train") or {}})
     for key in TABLE_SETTINGS:
         if key in own:
             out[key] = own[key]
@@ -347,6 +358,34 @@ def world_model_for(data: Path, out: Path, preset: DictConfig, progress: bool) -
     return metrics["train_minutes"]
 
 
+def train_and_test(
+    name: str,
+    out: Path,
+    kept_or_cfg: dict | TrainConfig,
+    recipe: dict | None = None,
+    *,
+    tasks: list[str],
+    selection: dict,
+    preset: DictConfig,
+    demo_seeds: set[int],
+    jobs: int,
+    world_model_minutes: float | None = None,
+) -> dict:
+    """A method's row: trained (``kept_or_cfg`` its ``TrainConfig``, ``recipe`` its
+    benchmark recipe), or as kept (``kept_or_cfg`` the kept row without its results), then
+    tested (``evaluate_run``). ``jobs``: the most rows trained at once on the machine,
+    recorded beside the train minutes (wall clock, shared with the other rows)."""
+    if isinstance(kept_or_cfg, dict):
+        row = kept_or_cfg
+    else:
+        summary = train(kept_or_cfg)
+        row = {"train_minutes": summary["train_minutes"], "steps": summary["steps"], "recipe": recipe}
+        row["jobs"] = jobs
+        if world_model_minutes is not None:
+            row["world_model_minutes"] = world_model_minutes
+    return row | evaluate_run(name, out, tasks, selection, preset, demo_seeds)
+
+
 @hydra.main(config_path="configs", config_name="benchmark", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     if cfg.table not in cfg.presets[cfg.preset].tables:
@@ -398,36 +437,26 @@ def main(cfg: DictConfig) -> None:
         }
         results["methods"] = shared | own
     selection = execution_choice(p)
+    jobs = int(cfg.jobs or p.get("jobs") or 1)
+    rows, adapting, solo = {}, set(), []  # the rows to train or test, in the preset's order
     for name, spec in specs.items():
         if name not in only:
             continue
         run = recipes[name]
-        adapt = run.get("world_model") == str(adapted)
         kept = results["methods"].get(name)
         same = bool(kept) and set(kept["tasks"]) >= set(tasks) and kept.get("recipe") == run and not cfg.rerun
-        out = root / kept.get("from_table", cfg.table) / name if same else None
+        out = root / kept.get("from_table", cfg.table) / name if same else root / cfg.table / name
         if same and (spec.get("kind") == "sb3_ppo" or chosen_with(kept) == selection):
             source = f"table {kept['from_table']}'s run" if "from_table" in kept else out_json
             print(f"{name}: kept from {source}")
-            continue
-        if same and not (out / "summary.json").exists():  # nothing to evaluate again: never retrain silently
+        elif same and not (out / "summary.json").exists():  # nothing to evaluate again: not retrained
             print(f"{name}: kept; its run {out} is gone, so it is not evaluated again (rerun=true retrains)")
-            continue
-        if spec.get("kind") == "sb3_ppo":
-            results["methods"][name] = sb3_row(
-                spec, tasks, root / cfg.table / name, p.eval_episodes, demo_seeds, p.image_size
-            ) | {"recipe": run}
-            results["commit"] = commit()
-            write_json(out_json, results)
-            continue
-        if same:  # trained as kept: only evaluated again
+        elif spec.get("kind") == "sb3_ppo":
+            solo.append(name)
+        elif same:  # trained as kept: only evaluated again
             print(f"{name}: trained as kept ({out}); evaluated again with the preset's execution", flush=True)
-            row = {k: v for k, v in kept.items() if k not in ("tasks", "execution")}
+            rows[name] = (name, out, {k: v for k, v in kept.items() if k not in ("tasks", "execution")})
         else:
-            out = root / cfg.table / name
-            world_model_minutes = (
-                world_model_for(data, Path(run["world_model"]).parent, p, cfg.progress) if adapt else None
-            )
             tcfg = TrainConfig(
                 datasets=[str(data)],
                 out_dir=str(out),
@@ -435,13 +464,27 @@ def main(cfg: DictConfig) -> None:
                 **(run | {"augment": AugmentConfig(**run.get("augment", {}))}),
             )
             set_aside_if_stale(out, training_identity(tcfg), tcfg.steps, cfg.rerun)
-            summary = train(tcfg)
-            row = {"train_minutes": summary["train_minutes"], "steps": summary["steps"], "recipe": run}
-            if world_model_minutes is not None:
-                row["world_model_minutes"] = world_model_minutes
-        results["methods"][name] = row | evaluate_run(name, out, tasks, selection, p, demo_seeds)
+            rows[name] = (name, out, tcfg, run)
+            if run.get("world_model") == str(adapted):
+                adapting.add(name)
+
+    def record(name: str, row: dict) -> None:
+        if name == WORLD_MODEL:  # its minutes go to its rows
+            return
+        results["methods"][name] = row
         results["commit"] = commit()
         write_json(out_json, results)
+
+    common = dict(tasks=tasks, selection=selection, preset=p, demo_seeds=demo_seeds, jobs=jobs)
+    work = {WORLD_MODEL: Job(world_model_for, (data, adapted.parent, p, cfg.progress))} if adapting else {}
+    for name, args in rows.items():
+        needs = dict(after=WORLD_MODEL, result_as="world_model_minutes") if name in adapting else {}
+        work[name] = Job(train_and_test, args, common, **needs)
+    run_jobs(work, jobs, record)
+    for name in solo:  # alone on the machine: SB3's budget is wall-clock minutes
+        spec = specs[name]
+        row = sb3_row(spec, tasks, root / cfg.table / name, p.eval_episodes, demo_seeds, p.image_size)
+        record(name, row | {"recipe": recipes[name]})
     order = [n for n in table.methods if n in results["methods"]]  # the preset's order, then any others
     results["methods"] = {
         n: results["methods"][n] for n in order + sorted(set(results["methods"]) - set(order))

@@ -55,7 +55,11 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     assert re.search(r"^\| sb3_ppo \|.* \| — \|$", table, re.M)
     wm = results["methods"]["memoryvla_pp"]
     total = wm["world_model_minutes"] + wm["train_minutes"]
-    assert f"| {total:.1f} ‡ ({wm['world_model_minutes']:.1f} + {wm['train_minutes']:.1f}) |" in table
+    assert f"| {total:.1f} ‡ ({wm['world_model_minutes']:.1f} + {wm['train_minutes']:.1f}) ×2 |" in table
+    # the preset's two rows at a time, each in a worker process; SB3 alone after them
+    assert results["methods"]["reactive"]["jobs"] == 2 and "jobs" not in results["methods"]["sb3_ppo"]
+    assert "×N: trained with up to N rows at a time" in table
+    assert re.search(r"^\| reactive \|.* \| \d+\.\d ×2 \|", table, re.M)
     assert (tmp_path / "results/benchmark_main.png").stat().st_size > 0
     again = run_recipe("benchmark.py", args)
     assert all(f"{name}: kept from" in again for name in results["methods"])
@@ -160,6 +164,7 @@ def test_a_tables_own_settings_replace_the_presets_for_its_rows_only():
             },
         }
     )
+    OmegaConf.set_struct(preset, True)  # as Hydra gives it: a new key in a merge would be refused
     main = benchmark.preset_for(preset, "main")
     assert OmegaConf.to_container(main.train) == {
         "steps": 10,

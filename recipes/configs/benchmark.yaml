@@ -11,6 +11,7 @@ results_dir: results
 progress: false
 only: null                   # a list of method names: run just those rows (the others are kept as they are)
 rerun: false                 # with only: train those rows again even where the results file has them
+jobs: null                   # rows trained at once (each in its own process, the cores shared out); null: the preset's
 
 presets:
   cpu:                       # 2 CPU cores
@@ -18,6 +19,8 @@ presets:
     image_size: 32           # the cue and the cups stay visible at 32 px; training runs ~2x faster than at 64
     eval_episodes: 100       # per task, held-out seeds
     eval_envs: 10
+    jobs: 2                  # two rows at once, 1 thread each: 1.37x the training steps of one row on both cores
+                             # (bench_train_step.py threads=1, two at once, README); SB3 trains alone
     # how chunks become actions (config overrides that keep the weights; with several, each row
     # tests with the one that validates best): each step's own chunk, no action ensemble, the
     # paper's Mikasa-Robo and Libero protocol. CogACT's ensemble (the policy's own, K = 2, alpha
@@ -153,6 +156,7 @@ presets:
     image_size: 32
     eval_episodes: 2
     eval_envs: 2
+    jobs: 2                  # the rows in two worker processes, as the CPU preset's
     executions: [{}, {execution: {ensemble_chunks: 1}}]   # two, so the choice on validation seeds runs
     checkpoints: [best, final]   # runs here keep only final/ (no validation while training)
     select_episodes: 2
@@ -178,6 +182,7 @@ presets:
     image_size: 64
     eval_episodes: 100
     eval_envs: 20
+    jobs: 1                  # one GPU: one row at a time
     executions: [{execution: {ensemble_chunks: 1}}]   # as the CPU preset's
     checkpoints: [best, final]
     select_episodes: 50
