@@ -19,7 +19,10 @@ and its ``executions``, ``checkpoints`` and ``select_episodes`` replace the pres
 row is tested with the preset's ``executions`` (how chunks become actions) on one of its
 run's ``checkpoints`` (``best/``, kept during training by validating with the policy's own
 execution, and ``final/``): of several pairs, the one that validates best. A kept row
-tested otherwise is evaluated again from its run, without training.
+tested otherwise is evaluated again from its run, without training. ``jobs`` rows train
+at once (the preset's; the CPU preset's 2), each in a worker process, the cores dealt
+out among the running ones (``mvla_rl.training.jobs``); the SB3 rows train after them,
+alone.
 """
 
 from __future__ import annotations
