@@ -478,6 +478,7 @@ def main(cfg: DictConfig) -> None:
         results["commit"] = commit()
         write_json(out_json, results)
 
+    jobs = min(jobs, len(rows) + bool(adapting))  # as many as there are (a row alone: this process)
     common = dict(tasks=tasks, selection=selection, preset=p, demo_seeds=demo_seeds, jobs=jobs)
     work = {WORLD_MODEL: Job(world_model_for, (data, adapted.parent, p, cfg.progress))} if adapting else {}
     for name, args in rows.items():

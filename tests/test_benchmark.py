@@ -93,6 +93,7 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     assert "`only=[memoryvla_pp]` retrains it" in table
     redone = json.loads((tmp_path / "results/benchmark_main.json").read_text())["methods"]
     assert redone["reactive"]["recipe"]["lr"] == 1e-3
+    assert redone["reactive"]["jobs"] == 1  # trained alone, in the benchmark's process
     assert redone["memoryvla_pp"] == results["methods"]["memoryvla_pp"]
     # a run that trains nothing keeps the commit its rows were trained at; rerun=true retrains.
     # The preset's lr of 1e-3 is the same recipe as the table's above: the row is kept
