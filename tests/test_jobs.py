@@ -3,6 +3,7 @@ it, what a failure stops, and the cores dealt out among the running jobs."""
 
 from __future__ import annotations
 
+import multiprocessing
 import time
 
 import pytest
@@ -65,11 +66,15 @@ def test_a_waiting_job_goes_next_with_the_result_it_waits_on_and_a_failure_stops
 def test_running_jobs_share_the_cores_and_the_last_one_gets_them_all():
     before = torch.get_num_threads()
     torch.set_num_threads(2)
+    own = multiprocessing.get_context("spawn").Process(target=time.sleep, args=(60,))
+    own.start()  # the caller's own process: the workers' signal must not reach it
     try:
         done = {}
         jobs = {"long": Job(threads_until_alone, (20.0,)), "short": Job(threads_after, (1.0,))}
         run_jobs(jobs, 2, done.__setitem__)
+        assert own.is_alive()
     finally:
+        own.kill()
         torch.set_num_threads(before)
     assert done["short"] == 1  # two running: one thread each
     assert done["long"] == [1, 2]  # then, alone, both cores, while it runs

@@ -85,6 +85,7 @@ def run_jobs(jobs: dict[str, Job], workers: int, done: Callable[[str, Any], None
         context = multiprocessing.get_context("spawn")
         share = context.Value("i", max(1, cores // workers), lock=False)
         ignored = signal.signal(signal.SIGUSR1, signal.SIG_IGN)  # inherited by the workers until they start
+        others = {child.pid for child in multiprocessing.active_children()}  # the caller's: never signalled
         executor = ProcessPoolExecutor(
             workers, mp_context=context, initializer=_worker_start, initargs=(share,)
         )
@@ -93,8 +94,9 @@ def run_jobs(jobs: dict[str, Job], workers: int, done: Callable[[str, Any], None
         """Give each of ``count`` running jobs its share of the cores, and tell the workers."""
         if workers > 1 and share.value != (n := max(1, cores // max(1, count))):
             share.value = n
-            for child in multiprocessing.active_children():  # the pool's workers: nothing else runs
-                os.kill(child.pid, signal.SIGUSR1)
+            for child in multiprocessing.active_children():
+                if child.pid not in others:  # the pool's workers
+                    os.kill(child.pid, signal.SIGUSR1)
 
     try:
         with executor:
