@@ -196,6 +196,8 @@ def memory_probe(cfg: DictConfig, table: FrameTable) -> dict:
         "train_episodes": len(train_ids),
         "held_out_episodes": len(test_decision),
         "keyframe_weight": m.keyframe_weight,
+        "lr": cfg.lr,
+        "seed": cfg.seed,
         "median_action_mae": baseline,
         "curve": curve,
     }

@@ -84,6 +84,7 @@ def test_the_memory_probe_scores_held_out_decision_frames(tmp_path):
     run_recipe("diagnose_fit.py", args)
     probe = json.loads(out.read_text())["memory"]
     assert probe["policy"] == "memoryvla" and probe["train_episodes"] == 2 and probe["held_out_episodes"] == 1
+    assert probe["lr"] == 5e-4 and probe["seed"] == 0  # the settings that decide when the memory emerges
     assert [c["step"] for c in probe["curve"]] == [1, 2] and all(len(c["mae"]) == 3 for c in probe["curve"])
     table = FrameTable([str(demos)])  # one held-out episode: the median baseline is 0
     assert probe["median_action_mae"] == [0.0, 0.0, 0.0]

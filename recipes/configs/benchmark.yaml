@@ -85,6 +85,15 @@ presets:
           lstm_5000: {policy: lstm, sampler: stream, steps: 5000, eval_every: 1250}   # the recurrent baseline, as long
           framestack8_5000: {policy: framestack8, steps: 5000, eval_every: 1250}
           memoryvla_pp_5000_seed1: {policy: memoryvla_pp, steps: 5000, eval_every: 1250, seed: 1}   # its spread
+      main_variants:         # the main table's MemoryVLA changed one thing at a time, on its demos and
+        tasks: [ShellGameTouch, RememberColor3]   # settings: what keeps its memory from being learned? (README)
+        demos_of: main
+        train: *main_train
+        checkpoints: [best]
+        methods:
+          memoryvla_constant: {policy: memoryvla, schedule: constant}   # no cosine decay after the warm-up
+          memoryvla_constant_seed1: {policy: memoryvla, schedule: constant, seed: 1}
+          memoryvla_fusion_add: {policy: memoryvla, overrides: {memory: {fusion: add}}}   # 49% in table ablations
       shell:                 # one memory task alone (twice the main table's frames of it), and augmentation
         tasks: [ShellGameTouch]
         methods:
@@ -97,6 +106,9 @@ presets:
           memoryvla_bare_prompt: {policy: memoryvla, overrides: {cognition: {prompt: "{instruction}"}}}
           memoryvla_seed1: {policy: memoryvla, seed: 1}   # the pair again from another seed
           memoryvla_bare_prompt_seed1: {policy: memoryvla, seed: 1, overrides: {cognition: {prompt: "{instruction}"}}}
+          # half the steps: this task's frames in the joint main table (80k), the other task's rows left out
+          memoryvla_1250: {policy: memoryvla, steps: 1250, eval_every: 625}
+          memoryvla_1250_seed1: {policy: memoryvla, steps: 1250, eval_every: 625, seed: 1}
       ablations_shell:       # the memory ablations where the memory is learned: ShellGameTouch alone,
         tasks: [ShellGameTouch]   # on table shell's demos (rows of the same recipe there are kept, not rerun)
         demos_of: shell
