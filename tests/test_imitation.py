@@ -22,6 +22,7 @@ from mvla_rl.training.imitation import (
     FrameTable,
     TrainConfig,
     compile_for_training,
+    lr_lambda,
     policy_config,
     policy_for,
     train,
@@ -145,6 +146,17 @@ def test_unknown_sampler_and_preset_are_errors(demos, tmp_path):
         train(_cfg(demos, tmp_path, sampler="random"))
     with pytest.raises(ValueError, match="preset"):
         policy_config("transformer_xl")
+
+
+def test_learning_rate_warms_up_linearly_then_follows_its_schedule():
+    cosine = lr_lambda(TrainConfig(steps=110, warmup=10))
+    constant = lr_lambda(TrainConfig(steps=110, warmup=10, schedule="constant"))
+    for factor in (cosine, constant):
+        assert [factor(s) for s in (0, 4, 9)] == pytest.approx([0.1, 0.5, 1.0])
+    assert [cosine(s) for s in (10, 60, 110, 200)] == pytest.approx([1.0, 0.5, 0.0, 0.0], abs=1e-12)
+    assert [constant(s) for s in (10, 60, 110, 200)] == [1.0] * 4
+    with pytest.raises(ValueError, match="schedule 'linear'"):
+        lr_lambda(TrainConfig(schedule="linear"))
 
 
 def test_frame_stacks_in_training_match_catframes_in_rollouts():

@@ -94,6 +94,10 @@ presets:
           memoryvla_constant: {policy: memoryvla, schedule: constant}   # no cosine decay after the warm-up
           memoryvla_constant_seed1: {policy: memoryvla, schedule: constant, seed: 1}
           memoryvla_fusion_add: {policy: memoryvla, overrides: {memory: {fusion: add}}}   # 49% in table ablations
+          memoryvla_fusion_add_seed1: {policy: memoryvla, seed: 1, overrides: {memory: {fusion: add}}}
+          memoryvla_pp_fusion_add: {policy: memoryvla_pp, overrides: {memory: {fusion: add}}}   # imagination too
+          memoryvla_fusion_add_seed2: {policy: memoryvla, seed: 2, overrides: {memory: {fusion: add}}}
+          memoryvla_seed2: {policy: memoryvla, seed: 2}   # the gate from the same seed, for the pair
       shell:                 # one memory task alone (twice the main table's frames of it), and augmentation
         tasks: [ShellGameTouch]
         methods:
