@@ -100,8 +100,8 @@ presets:
           memoryvla_seed2: {policy: memoryvla, seed: 2}   # the gate from the same seed, for the pair
           memoryvla_pp: {policy: memoryvla_pp}   # the gated MemoryVLA++ at these settings, the sum's pair
           memoryvla_pp_fusion_add_seed1: {policy: memoryvla_pp, seed: 1, overrides: {memory: {fusion: add}}}
-          memoryvla_fusion_add_seed3: {policy: memoryvla, seed: 3, overrides: {memory: {fusion: add}}}   # a fourth
-          memoryvla_seed3: {policy: memoryvla, seed: 3}   # seed, both fusions
+          memoryvla_fusion_add_seed3: {policy: memoryvla, seed: 3, overrides: {memory: {fusion: add}}}   # a fourth seed
+          memoryvla_seed3: {policy: memoryvla, seed: 3}   # the gate from it, for the pair
       shell:                 # one memory task alone (twice the main table's frames of it), and augmentation
         tasks: [ShellGameTouch]
         methods:
