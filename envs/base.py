@@ -183,10 +183,11 @@ class TaskEnv(gym.Env):
 
     Observation (a Dict): ``image`` uint8 [H, W, 3] from the front camera,
     ``state`` float32 [10] (``[x, y, z, roll, pitch, yaw, gap, cmd_x, cmd_y, cmd_z]``: the
-    hand's pose, finger gap and commanded position), ``instruction`` (text), ``privileged``
-    float32 [P] (simulator state for experts and critics; not a policy input), and
+    hand's pose, finger gap and commanded position), ``instruction`` (text), and
     ``wrist_image`` when ``wrist_camera=True``. The reward is 1 on the step that succeeds;
-    ``info`` carries ``success`` and ``score``.
+    ``info`` carries ``success``, ``score`` and ``privileged`` float32 [P] (the simulator
+    state, which holds the hidden answer: for experts, critics and probes, never in the
+    observation, so a learner given the observation cannot read it).
 
     ``instruction_format="bytes"`` gives the instruction as UTF-8 bytes zero-padded in
     a uint8 [256] Box (stable-baselines3 accepts only array observations);
@@ -220,7 +221,6 @@ class TaskEnv(gym.Env):
                 if instruction_format == "text"
                 else gym.spaces.Box(0, 255, (MAX_INSTRUCTION,), np.uint8)
             ),
-            "privileged": gym.spaces.Box(-PRIV_BOUND, PRIV_BOUND, (self.sim.layout.size,), np.float32),
         }
         if wrist_camera:
             spaces["wrist_image"] = gym.spaces.Box(0, 255, (n, n, 3), np.uint8)
@@ -238,23 +238,25 @@ class TaskEnv(gym.Env):
         return self.renderer.render()
 
     def _obs(self) -> dict[str, Any]:
-        state, privileged = self.sim.observe()
         obs = {
             "image": self._camera("front"),
-            "state": state,
+            "state": self.sim.state(),
             "instruction": (
                 self.sim.instruction
                 if self.instruction_format == "text"
                 else encode_instruction(self.sim.instruction)
             ),
-            "privileged": privileged,
         }
         if self.wrist_camera:
             obs["wrist_image"] = self._camera("wrist")
         return obs
 
     def _info(self) -> dict[str, Any]:
-        return {"success": self.sim.outcome.success, "score": self.sim.outcome.score}
+        return {
+            "success": self.sim.outcome.success,
+            "score": self.sim.outcome.score,
+            "privileged": self.sim.privileged(),
+        }
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """``options={"episode_seed": s}`` plays the layout ``s`` (as the TorchRL env's
@@ -282,7 +284,6 @@ class TaskEnv(gym.Env):
 _CHARSET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 ,.'-?!:"
 MAX_INSTRUCTION = 256
 STATE_BOUND = np.float32(np.pi)  # positions are within +-0.45 m, angles within +-pi
-PRIV_BOUND = np.float32(1e4)  # positions, velocities and the step index
 
 
 def encode_instruction(text: str) -> np.ndarray:

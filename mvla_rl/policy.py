@@ -4,10 +4,14 @@
       --imagination (reads "imagination"; MemoryVLA++)--> p_bar
       --diffusion expert--> ("vla_action", "chunk") --execution--> action
 
-Recurrent state (the memory bank, the chunk history) is read at the root and written
-to ``("next", ...)``; ``env_transforms()`` gives the ``InitTracker`` and
-``TensorDictPrimer`` that make an env (and ``Collector``) carry it. The module holds no
-hidden state: the same input TensorDict gives the same output (for a fixed seed).
+Recurrent state (the memory bank, the chunk history, the imagination latents, the LSTM
+baseline's hidden state) is read at the root and written to ``("next", ...)``;
+``make_tensordict_primer()`` declares it (TorchRL's ``get_primers_from_module`` and a
+``Collector``'s ``auto_register_policy_transforms=True`` find it), and
+``env_transforms()`` gives every transform the policy needs. The module holds no hidden
+state: the same input TensorDict gives the same output (for a fixed seed). A call whose
+input lacks the state raises (an env without the policy's transforms would otherwise give a
+policy that silently forgets); ``with policy.stateless():`` starts a fresh state instead.
 """
 
 from __future__ import annotations
@@ -15,6 +19,8 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -34,12 +40,19 @@ from mvla_rl.encoders import VisionLanguageCognition
 from mvla_rl.imagination.cache import FEATURES_KEY, FRAMES_KEY
 from mvla_rl.imagination.module import LatentImagination
 from mvla_rl.memory import PerceptualCognitiveMemory
-from mvla_rl.rl.dppo import CHAIN_KEY, sample_chain
 
 CHUNK_KEY = ("vla_action", "chunk")
 ATTENTION_KEY = ("vla_features", "memory_attention")  # {stream: [*B, L], stream_time, stream_valid}
 CONFIG_FILE, WEIGHTS_FILE, STATS_FILE = "config.json", "model.safetensors", "action_stats.json"
 FORMAT = "mvla-policy/1"
+STATE_FIX = (
+    "append the policy's transforms to the env (TransformedEnv(env, Compose(*policy.env_transforms()))), "
+    "or pass auto_register_policy_transforms=True to the Collector, so that the env carries the state; "
+    "for a single call from a fresh episode, add policy.initial_state(td.batch_size) to the input "
+    "or call the policy inside `with policy.stateless():`"
+)
+# sampler(p, c, generator) -> (normalised chunk [B*, T, A], extra outputs {key: [B*, ...]})
+Sampler = Callable[[Tensor, Tensor, "torch.Generator | None"], tuple[Tensor, dict]]
 
 
 def instructions_of(td: TensorDictBase, n: int) -> list[str]:
@@ -69,6 +82,9 @@ def instructions_of(td: TensorDictBase, n: int) -> list[str]:
 
 class MemoryVLAPolicy(TensorDictModuleBase):
     """MemoryVLA (memory on) or the reactive baseline (memory off), per ``config``."""
+
+    # get_primers_from_module asks the policy, not its parts: one primer for the whole state
+    _owns_tensordict_primers = True
 
     def __init__(self, config: PolicyConfig, seed: int | None = None, record_attention: bool = False):
         super().__init__()
@@ -122,9 +138,10 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         self.in_keys = [*inputs, "language_instruction", "is_init", *state]
         self.out_keys = ["action", CHUNK_KEY, *[("next", *k) for k in state]]
         self.seed = seed
+        self.state_roots = sorted({k[0] for k in state})  # "memory", "execution", ...
         self.record_attention = False
         self.record_memory_attention(record_attention)
-        self.exploration = None  # a DPPOConfig during RL fine-tuning (see ``explore``)
+        self._stateless = False
 
     # ---- the policy call -------------------------------------------------------------
     def _images(self, td: TensorDictBase, batch: tuple[int, ...]) -> list[Tensor]:
@@ -203,8 +220,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         images, texts = self.inputs(tensordict)
         p, c = self._encode(images, texts)
         if self.memory is not None:
-            memory = tensordict.get("memory", None)
-            memory = self.memory.empty(batch, p.device) if memory is None else memory
+            memory = self._state(tensordict, "memory", lambda: self.memory.empty(batch, p.device))
             self.memory._check(memory)
             memory = memory.reshape(flat)
             p_mem, c_mem, new_memory, attention = self.memory.step(
@@ -218,8 +234,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
                     tensordict.set(ATTENTION_KEY, attention.reshape(batch))
             p, c = p_mem, c_mem
         if self.imagination is not None:
-            state = tensordict.get("imagination", None)
-            state = self.imagination.empty(batch, device) if state is None else state
+            state = self._state(tensordict, "imagination", lambda: self.imagination.empty(batch, device))
             if write:
                 p, new_imagination, _ = self.imagination.step(
                     p, self._newest(images[0]), texts, state.reshape(flat), is_init
@@ -228,8 +243,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             else:  # the stored latents the action was computed with
                 p = self.imagination.integration(p, state.reshape(flat)["latents"])
         if self.lstm is not None:
-            state = tensordict.get("lstm", None)
-            state = self._lstm_empty(batch, device) if state is None else state
+            state = self._state(tensordict, "lstm", lambda: self._lstm_empty(batch, device))
             c, new_lstm = self._recurrent(p, c, is_init[:, None], state.reshape(flat))
             if write:
                 tensordict.set(("next", "lstm"), new_lstm.reshape(batch))
@@ -245,11 +259,46 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         is_init = (
             torch.zeros(flat, dtype=torch.bool, device=device) if is_init is None else is_init.reshape(flat)
         )
-        if self.imagination is not None and tensordict.get("imagination", None) is None:
-            raise KeyError("temporal_tokens needs the stored 'imagination' state of MemoryVLA++")
+        self._check_state(tensordict, stateless=False)
         return self._temporal(tensordict, is_init, torch.ones_like(is_init), write=False)
 
+    def _state(self, td: TensorDictBase, root: str, empty: Callable[[], TensorDictBase]) -> TensorDictBase:
+        """The recurrent state ``td[root]``, or a fresh one (only reached under ``stateless()``)."""
+        state = td.get(root, None)
+        return empty() if state is None else state
+
+    def _check_state(self, td: TensorDictBase, stateless: bool) -> None:
+        """Raise unless ``td`` holds every recurrent state the policy reads (or ``stateless``)."""
+        missing = [root for root in self.state_roots if root not in td.keys()]
+        if missing and not stateless:
+            raise KeyError(
+                f"the input has no recurrent state {missing}: without it every call starts from an "
+                f"empty memory and the policy forgets. To carry it, {STATE_FIX}"
+            )
+
+    @contextmanager
+    def stateless(self) -> Iterator[MemoryVLAPolicy]:
+        """Calls inside start from a fresh (empty) recurrent state where the input has none,
+        as at an episode's first step; for one-off calls, never for rollouts."""
+        before, self._stateless = self._stateless, True
+        try:
+            yield self
+        finally:
+            self._stateless = before
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """The ``TensorDictPrimer`` of the policy's whole recurrent state (zeros: a fresh
+        episode), as TorchRL's recurrent modules give: ``get_primers_from_module(policy)``
+        and collectors' auto-registration use it."""
+        return TensorDictPrimer(self.state_spec(), expand_specs=True)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.act(tensordict)
+
+    def act(self, tensordict: TensorDictBase, sampler: Sampler | None = None) -> TensorDictBase:
+        """The policy call. ``sampler(p, c, generator)`` replaces DDIM's deterministic
+        sampling (RL exploration, ``mvla_rl.rl.DPPOActor``) and may write extra outputs."""
+        self._check_state(tensordict, self._stateless)
         batch = tuple(tensordict.batch_size)
         flat = int(torch.Size(batch).numel())
         device = tensordict.device or next(self.parameters()).device
@@ -262,11 +311,12 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         exec_state = exec_state.reshape(flat)
         need = self.executor.needs_chunk(exec_state, is_init)
         p, c = self._temporal(tensordict, is_init, need, write=True)
-        if self.exploration is not None:  # RL: the last denoising steps are a Gaussian policy
-            normalised, chain = sample_chain(self.expert, p, c, self.exploration, self._generator(p.device))
-            tensordict.set(CHAIN_KEY, chain.reshape(batch))
-        else:
+        if sampler is None:
             normalised = self.expert.sample(p, c, self._generator(p.device))
+        else:
+            normalised, extra = sampler(p, c, self._generator(p.device))
+            for key, value in extra.items():
+                tensordict.set(key, value.reshape(*batch, *value.shape[1:]))
         chunk = self.normalizer.unnormalize(normalised)
         action, new_exec = self.executor.step(exec_state, chunk, is_init, need)
         if not torch.isfinite(action).all():
@@ -287,17 +337,6 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             self.out_keys.append(ATTENTION_KEY)
         elif not on and ATTENTION_KEY in self.out_keys:
             self.out_keys.remove(ATTENTION_KEY)
-        return self
-
-    def explore(self, cfg) -> MemoryVLAPolicy:
-        """RL rollouts: sample the last ``cfg.finetune_steps`` denoising steps as a Gaussian
-        policy and write the chain to ``"dppo"`` (``None``: deterministic DDIM again)."""
-        self.exploration = cfg
-        key = CHAIN_KEY
-        if cfg is not None and key not in self.out_keys:
-            self.out_keys.append(key)
-        elif cfg is None and key in self.out_keys:
-            self.out_keys.remove(key)
         return self
 
     def _lstm_empty(self, batch: tuple[int, ...], device: torch.device) -> TensorDict:
@@ -418,9 +457,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         if self.config.execution.mode == "chunk":
             out.append(MacroAction())
         out.append(InitTracker())
-        spec = self.state_spec()
-        if spec.keys():
-            out.append(TensorDictPrimer(spec, expand_specs=True))
+        if self.state_spec().keys():
+            out.append(self.make_tensordict_primer())
         k = self.config.vision.history
         if k > 1:
             out.append(CatFrames(N=k, dim=-3, in_keys=list(self.image_keys)))

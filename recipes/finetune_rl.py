@@ -42,7 +42,7 @@ from mvla_rl.evaluation.rollout import (
     evaluate_policy,
     make_collector,
 )
-from mvla_rl.rl import REWARDS, TOKENS_KEY, DPPOConfig, DPPOLoss, ValueHead, rl_reward
+from mvla_rl.rl import REWARDS, TOKENS_KEY, DPPOActor, DPPOConfig, DPPOLoss, ValueHead, rl_reward
 from mvla_rl.training.checkpoint import load_checkpoint, make_logger, save_checkpoint
 from mvla_rl.training.imitation import BatchBuilder, FrameTable
 from mvla_rl.training.optim import adamw
@@ -68,7 +68,6 @@ def success(policy, cfg, exclude: set[int], seed: int = HELD_OUT_SEED) -> float:
     """Deterministic success on ``cfg.eval_episodes`` episodes of ``seed``'s layouts: the
     test seeds for before / after, the validation seeds for the curve in between (what a
     user watches to stop or tune a run must not be the test)."""
-    policy.explore(None)
     ecfg = EvalConfig(episodes=cfg.eval_episodes, num_envs=cfg.eval_envs, video_episodes=0, seed=seed)
     return evaluate_policy(policy, cfg.task, ecfg, exclude)["success"]
 
@@ -110,19 +109,19 @@ def main(cfg: DictConfig) -> None:
     fpb = cfg.num_envs * cfg.steps_per_env
     t0 = time.perf_counter() - state["seconds"]
     bar = tqdm(range(state["iteration"], cfg.iterations), initial=state["iteration"], total=cfg.iterations)
-    policy.explore(dppo)
+    actor = DPPOActor(policy, dppo)  # explores under the collector's RANDOM exploration type
     # one collector for the whole run; episodes continue across iterations (GAE bootstraps
     # the cut). In process (workers < 2) it steps the same policy object, so every update is
     # used at once; with workers >= 2 (a MultiSyncCollector) the weights are sent after each
     # update, and as each batch's chain holds the log-probabilities of the weights that
     # acted, PPO's ratio stays exact if a worker acted with the previous update's
     collector = make_collector(
-        policy.eval(), cfg.task, cfg.num_envs, cfg.workers, [], size, fpb, -1, cat_results="stack"
+        actor.eval(), cfg.task, cfg.num_envs, cfg.workers, [], size, fpb, -1, cat_results="stack"
     )
     collector.set_seed(cfg.seed + state["iteration"])
     batches = iter(collector)
     for it in bar:
-        policy.explore(dppo).eval()
+        actor.eval()
         batch = next(batches)
         if batch.ndim == 3:  # [workers, scenes per worker, T]: the scenes in worker order
             batch = batch.flatten(0, 1)
@@ -188,7 +187,7 @@ def main(cfg: DictConfig) -> None:
         if minutes >= cfg.max_minutes:
             break
     collector.shutdown()
-    policy.explore(None).eval().save_pretrained(out / "final")
+    policy.eval().save_pretrained(out / "final")
     curve = np.array(state["curve"])
     _plot(curve, np.array(state["validation"]), out / "success_curve.png", cfg.task)
     report = {

@@ -38,10 +38,15 @@ def tiny_policy(with_memory: bool = True, seed: int = 0, **sections) -> MemoryVL
     return policy.eval()
 
 
-def obs(images: torch.Tensor, texts: list[str], is_init: list[bool]) -> TensorDict:
+def obs(
+    images: torch.Tensor, texts: list[str], is_init: list[bool], policy: MemoryVLAPolicy | None = None
+) -> TensorDict:
+    """A policy input of ``images`` [B, 3, H, W]; with ``policy``, its fresh recurrent state too."""
     b = images.shape[0]
     td = TensorDict(
         {"observation": {"image": images}, "is_init": torch.tensor(is_init).view(b, 1)}, batch_size=[b]
     )
     td.set("language_instruction", NonTensorStack.from_list(texts))
+    if policy is not None:
+        td.update(policy.initial_state((b,)))
     return td

@@ -8,9 +8,19 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import envs
-from mvla_rl.rl import CHAIN_KEY, TOKENS_KEY, DPPOConfig, DPPOLoss, ValueHead, chain_log_prob, sample_chain
+from mvla_rl.rl import (
+    CHAIN_KEY,
+    TOKENS_KEY,
+    DPPOActor,
+    DPPOConfig,
+    DPPOLoss,
+    ValueHead,
+    chain_log_prob,
+    sample_chain,
+)
 from tests.policy_utils import obs, tiny_policy
 
 CFG = DPPOConfig(finetune_steps=2, min_std=0.2, act_steps=2)
@@ -26,7 +36,7 @@ def _sampled(policy, b: int):
     images = torch.randint(
         0, 256, (b, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(0)
     )
-    td = obs(images, ["touch the cup"] * b, [True] * b)
+    td = obs(images, ["touch the cup"] * b, [True] * b).update(policy.initial_state((b,)))
     with torch.no_grad():
         p, c = policy.temporal_tokens(td)
         _, chain = sample_chain(policy.expert, p, c, CFG, torch.Generator().manual_seed(2))
@@ -81,13 +91,14 @@ def test_ppo_step_raises_the_log_prob_of_advantaged_chains():
 
 
 def test_exploring_rollout_stores_the_chain_and_the_memory_it_was_taken_with():
-    policy = tiny_policy(True, vision={"image_size": 32}).explore(CFG)
+    policy = tiny_policy(True, vision={"image_size": 32})
+    actor = DPPOActor(policy, CFG)
     env = TransformedEnv(
         envs.make("ShellGameTouch", num_envs=2, num_workers=0, image_size=32),
-        Compose(*policy.env_transforms()),
+        Compose(*actor.env_transforms()),
     )
-    with torch.no_grad():
-        traj = env.rollout(4, policy)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        traj = env.rollout(4, actor)
     assert traj[CHAIN_KEY, "log_prob"].shape == (2, 4, 2)
     flat = traj[:, 2].clone()  # step 2: its stored bank holds steps 0 and 1
     assert flat["memory", "perceptual_valid"].sum(-1).tolist() == [2, 2]
@@ -95,8 +106,24 @@ def test_exploring_rollout_stores_the_chain_and_the_memory_it_was_taken_with():
         p, c = policy.temporal_tokens(flat)
         again = chain_log_prob(policy.expert, p, c, flat[CHAIN_KEY], CFG)
     torch.testing.assert_close(again, flat[CHAIN_KEY, "log_prob"], rtol=1e-4, atol=1e-3)
-    policy.explore(None)
-    assert CHAIN_KEY not in policy.out_keys
+    assert CHAIN_KEY not in policy.out_keys and CHAIN_KEY in actor.out_keys  # the wrapper adds it
+
+
+def test_the_actor_is_the_deterministic_policy_under_a_deterministic_exploration_type():
+    policy = tiny_policy(True, vision={"image_size": 32})
+    actor = DPPOActor(policy, CFG)
+    images = torch.randint(
+        0, 256, (2, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(0)
+    )
+    td = obs(images, ["touch the cup"] * 2, [True] * 2).update(policy.initial_state((2,)))
+    with torch.no_grad():
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            quiet = actor(td.clone())
+        loud = actor(td.clone())  # no exploration type set: it explores, as in a collector
+        plain = policy(td.clone())
+    assert CHAIN_KEY not in quiet.keys() and CHAIN_KEY in loud.keys()
+    torch.testing.assert_close(quiet["action"], plain["action"])
+    assert not torch.allclose(loud["vla_action", "chunk"], plain["vla_action", "chunk"])
 
 
 def test_the_ppo_ratio_is_dppos_per_entry_mean_and_the_joint_one_on_request():

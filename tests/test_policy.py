@@ -153,7 +153,7 @@ def test_save_and_load_give_the_same_policy_and_bad_checkpoints_are_clear_errors
     policy.normalizer.low.fill_(-2.0)
     path = policy.save_pretrained(tmp_path / "ckpt")
     loaded = MemoryVLAPolicy.from_pretrained(path, seed=0).eval()
-    td = obs(_images(0), ["a", "b"], [True, True])
+    td = obs(_images(0), ["a", "b"], [True, True], policy)
     torch.testing.assert_close(policy(td.clone())["action"], loaded(td.clone())["action"])
     assert loaded.normalizer.low[0] == -2.0
     assert json.loads((path / "action_stats.json").read_text())["low"][0] == -2.0
@@ -162,6 +162,7 @@ def test_save_and_load_give_the_same_policy_and_bad_checkpoints_are_clear_errors
     ).eval()
     assert single.config.execution.ensemble_chunks == 1 and single.config.action == loaded.config.action
     assert single.state_spec()["execution", "chunks"].shape[-3] == 1  # K = 1: the state holds one chunk
+    td.update(single.initial_state((2,)))  # its chunk history holds one chunk
     torch.testing.assert_close(single(td.clone())["action"], loaded(td.clone())["action"])
 
     meta = json.loads((path / "config.json").read_text())
@@ -181,13 +182,13 @@ def test_save_and_load_give_the_same_policy_and_bad_checkpoints_are_clear_errors
 
 def test_bad_inputs_are_clear_errors():
     policy = tiny_policy()
-    good = obs(_images(0), ["a", "b"], [True, True])
+    good = obs(_images(0), ["a", "b"], [True, True], policy)
     with pytest.raises(
         ValueError, match=r"image \('observation', 'image'\) must have shape \(2, 3, 32, 32\)"
     ):
-        policy(obs(torch.zeros(2, 3, 64, 64, dtype=torch.uint8), ["a", "b"], [True, True]))
+        policy(obs(torch.zeros(2, 3, 64, 64, dtype=torch.uint8), ["a", "b"], [True, True], policy))
     with pytest.raises(TypeError, match="must be uint8"):
-        policy(obs(torch.zeros(2, 3, 32, 32), ["a", "b"], [True, True]))
+        policy(obs(torch.zeros(2, 3, 32, 32), ["a", "b"], [True, True], policy))
     with pytest.raises(KeyError, match="language_instruction"):
         policy(good.exclude("language_instruction"))
     wrong = good.clone()
@@ -200,7 +201,7 @@ def test_robot_state_conditions_the_action_and_is_checked():
     policy = tiny_policy(proprio={"enabled": True})
     policy.state_normalizer.low.fill_(-1.0)
     policy.state_normalizer.high.fill_(1.0)
-    td = obs(_images(0), ["a", "a"], [True, True])
+    td = obs(_images(0), ["a", "a"], [True, True], policy)
     td.set(("observation", "state"), torch.zeros(2, 10))
     base = policy(td.clone())["vla_action", "chunk"]
     moved = td.clone()

@@ -163,7 +163,11 @@ def test_gym_env_observation_and_bytes_instruction():
     obs, info = env.reset(seed=0)
     assert obs["image"].shape == (32, 32, 3) and obs["wrist_image"].shape == (32, 32, 3)
     assert isinstance(obs["instruction"], str) and "colour" in obs["instruction"]
-    assert info == {"success": False, "score": 0.0}
+    assert set(info) == {"success", "score", "privileged"}
+    assert info["success"] is False and info["score"] == 0.0
+    assert "privileged" not in obs  # the hidden answer is never an observation
+    sim = env.unwrapped.sim
+    np.testing.assert_array_equal(info["privileged"], sim.privileged())
     text = obs["instruction"]
     env2 = gym.make("mvla/RememberColor5-v0", instruction_format="bytes")
     obs2, _ = env2.reset(seed=0)
@@ -220,3 +224,14 @@ def test_unknown_task_and_bad_image_size_are_clear_errors():
         envs.make("ShellGameTouch", image_size=300)
     with pytest.raises(ValueError, match="image_size=8"):
         gym.make("mvla/ShellGameTouch-v0", image_size=8)
+
+
+def test_sb3_multi_input_policy_sees_only_image_state_and_instruction():
+    """A learner built from the gymnasium observation space cannot read the hidden answer."""
+    from stable_baselines3 import PPO
+
+    env = gym.make("mvla/ShellGameTouch-v0", instruction_format="bytes")
+    model = PPO("MultiInputPolicy", env, n_steps=8, batch_size=8, device="cpu")
+    assert set(model.policy.features_extractor.extractors) == {"image", "state", "instruction"}
+    obs, info = env.reset(seed=0)
+    assert set(obs) == {"image", "state", "instruction"} and "privileged" in info

@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 from torchrl.data import Composite, Unbounded
-from torchrl.envs import MultiAction
+from torchrl.envs import MultiAction, TensorDictPrimer
 
 from envs.torchrl_env import SKIP_RENDER_KEY
 from mvla_rl.config import ExecutionConfig
@@ -53,6 +53,10 @@ class ChunkExecutor:
     def primer(self) -> Composite:
         spec = self._spec()
         return Composite(execution=Composite(spec)) if spec else Composite()
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """The ``TensorDictPrimer`` that declares the chunk history in an env's specs."""
+        return TensorDictPrimer(self.primer(), expand_specs=True)
 
     @property
     def state_keys(self) -> list[tuple[str, str]]:

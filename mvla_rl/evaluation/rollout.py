@@ -111,13 +111,13 @@ def make_collector(
     processes (``threads`` torch threads per worker) or, ``backend="ray"``, a synchronous
     ``RayCollector`` of Ray actors (one CPU each). Either way a batch holds the scenes in
     order, worker ``w``'s after worker ``w - 1``'s. Scene ``i`` plays ``seeds[i::num_envs]``;
-    a ``MemoryVLAPolicy``'s env transforms are added to every env. ``cat_results="stack"``:
+    a ``MemoryVLAPolicy``'s env transforms (or its wrapper's) are added to every env. ``cat_results="stack"``:
     the processes' batches stacked [workers, num_envs / workers, T] instead of concatenated,
     for outputs TorchRL cannot preallocate (an exploring policy's chain)."""
     if backend not in ("processes", "ray"):
         raise ValueError(f"unknown collector backend {backend!r}: use 'processes' or 'ray'")
     transforms = None
-    if isinstance(policy, MemoryVLAPolicy):
+    if hasattr(policy, "env_transforms"):  # a MemoryVLAPolicy, or a wrapper of one (DPPOActor)
         transforms = functools.partial(policy_transforms, policy.config)
     if workers < 2:
         env = make_eval_env(task, num_envs, seeds, image_size, transforms)

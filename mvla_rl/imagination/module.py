@@ -22,6 +22,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
 from torchrl.data import Composite, Unbounded
+from torchrl.envs import TensorDictPrimer
 
 from mvla_rl.config import ImaginationConfig
 from mvla_rl.imagination.former import ImaginationFormer
@@ -64,6 +65,10 @@ class LatentImagination(nn.Module):
 
     def primer(self) -> Composite:
         return self._spec.clone()
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """The ``TensorDictPrimer`` that declares the imagination state in an env's specs."""
+        return TensorDictPrimer(self.primer(), expand_specs=True)
 
     def empty(self, batch: tuple[int, ...], device: torch.device | str = "cpu") -> TensorDict:
         return self._spec["imagination"].zero().expand(*batch).clone().to(device)

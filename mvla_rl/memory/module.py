@@ -15,6 +15,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 from torchrl.data import Composite, Unbounded
+from torchrl.envs import TensorDictPrimer
 from torchrl.modules.tensordict_module.rnn import recurrent_mode
 
 from mvla_rl.config import MemoryConfig
@@ -55,6 +56,11 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
     def primer(self) -> Composite:
         """The state's spec per environment, for ``TensorDictPrimer`` (zeros = empty bank)."""
         return self._spec.clone()
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """The ``TensorDictPrimer`` that declares the bank in an env's specs (TorchRL's
+        ``get_primers_from_module`` finds it)."""
+        return TensorDictPrimer(self.primer(), expand_specs=True)
 
     def _make_primer(self) -> Composite:
         cap = self.cfg.length

@@ -3,6 +3,7 @@
 from mvla_rl.rl.dppo import (
     CHAIN_KEY,
     TOKENS_KEY,
+    DPPOActor,
     DPPOConfig,
     DPPOLoss,
     ValueHead,
@@ -15,6 +16,7 @@ __all__ = [
     "CHAIN_KEY",
     "REWARDS",
     "TOKENS_KEY",
+    "DPPOActor",
     "DPPOConfig",
     "DPPOLoss",
     "ValueHead",

@@ -12,8 +12,13 @@ the episode). Only the executed part of the chunk (the first ``act_steps`` actio
 enters the log-probability: the other entries never reach the environment. PPO's ratio
 is DPPO's: the log-ratio averaged over those entries (``log_ratio="mean"``), so that the
 0.01 clip bounds the change per action entry; their joint ratio (``"sum"``) makes the
-same clip act_steps x A times tighter (16 for 8 actions of 2 dimensions)
-and clipped most samples in our runs (clip fraction 0.83-0.88).
+same clip act_steps x A times tighter (16 for 8 actions of 2 dimensions), so that
+most samples are clipped.
+
+Exploration is TorchRL's: ``DPPOActor(policy, cfg)`` wraps a policy; under
+``set_exploration_type(ExplorationType.RANDOM)`` (a collector's default) it samples the
+Gaussian chain and writes it, under ``DETERMINISTIC`` / ``MODE`` / ``MEAN`` it is the
+policy's deterministic DDIM.
 
 Keys under ``"dppo"`` ([*B] per env step): ``x`` and ``x_next`` [K, T, A] (the chain,
 normalised action units), ``log_prob`` [K].
@@ -25,7 +30,10 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
+from torchrl.envs import TensorDictPrimer
+from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.objectives import LossModule
 
 from mvla_rl.action.dit import KeysValues
@@ -111,6 +119,47 @@ def chain_log_prob(expert, p: Tensor, c: Tensor, chain: TensorDictBase, cfg: DPP
         mean = _mean(expert, chain["x"][:, i], tau, kv, c)
         out.append(_gauss_log_prob(chain["x_next"][:, i], mean, cfg.min_std, cfg.act_steps))
     return torch.stack(out, 1)
+
+
+class DPPOActor(TensorDictModuleBase):
+    """A policy that explores as DPPO does: its last ``cfg.finetune_steps`` denoising steps
+    sampled as a Gaussian policy and the chain written to ``"dppo"``, unless TorchRL's
+    exploration type asks for the deterministic action (``DETERMINISTIC``, ``MODE``,
+    ``MEAN``, ``MEDIAN``). Same in_keys, state and transforms as the policy it wraps."""
+
+    _owns_tensordict_primers = True
+    DETERMINISTIC = (
+        ExplorationType.DETERMINISTIC,
+        ExplorationType.MODE,
+        ExplorationType.MEAN,
+        ExplorationType.MEDIAN,
+    )
+
+    def __init__(self, policy, cfg: DPPOConfig):
+        super().__init__()
+        self.policy, self.cfg = policy, cfg
+        self.in_keys = list(policy.in_keys)
+        self.out_keys = [*policy.out_keys, CHAIN_KEY]
+
+    @property
+    def config(self):
+        return self.policy.config
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        return self.policy.make_tensordict_primer()
+
+    def env_transforms(self) -> list:
+        return self.policy.env_transforms()
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if exploration_type() in self.DETERMINISTIC:
+            return self.policy(tensordict)
+
+        def explore(p: Tensor, c: Tensor, generator: torch.Generator | None) -> tuple[Tensor, dict]:
+            chunk, chain = sample_chain(self.policy.expert, p, c, self.cfg, generator)
+            return chunk, {CHAIN_KEY: chain}
+
+        return self.policy.act(tensordict, explore)
 
 
 class ValueHead(nn.Module):
