@@ -16,10 +16,16 @@ success. The reward stays dm-control's own.
 
 from __future__ import annotations
 
-import dm_env
 import numpy as np
 import torch
-from dm_control.suite.wrappers import pixels
+
+try:
+    import dm_env
+    from dm_control.suite.wrappers import pixels
+except ModuleNotFoundError as e:  # an optional extra
+    raise ModuleNotFoundError(
+        f'the dm-control tasks need dm-control ({e.name} is missing): pip install "mvla_rl[dmc]"'
+    ) from e
 from tensordict import NonTensorData, TensorDictBase
 from torchrl.data import Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import (
@@ -34,29 +40,10 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
+from envs.registry import DMC_MAX_STEPS, DMC_TASKS
 from envs.torchrl_env import SEED_KEY, SKIP_RENDER_KEY
 
 IMAGE_KEY = ("observation", "image")
-
-DMC_TASKS = {  # name: (domain, task, privileged keys, robot-state keys, instruction)
-    "reacher-easy": (
-        "reacher",
-        "easy",
-        ("position", "to_target", "velocity"),
-        ("position", "velocity"),
-        "reach the red target with the arm's tip",
-    ),
-    "point_mass-easy": (
-        "point_mass",
-        "easy",
-        ("position", "velocity"),
-        ("position", "velocity"),
-        "move the point mass into the target",
-    ),
-}
-
-
-DMC_MAX_STEPS = 100  # control steps per episode (frame skip 2)
 
 
 def target_distance(domain: str, physics) -> tuple[float, float]:

@@ -25,6 +25,27 @@ _ALL: tuple[type[Task], ...] = (
 REGISTRY: dict[str, type[Task]] = {t.name: t for t in _ALL}
 TASKS: tuple[str, ...] = tuple(REGISTRY)
 
+# the dm-control tasks (envs.dmc, the optional "dmc" extra)
+DMC_TASKS = {  # name: (domain, task, privileged keys, robot-state keys, instruction)
+    "reacher-easy": (
+        "reacher",
+        "easy",
+        ("position", "to_target", "velocity"),
+        ("position", "velocity"),
+        "reach the red target with the arm's tip",
+    ),
+    "point_mass-easy": (
+        "point_mass",
+        "easy",
+        ("position", "velocity"),
+        ("position", "velocity"),
+        "move the point mass into the target",
+    ),
+}
+
+
+DMC_MAX_STEPS = 100  # control steps per episode (frame skip 2)
+
 
 def task_class(name: str) -> type[Task]:
     """The Task class for ``name``; a KeyError lists the known names."""
@@ -35,12 +56,8 @@ def task_class(name: str) -> type[Task]:
 
 def max_steps(name: str) -> int:
     """Control steps per episode of a suite task or a dm-control task (``envs.dmc``)."""
-    from envs.dmc import DMC_MAX_STEPS, DMC_TASKS
-
     return DMC_MAX_STEPS if name in DMC_TASKS else task_class(name).max_steps
 
 
 def is_dmc(name: str) -> bool:
-    from envs.dmc import DMC_TASKS
-
     return name in DMC_TASKS

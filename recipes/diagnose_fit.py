@@ -68,7 +68,8 @@ def first_action_error(policy: MemoryVLAPolicy, batch) -> list[float]:
     """MAE of the first predicted action's position dims on single-frame rows [B, 1]."""
     policy.eval()
     with torch.no_grad():
-        out = policy(policy_inputs(batch[:, 0]))
+        rows = policy_inputs(batch[:, 0])
+        out = policy(rows.update(policy.initial_state(rows.batch_size)))  # single frames: fresh state
     pred, true = out[CHUNK_KEY][:, 0, :3], batch[CHUNK_KEY][:, 0, 0, :3]
     return (pred - true).abs().mean(0).tolist()
 

@@ -104,7 +104,7 @@ def main(cfg: DictConfig) -> None:
         state["curve"].append((0, 0.0, success(policy, cfg, exclude)))
         state["validation"].append((0, 0.0, success(policy, cfg, exclude, VALIDATION_SEED)))
         print(f"before: success {state['curve'][0][2]:.1%} on {cfg.eval_episodes} held-out episodes")
-    logger = make_logger("csv", out, "finetune_rl", state["iteration"])
+    logger = make_logger(cfg.logger, out, "finetune_rl", state["iteration"])
     size = policy.config.vision.image_size
     fpb = cfg.num_envs * cfg.steps_per_env
     t0 = time.perf_counter() - state["seconds"]

@@ -60,5 +60,38 @@ def test_a_resumed_run_logs_on_from_its_checkpoint_and_a_fresh_one_starts_over(t
     assert rows == ["0,0.0", "1,1.0", "2,2.0", "3,13.0", "4,14.0"]
     make_logger("csv", tmp_path, "run").log_scalar("loss", 7.0, step=0)  # started over
     assert (tmp_path / "run/scalars/loss.csv").read_text() == "0,7.0\n"
-    with pytest.raises(ValueError, match="unknown logger 'wandb'"):
+    with pytest.raises(ValueError, match="unknown logger 'neptune'"):
+        make_logger("neptune", tmp_path, "run")
+
+
+def test_an_optional_logger_that_is_not_installed_names_the_extra(tmp_path, monkeypatch):
+    import importlib.util
+
+    from mvla_rl.training.checkpoint import make_logger
+
+    find = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda n, *a: None if n in ("wandb", "tensorboard") else find(n, *a)
+    )
+    with pytest.raises(ModuleNotFoundError, match=r'pip install "mvla_rl\[tb\]"'):
+        make_logger("tensorboard", tmp_path, "run")
+    with pytest.raises(ModuleNotFoundError, match=r'pip install "mvla_rl\[wandb\]"'):
         make_logger("wandb", tmp_path, "run")
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_the_tensorboard_logger_writes_events_and_purges_on_resume(tmp_path):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from mvla_rl.training.checkpoint import make_logger
+
+    logger = make_logger("tensorboard", tmp_path, "run")
+    for step in range(4):
+        logger.log_scalar("loss", float(step), step=step)
+    logger.experiment.close()
+    logger = make_logger("tensorboard", tmp_path, "run", start=2)
+    logger.log_scalar("loss", 20.0, step=2)
+    logger.experiment.close()
+    events = EventAccumulator(str(tmp_path / "run")).Reload()
+    assert [(e.step, e.value) for e in events.Scalars("loss")] == [(0, 0.0), (1, 1.0), (2, 20.0)]

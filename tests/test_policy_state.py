@@ -8,7 +8,7 @@ import functools
 import pytest
 import torch
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.envs import Compose, ParallelEnv, StepCounter, TensorDictPrimer, TransformedEnv
+from torchrl.envs import ParallelEnv, StepCounter, TensorDictPrimer, TransformedEnv
 from torchrl.modules.utils import get_primers_from_module
 
 import envs
@@ -23,7 +23,9 @@ def _bare_env():
 
 
 def _images(b: int = 2) -> torch.Tensor:
-    return torch.randint(0, 256, (b, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    return torch.randint(
+        0, 256, (b, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(0)
+    )
 
 
 @pytest.mark.parametrize(

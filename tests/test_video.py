@@ -1,11 +1,11 @@
 from __future__ import annotations
 
-import cv2
+import av
 import numpy as np
 import pytest
 from PIL import Image
 
-from mvla_rl.evaluation.video import frame_strip, write_video
+from mvla_rl.evaluation.video import frame_strip, read_video, write_video
 
 
 def _frames(t=5):
@@ -18,8 +18,13 @@ def _frames(t=5):
 def test_mp4_and_gif_round_trip(tmp_path):
     frames = _frames()
     mp4 = write_video(frames, tmp_path / "v.mp4")
-    cap = cv2.VideoCapture(str(mp4))
-    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
+    with av.open(str(mp4)) as container:
+        assert container.streams.video[0].codec_context.name == "h264"  # plays in a browser
+    back = read_video(mp4)
+    assert back.shape == (5, 16, 24, 3)
+    assert np.abs(back.astype(int) - frames).mean() < 3  # within the codec's tolerance
+    odd = read_video(write_video(frames[:, :15, :23], tmp_path / "odd.mp4"))  # yuv420p pads to even
+    assert odd.shape == (5, 16, 24, 3)
     gif = Image.open(write_video(frames, tmp_path / "v.gif"))
     assert gif.n_frames == 5
     gif.seek(4)

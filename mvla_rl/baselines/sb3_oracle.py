@@ -17,12 +17,16 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
-from stable_baselines3 import SAC
 from tensordict.nn import TensorDictModule
 from torch import nn
 
 from envs.dmc import target_distance
 from mvla_rl.baselines.sb3_ppo import WallClock
+
+try:
+    from stable_baselines3 import SAC
+except ModuleNotFoundError as e:  # an optional extra
+    raise ModuleNotFoundError('the stable-baselines3 baselines need it: pip install "mvla_rl[sb3]"') from e
 
 REWARDS = ("shaped", "task")
 

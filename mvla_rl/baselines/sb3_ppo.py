@@ -13,12 +13,16 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
-from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureCNN
-from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack, VecTransposeImage
 
 from mvla_rl.evaluation.rollout import wilson_interval
+
+try:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureCNN
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack, VecTransposeImage
+except ModuleNotFoundError as e:  # an optional extra
+    raise ModuleNotFoundError('the stable-baselines3 baselines need it: pip install "mvla_rl[sb3]"') from e
 
 
 class ImageOnly(gym.ObservationWrapper):

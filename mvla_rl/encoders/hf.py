@@ -27,14 +27,24 @@ def _local(path: str | Path) -> str:
     return str(p)
 
 
+def _transformers():
+    """The ``transformers`` package (the optional ``hf`` extra), or an error naming it."""
+    try:
+        import transformers
+    except ModuleNotFoundError as e:
+        raise ModuleNotFoundError(
+            'Hugging Face backbones need transformers: pip install "mvla_rl[hf]"'
+        ) from e
+    return transformers
+
+
 class HFVision(nn.Module):
     """Image [B, 3, H, W] in [0, 1] -> patch tokens [B, grid*grid, hidden] (CLS/registers dropped)."""
 
     def __init__(self, path: str | Path, kind: str):
         super().__init__()
-        from transformers import Dinov2Model, SiglipVisionModel
-
-        cls = {"dino": Dinov2Model, "siglip": SiglipVisionModel}[kind]
+        transformers = _transformers()
+        cls = {"dino": transformers.Dinov2Model, "siglip": transformers.SiglipVisionModel}[kind]
         self.model = cls.from_pretrained(_local(path), local_files_only=True)
         config = self.model.config
         self.kind = kind
@@ -59,10 +69,9 @@ class HFCognition(nn.Module):
 
     def __init__(self, path: str | Path, visual_width: int):
         super().__init__()
-        from transformers import AutoModel, AutoTokenizer
-
-        self.lm = AutoModel.from_pretrained(_local(path), local_files_only=True)
-        self.tokenizer = AutoTokenizer.from_pretrained(_local(path), local_files_only=True)
+        transformers = _transformers()
+        self.lm = transformers.AutoModel.from_pretrained(_local(path), local_files_only=True)
+        self.tokenizer = transformers.AutoTokenizer.from_pretrained(_local(path), local_files_only=True)
         if self.tokenizer.eos_token_id is None:
             raise ValueError(f"the tokenizer in {path} has no EOS token")
         self.width = self.lm.config.hidden_size

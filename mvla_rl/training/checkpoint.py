@@ -73,23 +73,37 @@ def check_recipe(path: str | Path, stored: dict[str, Any], recipe: dict[str, Any
         )
 
 
+LOGGERS = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb"}  # kind: the module it needs
+
+
 def make_logger(kind: str, out: Path, name: str, start: int = 0):
-    """A TorchRL logger writing under ``out``: ``csv`` or ``tensorboard``.
+    """A TorchRL logger (``torchrl.record.loggers.get_logger``) writing under ``out``:
+    ``csv``, ``tensorboard`` (``pip install "mvla_rl[tb]"``) or ``wandb`` (``pip install
+    "mvla_rl[wandb]"``; offline unless ``WANDB_MODE`` says otherwise).
 
     ``start`` is the step the run (re)starts at: what an earlier run logged from that step
     on is dropped, so a resumed run's curves continue the checkpoint's instead of
     repeating the steps after it, and a run started over (``start`` 0) in the same
     ``out`` does not append to the old run's."""
-    from torchrl.record.loggers import CSVLogger, TensorboardLogger
+    import importlib.util
 
+    from torchrl.record.loggers import TensorboardLogger, get_logger
+
+    if kind not in LOGGERS:
+        raise ValueError(f"unknown logger {kind!r}: use one of {sorted(LOGGERS)}")
+    needs = LOGGERS[kind]
+    if needs is not None and importlib.util.find_spec(needs) is None:
+        extra = "tb" if kind == "tensorboard" else kind
+        raise ModuleNotFoundError(
+            f'logger={kind} needs the {needs!r} package: pip install "mvla_rl[{extra}]" (or logger=csv)'
+        )
     if kind == "csv":
         for path in (Path(out) / name / "scalars").glob("*.csv"):
             rows = [r for r in path.read_text().splitlines() if r and int(float(r.split(",")[0])) < start]
             tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
             tmp.write_text("".join(f"{r}\n" for r in rows))
             os.replace(tmp, path)
-        return CSVLogger(exp_name=name, log_dir=str(out))
-    if kind == "tensorboard":
+    if kind == "tensorboard":  # TorchRL's, with the steps from ``start`` on purged
 
         class _Resumed(TensorboardLogger):
             def _create_experiment(self):
@@ -98,4 +112,5 @@ def make_logger(kind: str, out: Path, name: str, start: int = 0):
                 return SummaryWriter(log_dir=os.path.join(self.log_dir, self.exp_name), purge_step=start)
 
         return _Resumed(exp_name=name, log_dir=str(out))
-    raise ValueError(f"unknown logger {kind!r}: use 'csv' or 'tensorboard'")
+    wandb = {"wandb_kwargs": {"mode": os.environ.get("WANDB_MODE", "offline"), "dir": str(out)}}
+    return get_logger(kind, logger_name=str(out), experiment_name=name, **wandb)

@@ -37,6 +37,7 @@ eval_envs: 10
 seed: 0
 resume: true
 out_dir: runs/rl/${task}
+logger: csv                # csv | tensorboard (pip install "mvla_rl[tb]") | wandb (pip install "mvla_rl[wandb]")
 results: results/rl_finetune.json
 
 hydra:

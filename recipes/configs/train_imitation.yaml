@@ -40,7 +40,7 @@ eval_episodes: 0           # validation episodes per task (validation seeds, not
 eval_envs: 10
 resume: true
 out_dir: runs/imitation/${policy}
-logger: csv                # csv | tensorboard
+logger: csv                # csv | tensorboard (pip install "mvla_rl[tb]") | wandb (pip install "mvla_rl[wandb]")
 progress: true
 
 hydra:

@@ -28,7 +28,7 @@ eval_steps_full: 10     # "full" denoising for the figure and metrics (1 step is
 checkpoint_every: 100
 resume: true
 progress: true
-logger: csv             # csv | tensorboard
+logger: csv             # csv | tensorboard (pip install "mvla_rl[tb]") | wandb (pip install "mvla_rl[wandb]")
 out_dir: runs/world_model
 
 hydra:

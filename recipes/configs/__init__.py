@@ -1,0 +1,1 @@
+"""Hydra configs of the recipes (a package, so that the installed ``mvla-*`` commands find them)."""
