@@ -13,7 +13,7 @@ import torch.multiprocessing as mp
 from tensordict import NonTensorStack, TensorDict
 
 from mvla_rl.training import distributed
-from mvla_rl.training.distributed import ImitationLoss
+from mvla_rl.training.loss import DiffusionImitationLoss
 from tests.policy_utils import tiny_policy
 
 STEPS = 3
@@ -59,7 +59,7 @@ def _steps(module, batch) -> None:
     # gradients into full-size steps and hide what is compared)
     opt = torch.optim.SGD(module.parameters(), lr=0.5)
     for _ in range(STEPS):
-        loss, _ = module(batch)
+        loss = module(batch)["loss_diffusion"]
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -70,7 +70,7 @@ def _ddp_worker(rank: int, world: int, port: int, out: str) -> None:
     dist.init_process_group("gloo", rank=rank, world_size=world)
     torch.set_num_threads(1)
     policy = _policy()
-    ddp = torch.nn.parallel.DistributedDataParallel(ImitationLoss(policy))
+    ddp = torch.nn.parallel.DistributedDataParallel(DiffusionImitationLoss(policy))
     _steps(ddp, _batch()[2 * rank : 2 * rank + 2])
     torch.save(policy.state_dict(), os.path.join(out, f"rank{rank}.pt"))
     dist.destroy_process_group()
@@ -81,7 +81,7 @@ def _fsdp_worker(rank: int, world: int, port: int, out: str) -> None:
     dist.init_process_group("gloo", rank=rank, world_size=world)
     torch.set_num_threads(1)
     policy = _policy()
-    loss = distributed.wrap(ImitationLoss(policy), torch.device("cpu"), parallel="fsdp")
+    loss = distributed.wrap(DiffusionImitationLoss(policy), torch.device("cpu"), parallel="fsdp")
     shards = [p for p in policy.parameters() if p.dim() > 0]
     local = sum(p.to_local().numel() for p in shards)
     _steps(loss, _batch()[2 * rank : 2 * rank + 2])
@@ -108,7 +108,7 @@ def test_ddp_ranks_match_one_process_with_the_doubled_batch(tmp_path):
     mp.spawn(_ddp_worker, args=(2, _port(), str(tmp_path)), nprocs=2, join=True)
     r0, r1 = torch.load(tmp_path / "rank0.pt"), torch.load(tmp_path / "rank1.pt")
     single = _policy()
-    _steps(ImitationLoss(single), _batch())
+    _steps(DiffusionImitationLoss(single), _batch())
     start = _policy().state_dict()
     moved = 0
     for k, v in single.state_dict().items():
@@ -142,7 +142,7 @@ def test_fsdp_ranks_hold_shards_of_the_model_one_process_trains_with_the_doubled
     r0, r1 = torch.load(tmp_path / "rank0.pt"), torch.load(tmp_path / "rank1.pt")
     assert r0["local"] + r1["local"] == r0["total"] and 0 < r0["local"] < r0["total"]  # sharded
     single = _policy()
-    _steps(ImitationLoss(single), _batch())
+    _steps(DiffusionImitationLoss(single), _batch())
     start = _policy().state_dict()
     moved = 0
     for k, v in single.state_dict().items():

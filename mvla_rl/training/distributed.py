@@ -3,8 +3,8 @@
 ``torchrun --nproc_per_node N recipes/train_imitation.py ...`` sets ``RANK`` /
 ``WORLD_SIZE``; every rank then trains on its own shard of episodes (episode id modulo
 the world size) and the gradients are averaged, so N ranks with batch B step like one
-process with batch N*B. The loss is wrapped as a module (``ImitationLoss``, the
-TorchRL ``LossModule`` pattern) because DDP and FSDP act through a module's ``forward``.
+process with batch N*B. DDP and FSDP wrap the loss module
+(``training.loss.DiffusionImitationLoss``), as they act through a module's ``forward``.
 
 ``parallel="fsdp"`` shards the loss module with FSDP2 (``fully_shard``) as one unit:
 parameters, gradients and optimiser state are split over the ranks (each holds 1/N of
@@ -21,24 +21,11 @@ from contextlib import contextmanager
 
 import torch
 import torch.distributed as dist
-from tensordict import TensorDictBase
 from torch import Tensor, nn
 from torch.distributed.fsdp import FSDPModule, fully_shard
 from torch.distributed.tensor import DTensor
 
 PARALLEL = ("ddp", "fsdp")
-
-
-class ImitationLoss(nn.Module):
-    """``forward(batch, state) -> (loss, final recurrent state)`` of ``policy.loss``."""
-
-    def __init__(self, policy: nn.Module):
-        super().__init__()
-        self.policy = policy
-
-    def forward(self, batch: TensorDictBase, state: TensorDictBase | None = None) -> tuple[Tensor, dict]:
-        loss, final = self.policy.loss(batch, state)
-        return loss, {"state": final}
 
 
 def world() -> tuple[int, int]:
@@ -58,6 +45,18 @@ def check_parallel(parallel: str) -> None:
         raise ValueError(f"unknown parallel {parallel!r}: use one of {PARALLEL}")
 
 
+class _PlainOutput(nn.Module):
+    """A loss module whose TensorDict output is handed on as a dict: FSDP2 finds the
+    tensors to hook its gradient reduction on through pytree, which a TensorDict hides."""
+
+    def __init__(self, loss: nn.Module):
+        super().__init__()
+        self.loss = loss
+
+    def forward(self, *args, **kwargs) -> dict:
+        return dict(self.loss(*args, **kwargs).items())
+
+
 def wrap(
     loss: nn.Module, device: torch.device, find_unused_parameters: bool = False, parallel: str = "ddp"
 ) -> nn.Module:
@@ -71,7 +70,7 @@ def wrap(
     if parallel == "fsdp":
         if device.type == "cuda":  # FSDP's device mesh takes the current device
             torch.cuda.set_device(device)
-        return fully_shard(loss)
+        return fully_shard(_PlainOutput(loss))
     ids = [device.index or 0] if device.type == "cuda" else None
     return nn.parallel.DistributedDataParallel(
         loss, device_ids=ids, find_unused_parameters=find_unused_parameters

@@ -38,7 +38,7 @@ from mvla_rl.policy import CHUNK_KEY, MemoryVLAPolicy
 from mvla_rl.training import distributed
 from mvla_rl.training.augment import AugmentConfig, FrameAugmentation
 from mvla_rl.training.checkpoint import load_checkpoint, make_logger, save_checkpoint
-from mvla_rl.training.distributed import ImitationLoss
+from mvla_rl.training.loss import DiffusionImitationLoss
 from mvla_rl.training.optim import adamw
 
 PRESETS = ("reactive", "memoryvla", "memoryvla_pp", "lstm", "framestack4", "framestack8")
@@ -328,7 +328,7 @@ def train(cfg: TrainConfig) -> dict:
     )
     if cfg.compile:
         compile_for_training(policy)
-    loss_fn = distributed.wrap(ImitationLoss(policy), device, parallel=cfg.parallel)
+    loss_fn = distributed.wrap(DiffusionImitationLoss(policy), device, parallel=cfg.parallel)
     params = [p for p in policy.parameters() if p.requires_grad]  # FSDP's shards after wrap
     opt = adamw(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
@@ -370,8 +370,8 @@ def train(cfg: TrainConfig) -> dict:
         idx, is_init = sampler.sample()
         batch = build(frames[idx], is_init).to(device)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16 and device.type == "cuda"):
-            loss, extra = loss_fn(batch, carry if cfg.sampler == "stream" else None)
-        final = extra["state"]
+            losses = loss_fn(batch, carry if cfg.sampler == "stream" else None)
+        loss, final = losses["loss_diffusion"], losses.get("final_state", None)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
