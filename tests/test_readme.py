@@ -1,0 +1,28 @@
+"""The README's quickstart runs as written, and prints what it says it prints."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+from pathlib import Path
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _quickstart() -> str:
+    text = README.read_text()
+    match = re.search(r"<!-- quickstart[^>]*-->\s*```python\n(.*?)```", text, re.S)
+    assert match, "README has no quickstart block"
+    return match.group(1)
+
+
+def test_the_quickstart_is_at_most_ten_lines_and_runs():
+    code = _quickstart()
+    assert len([line for line in code.splitlines() if line.strip()]) <= 10
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        exec(compile(code, "README quickstart", "exec"), {})
+    printed = out.getvalue().strip()
+    claimed = re.search(r"print\(.*\)\s*#\s*(\[[^\]]*\])", code).group(1)
+    assert printed == claimed  # the memory bank was carried step to step
