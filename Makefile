@@ -23,7 +23,7 @@ $(VENV)/.installed: pyproject.toml
 # a video and the memory-attention figure).
 demo: setup
 	$(BIN)/python recipes/collect_demos.py tasks=[ShellGameTouch] episodes=40 image_size=32 out_dir=data/demo_ShellGameTouch32
-	$(BIN)/python recipes/train_imitation.py datasets=[data/demo_ShellGameTouch32] policy=memoryvla steps=600 warmup=50 lr=5e-4 window=8 +overrides.action.chunk=8 augment.enabled=false resume=false out_dir=runs/demo
+	$(BIN)/python recipes/train_imitation.py datasets=[data/demo_ShellGameTouch32] policy=memoryvla steps=600 warmup=50 lr=5e-4 window=8 policy.action.chunk=8 augment.enabled=false resume=false out_dir=runs/demo
 	$(BIN)/python recipes/evaluate.py policy=runs/demo/final tasks=[ShellGameTouch] episodes=20 out_dir=videos/demo
 
 test: setup

@@ -11,6 +11,8 @@ import dataclasses
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
+from mvla_rl.schema import check_types
+
 Stem = Literal["patch", "conv"]  # VisionConfig.stem: the from-scratch ViTs' patch embedding
 
 
@@ -19,20 +21,20 @@ class VisionConfig:
     """Two parallel ViTs (DINOv2-style and SigLIP-style) whose patch tokens are
     concatenated along channels. ``*_path``: a local HF checkpoint instead."""
 
-    image_size: int = 64
-    patch_size: int = 8
-    dino_width: int = 64
-    siglip_width: int = 64
-    depth: int = 2
-    heads: int = 4
+    image_size: int = 64  # input frames are image_size x image_size RGB
+    patch_size: int = 8  # ViT patch size (tokens = (image_size / patch)^2)
+    dino_width: int = 64  # width of the DINOv2-style ViT
+    siglip_width: int = 64  # width of the SigLIP-style ViT
+    depth: int = 2  # blocks of each ViT
+    heads: int = 4  # attention heads of each ViT
     # patch | conv: a 3x3 convolution max-pooled per patch (encoders.vit.ConvStem), so a
     # token says what is in its patch wherever it sits; matters for colour matching
     stem: Stem = "patch"
-    stem_channels: int = 16
+    stem_channels: int = 16  # channels of the conv stem
     cameras: tuple[str, ...] = ("image",)  # keys under "observation"; one token set per view
     history: int = 1  # frames per camera: k > 1 reads the last k frames stacked on channels (CatFrames)
-    dino_path: str | None = None
-    siglip_path: str | None = None
+    dino_path: str | None = None  # a local DINOv2 HF checkpoint instead
+    siglip_path: str | None = None  # a local SigLIP HF checkpoint instead
 
 
 @dataclass
@@ -49,27 +51,29 @@ class CognitionConfig:
     """Causal LM over [projected visual tokens; tokenised prompt]; EOS hidden state -> c."""
 
     width: int = 128  # d_c
-    depth: int = 2
-    heads: int = 4
-    max_prompt_bytes: int = 96
+    depth: int = 2  # LM blocks
+    heads: int = 4  # LM attention heads
+    max_prompt_bytes: int = 96  # longest prompt, in byte tokens
     visual_tokens: int = 16  # visual tokens fed to the LM (patch grid average-pooled to this)
+    # the prompt template around the instruction
     prompt: str = "What action should the robot take to {instruction}?"
-    lm_path: str | None = None
+    lm_path: str | None = None  # a local HF causal LM instead
 
 
 @dataclass
 class MemoryConfig:
     """The perceptual-cognitive memory bank and its Table VII ablation switches."""
 
-    enabled: bool = True
+    enabled: bool = True  # the memory bank (off: the reactive policy)
     length: int = 16  # L
-    layers: int = 2
-    heads: int = 4
-    streams: Literal["both", "perceptual", "cognitive"] = "both"
-    fusion: Literal["gate", "add"] = "gate"
+    layers: int = 2  # retrieval layers
+    heads: int = 4  # retrieval attention heads
+    streams: Literal["both", "perceptual", "cognitive"] = "both"  # which streams have a bank
+    fusion: Literal["gate", "add"] = "gate"  # gate (the paper) or a plain sum of retrieved and current tokens
+    # when full: merge similar neighbours (the paper) or drop the oldest
     consolidation: Literal["merge", "fifo"] = "merge"
-    merged_timestep: Literal["earliest", "mean"] = "earliest"
-    timestep_encoding: bool = True
+    merged_timestep: Literal["earliest", "mean"] = "earliest"  # a merged entry's timestep
+    timestep_encoding: bool = True  # sinusoidal timestep encoding on the keys
     write: Literal["fused", "raw"] = "fused"  # the paper writes the fused tokens
     # training in sequence mode: entries written within a window keep their gradient, so a
     # decision's loss reaches the encoding of the frames it recalls (truncated BPTT over
@@ -86,30 +90,30 @@ class RecurrentConfig:
     """The LSTM baseline: a TorchRL ``LSTMModule`` over [mean perceptual token; cognitive
     token] whose output is added to the cognitive token (the memory bank off)."""
 
-    enabled: bool = False
-    hidden: int = 128
-    layers: int = 1
+    enabled: bool = False  # the LSTM baseline
+    hidden: int = 128  # LSTM hidden size
+    layers: int = 1  # LSTM layers
 
 
 @dataclass
 class ImaginationConfig:
     """MemoryVLA++ latent imagination (paper Sec. III-D) and its Table VIII switches."""
 
-    enabled: bool = False
+    enabled: bool = False  # latent imagination (MemoryVLA++)
     horizon: int = 4  # K imagined steps
     denoise_steps: int = 1  # partial denoising: 1, 3 or 5
     tokens: int = 16  # N_z latent tokens per imagined step (FPN output)
     queries: int = 8  # N_q former queries per step
-    heads: int = 4
+    heads: int = 4  # former / integration attention heads
     refresh: int = 1  # run the world model every n policy calls, reuse the carried latents between
-    integration: Literal["mem_guided", "add"] = "mem_guided"
+    integration: Literal["mem_guided", "add"] = "mem_guided"  # memory-guided gate (the paper) or a plain sum
     trainable_world_model: bool = False  # the paper freezes it
     noise_seed: int = 0  # fixed noise: a frame's features never change (cacheable)
     past_frames: int = 1  # frames before the current one the world model reads (motion), carried in the state
-    latent_channels: int = 4
-    vae_channels: tuple[int, ...] = (16, 32, 32, 32)
+    latent_channels: int = 4  # the world model's VAE latent channels
+    vae_channels: tuple[int, ...] = (16, 32, 32, 32)  # the world model's VAE widths
     unet_channels: tuple[int, ...] = (32, 64)  # multiples of 32 (the SVD UNet's GroupNorm)
-    text_width: int = 64
+    text_width: int = 64  # the world model's instruction embedding width
     world_model_path: str | None = None  # a local SVD directory (unet/, vae/): replaces the sizes above
 
 
@@ -123,29 +127,29 @@ class ProprioConfig:
     camera at 32-64 px barely separates depth from height, and without the state the
     small from-scratch policies descend before they reach the object."""
 
-    enabled: bool = True
-    key: str = "state"
-    dim: int = 10
+    enabled: bool = True  # the robot state as an input
+    key: str = "state"  # read at ("observation", key)
+    dim: int = 10  # state width (set from the dataset)
 
 
 @dataclass
 class ActionConfig:
     """DiT diffusion action expert with classifier-free guidance."""
 
-    action_dim: int = 7
-    chunk: int = 16
-    width: int = 128
-    depth: int = 4
-    heads: int = 4
-    train_steps: int = 100
+    action_dim: int = 7  # action width (the suite: 7)
+    chunk: int = 16  # actions per predicted chunk
+    width: int = 128  # DiT width
+    depth: int = 4  # DiT blocks
+    heads: int = 4  # DiT attention heads
+    train_steps: int = 100  # diffusion steps in training (squaredcos_cap_v2)
     # what the DiT predicts: the clean chunk, or the noise (the paper's "epsilon"). Trained
     # from scratch for a few thousand steps, epsilon prediction does not fit the demos and
     # sample prediction does (recipes/diagnose_fit.py, the first-action error after 400
     # steps on 64 frames, in README), so sample is the default
     prediction: Literal["sample", "epsilon"] = "sample"
-    inference_steps: int = 10
-    cfg_scale: float = 1.5
-    cfg_dropout: float = 0.1
+    inference_steps: int = 10  # DDIM steps at inference
+    cfg_scale: float = 1.5  # classifier-free guidance scale (<= 1: no guidance)
+    cfg_dropout: float = 0.1  # fraction of training samples with the null condition
     repeat: int = 4  # each batch repeated with fresh noise and timesteps
     # token: the condition is only the prepended token (the paper); adaln: it also scales
     # and shifts every block's LayerNorms (DiT's adaLN), a stronger path for the condition
@@ -157,11 +161,11 @@ class ExecutionConfig:
     """How chunks become actions: CogACT adaptive ensemble, open loop, or the chunk's first
     ``open_loop_steps`` actions as one macro action the env executes (``chunk``)."""
 
-    mode: Literal["ensemble", "open_loop", "chunk"] = "ensemble"
+    mode: Literal["ensemble", "open_loop", "chunk"] = "ensemble"  # ensemble | open_loop | chunk
     ensemble_chunks: int = 2  # K
-    ensemble_alpha: float = 0.1
+    ensemble_alpha: float = 0.1  # ensemble weight exp(alpha * cos)
     open_loop_steps: int = 8  # actions per chunk executed (open_loop and chunk)
-    binarize_gripper: bool = True
+    binarize_gripper: bool = True  # the gripper dim to -1 / +1 at execution
 
 
 @dataclass
@@ -233,4 +237,6 @@ class PolicyConfig:
         unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
             raise ValueError(f"unknown config sections: {sorted(unknown)}")
-        return cls(**kwargs)
+        config = cls(**kwargs)
+        check_types(config)
+        return config

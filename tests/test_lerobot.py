@@ -92,3 +92,16 @@ def test_import_errors_name_the_problem(demos, tmp_path):
     (exported / "meta/info.json").write_text(json.dumps(info))
     with pytest.raises(ValueError, match="unknown LeRobot codebase_version 'v1.6'"):
         import_lerobot(exported, tmp_path / "y")
+
+
+def test_the_recipe_exports_and_imports(demos, tmp_path):
+    from tests.recipe_runner import run_recipe
+
+    out = run_recipe(
+        "lerobot.py", ["direction=export", f"source={demos}", f"out={tmp_path / 'l'}", "version=v2.1"]
+    )
+    assert "exported" in out and (tmp_path / "l/meta/episodes.jsonl").exists()
+    run_recipe("lerobot.py", [f"source={tmp_path / 'l'}", f"out={tmp_path / 'i'}"])
+    assert len(DemoDataset(tmp_path / "i")) == len(DemoDataset(demos))
+    err = run_recipe("lerobot.py", ["direction=sideways", "source=a", "out=b"], check=False)
+    assert "direction must be one of" in err

@@ -25,12 +25,12 @@ from torch import Tensor, nn
 
 @dataclass
 class AugmentConfig:
-    enabled: bool = True
-    crop_area: float = 0.9
-    brightness: float = 0.2
-    contrast: float = 0.2
-    saturation: float = 0.2
-    hue: float = 0.05
+    enabled: bool = True  # frame augmentation of the training images
+    crop_area: float = 0.9  # random resized crop of this fraction of the area
+    brightness: float = 0.2  # colour jitter: brightness
+    contrast: float = 0.2  # colour jitter: contrast
+    saturation: float = 0.2  # colour jitter: saturation
+    hue: float = 0.05  # colour jitter: hue
     per: Literal["frame", "clip"] = "frame"  # one draw per frame, or per training row
 
 

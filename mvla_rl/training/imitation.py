@@ -35,6 +35,7 @@ from mvla_rl.data.sampling import SAMPLERS, chunk_indices, history_indices, keyf
 from mvla_rl.evaluation.selection import validation_success
 from mvla_rl.imagination.cache import FEATURES_KEY, FRAMES_KEY
 from mvla_rl.policy import CHUNK_KEY, MemoryVLAPolicy
+from mvla_rl.schema import check_types
 from mvla_rl.training import distributed
 from mvla_rl.training.augment import AugmentConfig, FrameAugmentation
 from mvla_rl.training.checkpoint import load_checkpoint, make_logger, save_checkpoint
@@ -84,6 +85,7 @@ def policy_for(table: FrameTable, preset: str, overrides: dict[str, Any]) -> Mem
 
 @dataclass
 class TrainConfig:
+    # demo dataset directories; several: joint training
     datasets: list[str] = field(default_factory=lambda: ["data/demo"])
     policy: str = "memoryvla"
     overrides: dict = field(default_factory=dict)  # nested PolicyConfig fields
@@ -92,31 +94,44 @@ class TrainConfig:
     sampler: str = "group"  # group | stream
     batch: int = 4  # rows (groups / streams)
     window: int = 16  # frames per row
-    steps: int = 2000
+    steps: int = 2000  # optimiser steps
     # up-weight the frames where the expert's action changes (keyframe-focused imitation,
     # data.sampling.keyframe_weights); 0: uniform, the paper's loss
     keyframe_weight: float = 0.0
     max_minutes: float = 0.0  # stop early when the wall-clock budget is spent (0: no budget)
-    lr: float = 3e-4
-    weight_decay: float = 0.01
-    warmup: int = 100
+    lr: float = 3e-4  # peak learning rate (AdamW)
+    weight_decay: float = 0.01  # AdamW weight decay
+    warmup: int = 100  # linear warm-up steps before the schedule
     schedule: str = "cosine"  # cosine | constant
-    grad_clip: float = 1.0
+    grad_clip: float = 1.0  # gradient-norm clip
     ema: float = 0.995  # 0 disables EMA
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     bf16: bool = True  # autocast on GPU only
-    compile: bool = False
+    compile: bool = False  # torch.compile the policy modules the loss calls
     parallel: str = "ddp"  # under torchrun: ddp | fsdp (FSDP2 sharding of the policy; needs ema > 0)
-    device: str = "auto"
-    seed: int = 0
-    checkpoint_every: int = 200
+    device: str = "auto"  # auto (CUDA if available) | cpu | cuda | cuda:N
+    seed: int = 0  # seeds the model, the sampler and the diffusion draws
+    checkpoint_every: int = 200  # steps between checkpoints (atomic; resume continues from the last)
     eval_every: int = 0  # 0: evaluate only at the end (if eval_episodes)
     eval_episodes: int = 0  # validation episodes per task for periodic evaluation / best checkpoint
-    eval_envs: int = 10
-    resume: bool = True
-    out_dir: str = "runs/imitation"
-    logger: str = "csv"  # csv | tensorboard
-    progress: bool = True
+    eval_envs: int = 10  # scenes stepped at once in periodic evaluation
+    resume: bool = True  # continue from out_dir/checkpoint.pt if there is one (false: start over)
+    out_dir: str = "runs/imitation"  # checkpoint.pt, logs, final/ and best/
+    logger: str = "csv"  # csv | tensorboard | wandb
+    progress: bool = True  # a tqdm progress bar
+
+    def __post_init__(self) -> None:
+        if isinstance(self.augment, dict):
+            self.augment = AugmentConfig(**self.augment)
+        if isinstance(self.datasets, str):
+            raise ValueError(f"datasets={self.datasets!r} must be a list: datasets=[{self.datasets}]")
+        check_types(self)
+        at_least = {"batch": 1, "window": 1, "eval_envs": 1, "checkpoint_every": 1, "steps": 0, "warmup": 0}
+        for name, low in at_least.items():
+            if getattr(self, name) < low:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= {low}")
+        if self.lr <= 0:
+            raise ValueError(f"lr={self.lr} must be > 0")
 
 
 class FrameTable:

@@ -1,0 +1,1 @@
+"""The imitation recipe's config and its presets (preset=gpu)."""

@@ -1,0 +1,91 @@
+"""The imitation recipe's Hydra config: generated from the dataclasses, every field
+documented, policy fields set without '+', a GPU preset, and no drift from the code."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
+
+from mvla_rl import MemoryVLAPolicy, PolicyConfig
+from mvla_rl.schema import field_docs, help_lines
+from mvla_rl.training.configs import HIDDEN, imitation_help, register_imitation_configs, to_train_config
+from mvla_rl.training.imitation import PRESETS, TrainConfig, policy_config
+
+CONFIGS = Path(__file__).resolve().parents[1] / "recipes/configs/train_imitation"
+
+
+def _compose(*overrides: str):
+    register_imitation_configs()
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        return compose("train_imitation", overrides=list(overrides))
+
+
+def test_the_default_config_is_the_dataclass_defaults():
+    cfg = to_train_config(_compose())
+    expected = TrainConfig(out_dir="runs/imitation/memoryvla")  # the one value the YAML sets
+    assert cfg == expected
+
+
+def test_the_yaml_sets_only_fields_that_exist_and_the_schema_has_them_all():
+    raw = OmegaConf.load(CONFIGS / "train_imitation.yaml")
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    assert set(raw) - {"defaults", "hydra"} <= fields - set(HIDDEN)  # a key the code lost fails here
+    composed = _compose()
+    assert set(composed) == (fields - set(HIDDEN)) | {"policy"}  # a field the schema lacks fails here
+    assert set(composed.policy) == {"name"} | {f.name for f in dataclasses.fields(PolicyConfig)}
+
+
+def test_policy_fields_are_set_without_plus_and_misspelt_ones_are_refused():
+    cfg = to_train_config(
+        _compose("policy=reactive", "policy.memory.length=4", "policy.action.chunk=8", "steps=7")
+    )
+    assert cfg.policy == "reactive" and cfg.steps == 7
+    assert cfg.overrides == {"memory": {"length": 4}, "action": {"chunk": 8}}  # only what differs
+    assert policy_config(cfg.policy, cfg.overrides).memory.length == 4
+    with pytest.raises(ConfigCompositionException, match="lenght"):
+        _compose("policy.memory.lenght=4")
+    with pytest.raises(TypeError, match=r"steps='abc' must be an int"):
+        to_train_config(_compose("steps=abc"))
+    with pytest.raises(TypeError, match=r"memory.fusion='mul' must be one of 'gate', 'add'"):
+        cfg = to_train_config(_compose("policy.memory.fusion=mul"))
+        policy_config(cfg.policy, cfg.overrides)
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_every_policy_preset_is_a_group_option(preset):
+    cfg = to_train_config(_compose(f"policy={preset}"))
+    assert cfg.policy == preset and cfg.overrides == {} and cfg.out_dir == f"runs/imitation/{preset}"
+
+
+def test_the_gpu_preset_composes_and_builds_its_policy():
+    cfg = to_train_config(_compose("preset=gpu"))
+    assert (cfg.batch, cfg.steps, cfg.device, cfg.compile) == (32, 20000, "cuda", True)
+    assert cfg.overrides["action"] == {"width": 384, "depth": 6}
+    policy = MemoryVLAPolicy(policy_config(cfg.policy, cfg.overrides))  # constructs on CPU
+    assert policy.config.action.width == 384 and policy.config.cognition.width == 256
+    cfg = to_train_config(_compose("preset=gpu", "batch=8"))  # the command line comes last
+    assert cfg.batch == 8
+
+
+def test_help_lists_every_field_with_its_doc():
+    text = imitation_help()
+    for cls, prefix in [(TrainConfig, ""), (PolicyConfig, "policy.")]:
+        for line in help_lines(cls, prefix):
+            key = line.split("=")[0].strip()
+            if key in HIDDEN:
+                continue
+            assert line in text
+            assert "  # " in line, f"{key} has no doc: add a comment to its field"
+
+
+def test_field_docs_read_trailing_and_preceding_comments():
+    from mvla_rl.config import MemoryConfig
+
+    docs = field_docs(MemoryConfig)
+    assert docs["length"] == "L"
+    assert docs["backprop_writes"].startswith("training in sequence mode: entries written within a window")
