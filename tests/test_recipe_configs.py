@@ -89,3 +89,27 @@ def test_field_docs_read_trailing_and_preceding_comments():
     docs = field_docs(MemoryConfig)
     assert docs["length"] == "L"
     assert docs["backprop_writes"].startswith("training in sequence mode: entries written within a window")
+
+
+def _drift(yaml_path: Path, cls: type, section: str | None = None) -> tuple[set, set]:
+    raw = OmegaConf.to_container(OmegaConf.load(yaml_path))
+    top = {k: v for k, v in raw.items() if k not in ("defaults", "hydra")}
+    node = raw.get(section, {}) if section else top
+    fields = {f.name for f in dataclasses.fields(cls)}
+    return set(node) - fields, fields - set(node)
+
+
+def test_the_other_recipes_yaml_match_their_dataclasses():
+    from mvla_rl.data import DemoConfig
+    from mvla_rl.rl import DPPOConfig
+    from mvla_rl.training.world_model import WorldModelTrainConfig
+
+    configs = CONFIGS.parent
+    assert _drift(configs / "collect_demos.yaml", DemoConfig) == (set(), set())
+    assert _drift(configs / "finetune_rl.yaml", DPPOConfig, "dppo") == (set(), set())
+    assert _drift(configs / "train_world_model.yaml", WorldModelTrainConfig) == (set(), set())
+
+
+def test_augment_fields_are_all_reachable():
+    cfg = to_train_config(_compose("augment.per=clip", "augment.enabled=false"))
+    assert cfg.augment.per == "clip" and cfg.augment.enabled is False

@@ -11,6 +11,7 @@ workers: 2                # collection processes
 image_size: 64            # 16..224
 wrist_camera: false
 memoryless: false         # the expert that forgets the cue (a near-chance reference)
+oracle_dir: null          # dm-control tasks: <oracle_dir>/<task>.zip (recipes/dmc_oracle_demos.py)
 out_dir: data/demos/${join:${tasks}}_s${seed}_n${episodes}
 
 hydra:
