@@ -17,13 +17,13 @@ import functools  # noqa: E402
 
 import gymnasium as gym  # noqa: E402
 from tensordict.nn import TensorDictModule  # noqa: E402
-from torchrl.envs import EnvBase, ParallelEnv  # noqa: E402
+from torchrl.envs import EnvBase  # noqa: E402
 
 from envs.base import Task, TaskEnv  # noqa: E402
 from envs.experts import expert_module  # noqa: E402
 from envs.registry import TASKS, is_dmc, max_steps, task_class  # noqa: E402
 from envs.scene import check_image_size  # noqa: E402
-from envs.torchrl_env import SEED_KEY, MvlaEnv  # noqa: E402
+from envs.torchrl_env import SEED_KEY, CheckedParallelEnv, MvlaEnv  # noqa: E402
 
 __all__ = [
     "TASKS",
@@ -58,8 +58,12 @@ def make(
     """
     task_class(task)
     check_image_size(image_size)
-    if num_envs < 1:
-        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
+        raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+    if num_workers is not None and (
+        not isinstance(num_workers, int) or isinstance(num_workers, bool) or num_workers < 0
+    ):
+        raise ValueError(f"num_workers must be None or an int >= 0, got {num_workers!r}")
     kwargs = {"task": task, "image_size": image_size, "wrist_camera": wrist_camera}
     if num_envs == 1:
         return MvlaEnv(**kwargs, seed=seed)
@@ -70,7 +74,7 @@ def make(
         raise ValueError(f"num_envs={num_envs} is not a multiple of num_workers={workers}")
     per_worker = num_envs // workers
     create = functools.partial(MvlaEnv, **kwargs, num_scenes=per_worker if per_worker > 1 else None)
-    env = ParallelEnv(workers, create, mp_start_method="spawn")
+    env = CheckedParallelEnv(workers, create, mp_start_method="spawn")
     if seed is not None:
         env.set_seed(seed)
     return env

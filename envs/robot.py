@@ -119,4 +119,5 @@ class GripperController:
         q = data.qpos[self.qpos_adr]
         gap = data.qpos[self.finger_adr].sum()
         cmd = self.target[:3]
-        return np.array([q[0], q[1], q[2], q[5], q[4], q[3], gap, *cmd], dtype=np.float32)
+        roll, pitch, yaw = (np.array([q[5], q[4], q[3]]) + np.pi) % (2 * np.pi) - np.pi  # in [-pi, pi)
+        return np.array([q[0], q[1], q[2], roll, pitch, yaw, gap, *cmd], dtype=np.float32)

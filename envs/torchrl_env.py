@@ -8,9 +8,12 @@ plus ``privileged`` float32 [*B, P] (for experts and critics, never a policy inp
 by default), ``success`` bool [*B, 1] and ``score`` float32 [*B, 1].
 
 A reset TensorDict may carry ``episode_seed`` (int64 [*B]) to choose each episode's
-layout exactly. Otherwise scene ``i`` takes its seeds from ``episode_seeds[i::num_scenes]``
-in order, one per reset (so that auto-resetting collectors play a fixed set of
-held-out episodes), and then from the env's generator (``set_seed``).
+layout exactly (-1: no choice). It is declared in the env's state spec, so it reaches the
+env through ``ParallelEnv`` and any ``TransformedEnv``; every reset writes -1 back, so a
+carried value pins one episode, never the next. Otherwise scene ``i`` takes its seeds
+from ``episode_seeds[i::num_scenes]`` in order, one per reset (so that auto-resetting
+collectors play a fixed set of held-out episodes), and then from the env's generator
+(``set_seed``).
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import numpy as np
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, ParallelEnv
 
 from envs.base import TaskSim, check_action
 from envs.registry import task_class
@@ -92,6 +95,9 @@ class MvlaEnv(EnvBase):
             shape=b,
         )
         self.action_spec = Bounded(-1.0, 1.0, (*b, ACTION_DIM), device=self.device)
+        self.state_spec = Composite(
+            {SEED_KEY: Unbounded(b, dtype=torch.int64, device=self.device)}, shape=b, device=self.device
+        )
         self.reward_spec = Unbounded((*b, 1), device=self.device)
         flag = Categorical(2, (*b, 1), dtype=torch.bool, device=self.device)
         self.full_done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=b)
@@ -158,7 +164,7 @@ class MvlaEnv(EnvBase):
         indices = np.flatnonzero(mask)
         self._instructions = None
         for i in indices:
-            if seeds is not None:
+            if seeds is not None and seeds[i] >= 0:
                 seed = int(seeds[i])
             elif self._seed_queues[i]:
                 seed = int(self._seed_queues[i].pop(0))
@@ -170,7 +176,9 @@ class MvlaEnv(EnvBase):
         self._refresh(indices)
         self._terminated[indices] = self._truncated[indices] = False
         flag = np.zeros(n, bool)
-        return self._pack({"done": flag, "terminated": flag, "truncated": flag})
+        out = self._pack({"done": flag, "terminated": flag, "truncated": flag})
+        out.set(SEED_KEY, torch.full(self.batch_size, -1, dtype=torch.int64, device=self.device))
+        return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
         """Step every scene, or only those a ``"_step"`` mask [*B] names (TorchRL's partial
@@ -204,3 +212,26 @@ class MvlaEnv(EnvBase):
         if renderer is not None:
             renderer.close()
         super().close(raise_if_closed=raise_if_closed)
+
+
+class CheckedParallelEnv(ParallelEnv):
+    """``ParallelEnv`` of ``MvlaEnv`` workers that checks actions in this process before
+    sending them (a bad action is a ``ValueError`` here that says what is wrong, not a dead
+    worker) and, as its workers do, reports ``episode_seed`` -1 after a reset."""
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        out = super()._reset(tensordict, **kwargs)
+        out.set(SEED_KEY, torch.full(self.batch_size, -1, dtype=torch.int64, device=self.device))
+        return out
+
+    def _checked(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action", None)
+        if action is not None:
+            check_action(action.detach().cpu().numpy(), tuple(self.batch_size))
+        return tensordict
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return super()._step(self._checked(tensordict))
+
+    def step_and_maybe_reset(self, tensordict: TensorDictBase):
+        return super().step_and_maybe_reset(self._checked(tensordict))

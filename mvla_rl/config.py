@@ -53,7 +53,7 @@ class CognitionConfig:
     width: int = 128  # d_c
     depth: int = 2  # LM blocks
     heads: int = 4  # LM attention heads
-    max_prompt_bytes: int = 96  # longest prompt, in byte tokens
+    max_prompt_bytes: int = 128  # longest prompt, in byte tokens (the suite's longest: 103)
     visual_tokens: int = 16  # visual tokens fed to the LM (patch grid average-pooled to this)
     # the prompt template around the instruction
     prompt: str = "What action should the robot take to {instruction}?"

@@ -36,6 +36,7 @@ from torchrl.modules import LSTMModule, set_recurrent_mode
 
 from mvla_rl.action import ActionNormalizer, ChunkExecutor, DiffusionActionExpert, MacroAction
 from mvla_rl.config import PolicyConfig
+from mvla_rl.data.atomic import remove_stale, tmp_path
 from mvla_rl.encoders import VisionLanguageCognition
 from mvla_rl.imagination.cache import FEATURES_KEY, FRAMES_KEY
 from mvla_rl.imagination.module import LatentImagination
@@ -194,6 +195,10 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             raise ValueError(
                 f"robot state {self.state_key!r} must have shape {(*td.batch_size, dim)}, "
                 f"got {tuple(state.shape)}"
+            )
+        if not torch.isfinite(state).all():
+            raise ValueError(
+                f"robot state {self.state_key!r} has non-finite values: the env or the data gave NaN/inf"
             )
         return c + self.proprio(self.state_normalizer.normalize(state.reshape(-1, dim).float()))
 
@@ -471,7 +476,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
     def save_pretrained(self, directory: str | Path) -> Path:
         """config.json + model.safetensors + action_stats.json, written atomically."""
         directory = Path(directory)
-        tmp = directory.with_name(f"{directory.name}.tmp-{os.getpid()}")
+        remove_stale(directory)  # what killed writers left behind
+        tmp = tmp_path(directory)
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
         (tmp / CONFIG_FILE).write_text(

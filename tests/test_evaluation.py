@@ -111,7 +111,9 @@ def test_memory_attention_is_recorded_in_the_tensordict_and_mapped_to_episode_st
     assert (
         att[1:, :][torch.triu(torch.ones_like(torch.tensor(att[1:])), diagonal=1).bool()] == 0
     ).all()  # only the past
-    assert slots[1, 0] == 0 and (slots[5, :4] == [0, 1, 2, 3]).all()  # L = 4, then consolidation keeps 4
+    assert slots[1, 0] == 0 and (slots[4, :4] == [0, 1, 2, 3]).all()  # L = 4 entries, steps 0-3
+    kept = slots[5, :4].tolist()  # then consolidation merges two neighbours: 4 of the steps 0-4, in order
+    assert kept[0] == 0 and kept == sorted(set(kept)) and set(kept) < {0, 1, 2, 3, 4}
 
 
 def test_execution_is_chosen_on_validation_seeds_and_a_tie_keeps_the_first(tmp_path, monkeypatch):

@@ -102,7 +102,10 @@ def test_chunk_execution_sends_the_chunk_head_to_the_env_as_one_macro_action():
     torch.testing.assert_close(batch["action"][..., :6], chunk[:, :3, :6])
     assert set(batch["action"][..., 6].unique().tolist()) <= {-1.0, 1.0}  # the gripper, binarised
     step = envs.task_class("ShellGameTouch").layout().slices["step"]
-    assert batch["next", "privileged"][:, step].squeeze(-1).tolist() == [3, 6, 9, 12]  # 3 env steps a call
+    steps = batch["next", "privileged"][:, step].squeeze(-1).tolist()
+    done = batch["next", "done"].squeeze(-1).tolist()
+    assert steps[:3] == [3, 6, 9]  # 3 env steps a call ...
+    assert steps[3] == 12 or (done[3] and 9 < steps[3] < 12)  # ... unless the episode ends inside one
     assert batch["memory", "step"].squeeze(-1).tolist() == [0, 1, 2, 3]  # one bank write a call
     assert "execution" not in batch.keys()  # nothing to carry between calls
 

@@ -14,6 +14,11 @@ each task's own), and ``reward``, ``done``, ``terminated``, ``truncated``, ``suc
 (after the action), ``episode``, ``step``, ``task_id`` and ``is_init``.
 Episode ``i`` of a task always has the seed ``episode_seed(seed, task, i)``, so a
 dataset does not depend on the number of workers or on interruptions.
+
+Every memory-mapped directory (each shard and ``frames/``) holds a manifest of its files'
+sizes and checksums, written with them: ``DemoDataset`` checks it on open (sizes always,
+checksums unless ``checksum=False``) and names a damaged file instead of reading it, and a
+resumed collection re-collects a damaged shard instead of merging it.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import multiprocessing as mp
+import shutil
 import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -31,7 +37,16 @@ from tensordict import TensorDict
 from torchrl.data import TensorDictReplayBuffer, TensorStorage
 from tqdm import tqdm
 
-from mvla_rl.data.atomic import remove_partial, write_json, write_memmap
+from mvla_rl.data.atomic import (
+    MANIFEST,
+    DamagedDataError,
+    file_digest,
+    remove_partial,
+    verify_directory,
+    write_json,
+    write_memmap,
+)
+from mvla_rl.schema import check_types
 
 FORMAT = "mvla-demos/1"
 NEXT_KEYS = ("reward", "done", "terminated", "truncated", "success", "score")
@@ -55,6 +70,18 @@ class DemoConfig:
         if isinstance(self.tasks, str):
             self.tasks = [self.tasks]
         self.tasks = list(self.tasks)
+        check_types(self)
+        if not self.tasks:
+            raise ValueError("tasks is empty: name at least one task, e.g. tasks=[ShellGameTouch]")
+        for name, low in {"episodes": 1, "workers": 1}.items():
+            if getattr(self, name) < low:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= {low}")
+        import envs
+        from envs.scene import check_image_size
+
+        for task in self.tasks:
+            envs.max_steps(task)  # an unknown task is a KeyError naming the known ones
+        check_image_size(self.image_size)
 
     def identity(self) -> dict:
         """The fields that determine the dataset's content."""
@@ -142,10 +169,6 @@ def collect_demos(cfg: DemoConfig, progress: bool = True, limit: int | None = No
     Finished episodes already on disk are kept, so a killed run resumes where it
     stopped. ``limit`` stops after that many new episodes (for tests of resuming).
     """
-    import envs
-
-    for task in cfg.tasks:
-        envs.max_steps(task)  # an unknown task is an error here, before any work
     root = Path(cfg.out_dir)
     root.mkdir(parents=True, exist_ok=True)
     config_path = root / "config.json"
@@ -166,6 +189,8 @@ def collect_demos(cfg: DemoConfig, progress: bool = True, limit: int | None = No
     for task_id, task in enumerate(cfg.tasks):
         for i in range(cfg.episodes):
             path = _shard(root, task, i)
+            if path.exists() and not _intact(path):  # re-collected, never merged
+                shutil.rmtree(path)
             if not path.exists():
                 path.parent.mkdir(parents=True, exist_ok=True)
                 jobs.append((task, task_id, i, episode_seed(cfg.seed, task, i), str(path), cfg.identity()))
@@ -189,6 +214,15 @@ def collect_demos(cfg: DemoConfig, progress: bool = True, limit: int | None = No
         return root
     _consolidate(root, cfg)
     return root
+
+
+def _intact(shard: Path) -> bool:
+    """Whether a finished shard's files match its manifest (checksums included)."""
+    try:
+        verify_directory(shard, checksum=True)
+    except DamagedDataError:
+        return False
+    return True
 
 
 def _consolidate(root: Path, cfg: DemoConfig) -> None:
@@ -222,13 +256,22 @@ def _consolidate(root: Path, cfg: DemoConfig) -> None:
         "episodes": episodes,
         "keys": sorted("/".join(k) if isinstance(k, tuple) else k for k in frames.keys(True, True)),
     }
-    write_json(root / "card.json", card)
+    write_card(root, card)
+
+
+def write_card(root: Path, card: dict) -> None:
+    """The card, sealed with the digest of ``frames/``'s manifest (written last: a dataset
+    without a card is unfinished)."""
+    card = {**card, "frames_manifest": file_digest(Path(root) / "frames" / MANIFEST)}
+    write_json(Path(root) / "card.json", card)
 
 
 class DemoDataset:
     """A finished dataset directory: frames as a memory-mapped TensorDict, plus the card."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, checksum: bool = True):
+        """Open a finished dataset, checking its files first: sizes always, checksums
+        unless ``checksum=False`` (a damaged file is named, and never read)."""
         self.path = Path(path)
         card = self.path / "card.json"
         frames = self.path / "frames"
@@ -239,11 +282,23 @@ class DemoDataset:
             )
         try:
             self.card = json.loads(card.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{card} is corrupt: {e}") from e
+        if not isinstance(self.card, dict) or self.card.get("format") != FORMAT:
+            found = self.card.get("format") if isinstance(self.card, dict) else type(self.card).__name__
+            raise ValueError(f"{self.path}: unknown dataset format {found!r}")
+        if "frames_manifest" not in self.card:
+            raise ValueError(
+                f"{self.path} was made before datasets carried checksums: collect it again "
+                "(collect_demos with the same settings into a new out_dir)"
+            )
+        verify_directory(frames, checksum=checksum)
+        if file_digest(frames / MANIFEST) != self.card["frames_manifest"]:
+            raise DamagedDataError(f"{frames / MANIFEST} does not belong to {card}: the dataset was altered")
+        try:
             self.frames = TensorDict.load_memmap(frames)
-        except (json.JSONDecodeError, RuntimeError, ValueError, OSError) as e:
+        except (RuntimeError, ValueError, OSError, KeyError) as e:
             raise ValueError(f"{self.path} is corrupt: {e}") from e
-        if self.card.get("format") != FORMAT:
-            raise ValueError(f"{self.path}: unknown dataset format {self.card.get('format')!r}")
         if self.frames.shape[0] != self.card["frames"]:
             raise ValueError(
                 f"{self.path} is corrupt: card says {self.card['frames']} frames, "
@@ -265,11 +320,6 @@ class DemoDataset:
         return TensorDictReplayBuffer(storage=TensorStorage(self.frames), **kwargs)
 
     def content_hash(self) -> str:
-        """SHA-256 of every file of ``frames/`` and of the card: equal datasets, equal hash."""
-        h = hashlib.sha256()
-        for p in sorted((self.path / "frames").rglob("*")):
-            if p.is_file():
-                h.update(str(p.relative_to(self.path)).encode())
-                h.update(p.read_bytes())
-        h.update((self.path / "card.json").read_bytes())
-        return h.hexdigest()
+        """SHA-256 of the card, which seals the manifest of every file's checksum: equal
+        datasets, equal hash (cheap: no data is read)."""
+        return hashlib.sha256((self.path / "card.json").read_bytes()).hexdigest()

@@ -30,7 +30,7 @@ import torch
 from tensordict import NonTensorStack, TensorDict
 
 from mvla_rl.data.atomic import write_json, write_memmap
-from mvla_rl.data.demos import FORMAT, DemoDataset
+from mvla_rl.data.demos import FORMAT, DemoDataset, write_card
 from mvla_rl.evaluation.video import encode_mp4, read_video
 
 VERSIONS = ("v2.1", "v3.0")
@@ -242,7 +242,7 @@ def import_lerobot(
         ],
         "keys": sorted("/".join(k) if isinstance(k, tuple) else k for k in frames.keys(True, True)),
     }
-    write_json(out / "card.json", card)
+    write_card(out, card)
     return out
 
 

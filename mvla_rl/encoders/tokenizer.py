@@ -13,8 +13,9 @@ class ByteTokenizer:
     """``encode(texts) -> (ids [B, S], eos_index [B])``; S = the longest row (at most
     max_len + 2), so a causal LM spends nothing on padding.
 
-    Each row is ``BOS bytes... EOS PAD...``; texts longer than ``max_len`` bytes are
-    cut at the end (the instruction's tail matters least in our prompts).
+    Each row is ``BOS bytes... EOS PAD...``. A text longer than ``max_len`` bytes is an
+    error (cutting it would make two instructions that differ past the cut act alike):
+    raise ``cognition.max_prompt_bytes`` (a new model: the LM's positions grow with it).
     """
 
     vocab_size = VOCAB
@@ -26,7 +27,14 @@ class ByteTokenizer:
     def _ids(self, text: str) -> list[int]:
         ids = self._cache.get(text)
         if ids is None:
-            ids = [BOS, *list(text.encode("utf-8")[: self.max_len]), EOS]
+            raw = text.encode("utf-8")
+            if len(raw) > self.max_len:
+                raise ValueError(
+                    f"the prompt is {len(raw)} bytes, more than the LM's {self.max_len} "
+                    f"(cognition.max_prompt_bytes): {text[:60]!r}...; shorten the instruction "
+                    "or train a policy with a larger cognition.max_prompt_bytes"
+                )
+            ids = [BOS, *raw, EOS]
             if len(self._cache) < 4096:
                 self._cache[text] = ids
         return ids

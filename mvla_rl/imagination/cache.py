@@ -14,13 +14,14 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 from tqdm import tqdm
 
-from mvla_rl.data.atomic import write_json, write_memmap
+from mvla_rl.data.atomic import DamagedDataError, verify_directory, write_json, write_memmap
 from mvla_rl.data.demos import DemoDataset
 from mvla_rl.data.sampling import history_indices
 from mvla_rl.imagination.module import LatentImagination
@@ -50,8 +51,12 @@ def precompute_features(
     """Compute (or find) the features of every frame of ``dataset``; returns the cache path."""
     path = cache_path(dataset, imagination)
     if (path / "meta.json").exists():
-        return path
-    frames = DemoDataset(dataset).frames
+        try:
+            verify_directory(path / "features", checksum=False)
+            return path
+        except DamagedDataError:  # a damaged cache is computed again, never read
+            shutil.rmtree(path)
+    frames = DemoDataset(dataset, checksum=False).frames
     images = frames["observation", "image"]
     history = history_indices(frames["episode"], imagination.cfg.past_frames + 1)  # [N, P+1]
     texts = frames["language_instruction"].tolist()
@@ -72,6 +77,7 @@ def load_features(path: str | Path) -> list[torch.Tensor]:
     """The cached feature levels, coarse to fine, each [N, K, C, H, W] (memory-mapped)."""
     path = Path(path)
     meta = json.loads((path / "meta.json").read_text())
+    verify_directory(path / "features", checksum=False)
     td = TensorDict.load_memmap(path / "features")
     if td.shape[0] != meta["frames"]:
         raise ValueError(f"{path} is corrupt: {td.shape[0]} frames, meta says {meta['frames']}")

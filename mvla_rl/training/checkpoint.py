@@ -13,6 +13,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from mvla_rl.data.atomic import remove_stale, tmp_path
+
 
 def save_checkpoint(path: str | Path, **state: Any) -> Path:
     """``save_checkpoint(path, model=..., optimizer=..., step=...)``: modules and optimisers
@@ -21,7 +23,8 @@ def save_checkpoint(path: str | Path, **state: Any) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     data = {k: (v.state_dict() if hasattr(v, "state_dict") else v) for k, v in state.items()}
     data["rng"] = {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    remove_stale(path)  # what killed writers left behind
+    tmp = tmp_path(path)
     torch.save(data, tmp)
     os.replace(tmp, path)
     return path
@@ -67,6 +70,12 @@ def check_recipe(path: str | Path, stored: dict[str, Any], recipe: dict[str, Any
     """Refuse to resume a checkpoint trained with other settings (naming them)."""
     if stored != recipe:
         changed = sorted(k for k in recipe if stored.get(k) != recipe[k])
+        if "datasets_content" in changed and "datasets" not in changed:
+            raise ValueError(
+                f"{path} was trained on other data: the datasets at the same paths have changed "
+                "since (their content hashes differ), so resuming would mix two datasets in one run; "
+                "start a fresh run with resume=false or another out_dir"
+            )
         raise ValueError(
             f"{path} was trained with other settings ({', '.join(changed)}): resuming would "
             "mix two runs; use another out_dir, or resume=false to start over"

@@ -141,6 +141,7 @@ class FrameTable:
         if not paths:
             raise ValueError("no datasets given")
         parts, self.tasks, self.demo_seeds = [], [], set()
+        self.content: list[str] = []  # each dataset's content hash (a resumed run checks them)
         offset = 0
         for path in paths:
             ds = DemoDataset(path)
@@ -159,6 +160,7 @@ class FrameTable:
             parts.append(part)
             offset = int(part["episode"].max()) + 1
             self.demo_seeds |= {e["seed"] for e in ds.card["episodes"]}
+            self.content.append(ds.content_hash())
         sizes = {p["image"].shape[-1] for p in parts}
         if len(sizes) > 1:
             raise ValueError(f"datasets have different image sizes {sorted(sizes)}")
@@ -352,7 +354,7 @@ def train(cfg: TrainConfig) -> dict:
     targets = {"model": policy, "optimizer": opt, "scheduler": sched}  # what a checkpoint restores
     if ema is not None:
         targets["ema"] = ema
-    recipe = training_identity(cfg)
+    recipe = {**training_identity(cfg), "datasets_content": table.content}
     if cfg.resume and ckpt.exists():
         meta = load_checkpoint(ckpt, recipe, training_identity(), **targets)
         sampler.load_state_dict(meta["sampler"])
