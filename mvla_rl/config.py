@@ -231,7 +231,7 @@ class PolicyConfig:
             if unknown:
                 raise ValueError(f"unknown {f.name} config keys: {sorted(unknown)}")
             for key in ("cameras", "vae_channels", "unet_channels"):
-                if key in given:
+                if isinstance(given.get(key), list):
                     given[key] = tuple(given[key])
             kwargs[f.name] = sub_cls(**given)
         unknown = set(data) - {f.name for f in dataclasses.fields(cls)}

@@ -505,12 +505,21 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             meta = json.loads((directory / CONFIG_FILE).read_text())
         except json.JSONDecodeError as e:
             raise ValueError(f"{directory / CONFIG_FILE} is corrupt: {e}") from e
-        if meta.get("format") != FORMAT:
-            raise ValueError(f"{directory}: unknown checkpoint format {meta.get('format')!r}")
-        config = meta["config"]
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+            found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+            raise ValueError(
+                f"{directory / CONFIG_FILE}: unknown checkpoint format {found!r} (expected {FORMAT})"
+            )
+        config = meta.get("config")
+        if not isinstance(config, dict):
+            raise ValueError(f"{directory / CONFIG_FILE} has no 'config' object: the checkpoint is damaged")
         for section, values in (config_overrides or {}).items():
             config = {**config, section: {**config.get(section, {}), **values}}
-        policy = cls(PolicyConfig.from_dict(config), **kwargs)
+        try:
+            pcfg = PolicyConfig.from_dict(config)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{directory / CONFIG_FILE} holds an invalid policy config: {e}") from e
+        policy = cls(pcfg, **kwargs)
         try:
             missing, unexpected = load_model(policy, str(directory / WEIGHTS_FILE), strict=False)
         except (SafetensorError, OSError, RuntimeError) as e:

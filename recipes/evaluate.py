@@ -18,6 +18,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+import envs
 from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data.atomic import write_json
 from mvla_rl.evaluation.attention import save_attention_figure
@@ -39,11 +40,13 @@ def demo_seeds(policy_dir: Path) -> set[int]:
 
 @hydra.main(config_path="configs", config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    tasks = list(cfg.tasks) if not isinstance(cfg.tasks, str) else None
+    if not tasks:
+        raise SystemExit(f"tasks={cfg.tasks!r} must be a non-empty list: tasks=[ShellGameTouch,...]")
+    for task in tasks:  # every task checked before anything is evaluated or written
+        envs.max_steps(task)
     policy_dir = Path(cfg.policy)
     overrides = OmegaConf.to_container(cfg.overrides)
-    policy = MemoryVLAPolicy.from_pretrained(policy_dir, config_overrides=overrides, seed=cfg.seed)
-    policy.record_memory_attention(cfg.figure and policy.memory is not None)
-    out = Path(cfg.out_dir)
     ecfg = EvalConfig(
         episodes=cfg.episodes,
         num_envs=cfg.num_envs,
@@ -52,6 +55,9 @@ def main(cfg: DictConfig) -> None:
         ray_address=cfg.ray_address,
         video_episodes=cfg.video_episodes,
     )
+    policy = MemoryVLAPolicy.from_pretrained(policy_dir, config_overrides=overrides, seed=cfg.seed)
+    policy.record_memory_attention(cfg.figure and policy.memory is not None)
+    out = Path(cfg.out_dir)
     report = {
         "policy": str(policy_dir),
         "overrides": overrides,
@@ -59,7 +65,7 @@ def main(cfg: DictConfig) -> None:
         "tasks": {},
     }
     exclude = demo_seeds(policy_dir)
-    for task in cfg.tasks:
+    for task in tasks:
         r = evaluate_policy(policy, task, ecfg, exclude)
         report["tasks"][task] = {k: r[k] for k in ("success", "ci95", "episodes", "score", "seconds")}
         for i, ep in enumerate(e for e in r["results"] if e.frames is not None):

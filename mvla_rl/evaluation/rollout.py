@@ -24,6 +24,7 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from mvla_rl.data.demos import episode_seed
 from mvla_rl.policy import ATTENTION_KEY, MemoryVLAPolicy
+from mvla_rl.schema import check_types
 
 HELD_OUT_SEED = 1_000_003  # evaluation seeds: episode_seed(HELD_OUT_SEED, task, i), never a demo seed
 VALIDATION_SEED = 2_000_003  # validation (the best checkpoint, the execution): neither demo nor test seeds
@@ -39,6 +40,16 @@ class EvalConfig:
     seed: int = HELD_OUT_SEED
     video_episodes: int = 1  # episodes of scene 0 whose frames are kept for videos
     frames_per_batch: int = 0  # 0: num_envs * 16
+
+    def __post_init__(self) -> None:
+        check_types(self)
+        for name, low in {"episodes": 1, "num_envs": 1, "workers": 0, "video_episodes": 0}.items():
+            if getattr(self, name) < low:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= {low}")
+        if self.episodes % self.num_envs:
+            raise ValueError(f"episodes={self.episodes} must be a multiple of num_envs={self.num_envs}")
+        if self.backend not in ("processes", "ray"):
+            raise ValueError(f"unknown backend {self.backend!r}: use 'processes' or 'ray'")
 
 
 @dataclass
