@@ -18,7 +18,14 @@ collectors play a fixed set of held-out episodes), and then from the env's gener
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
 import threading
+import traceback
+from collections.abc import Callable
+from contextlib import contextmanager
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -214,15 +221,55 @@ class MvlaEnv(EnvBase):
         super().close(raise_if_closed=raise_if_closed)
 
 
+class _ReportingFactory:
+    """Builds a worker's env whose ``_step`` / ``_reset`` write their exception's traceback
+    to ``<error_dir>/<pid>.txt`` before raising: the parent reads it to say why."""
+
+    def __init__(self, create: Callable[[], EnvBase], error_dir: str):
+        self.create, self.error_dir = create, error_dir
+
+    def __call__(self) -> EnvBase:
+        env = self.create()
+        for name in ("_step", "_reset"):
+            setattr(env, name, self._reporting(getattr(env, name)))
+        return env
+
+    def _reporting(self, fn):
+        def call(*args, **kwargs):
+            try:
+                return fn(*args, **kwargs)
+            except Exception:
+                path = Path(self.error_dir) / f"{os.getpid()}.txt"
+                path.write_text(traceback.format_exc())
+                raise
+
+        return call
+
+
 class CheckedParallelEnv(ParallelEnv):
     """``ParallelEnv`` of ``MvlaEnv`` workers that checks actions in this process before
     sending them (a bad action is a ``ValueError`` here that says what is wrong, not a dead
-    worker) and, as its workers do, reports ``episode_seed`` -1 after a reset."""
+    worker), raises a worker's own exception message when a worker fails anyway (TorchRL
+    says only "worker N dead"), and, as its workers do, reports ``episode_seed`` -1 after a
+    reset."""
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        out = super()._reset(tensordict, **kwargs)
-        out.set(SEED_KEY, torch.full(self.batch_size, -1, dtype=torch.int64, device=self.device))
-        return out
+    def __init__(self, num_workers: int, create_env_fn: Callable[[], EnvBase], **kwargs):
+        self._error_dir = tempfile.mkdtemp(prefix="mvla-workers-")
+        super().__init__(num_workers, _ReportingFactory(create_env_fn, self._error_dir), **kwargs)
+
+    @contextmanager
+    def _worker_errors(self):
+        try:
+            yield
+        except RuntimeError as e:
+            reports = sorted(Path(self._error_dir).glob("*.txt"))
+            if not reports:
+                raise
+            self._failed = True
+            last = reports[0].read_text().strip().splitlines()
+            raise RuntimeError(
+                f"a worker env failed: {last[-1]}\n\nworker traceback:\n" + "\n".join(last)
+            ) from e
 
     def _checked(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action", None)
@@ -230,8 +277,25 @@ class CheckedParallelEnv(ParallelEnv):
             check_action(action.detach().cpu().numpy(), tuple(self.batch_size))
         return tensordict
 
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        with self._worker_errors():
+            out = super()._reset(tensordict, **kwargs)
+        out.set(SEED_KEY, torch.full(self.batch_size, -1, dtype=torch.int64, device=self.device))
+        return out
+
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return super()._step(self._checked(tensordict))
+        with self._worker_errors():
+            return super()._step(self._checked(tensordict))
 
     def step_and_maybe_reset(self, tensordict: TensorDictBase):
-        return super().step_and_maybe_reset(self._checked(tensordict))
+        with self._worker_errors():
+            return super().step_and_maybe_reset(self._checked(tensordict))
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        try:
+            super().close(raise_if_closed=raise_if_closed)
+        except RuntimeError:
+            if not getattr(self, "_failed", False):  # already reported with its reason
+                raise
+        finally:
+            shutil.rmtree(self._error_dir, ignore_errors=True)

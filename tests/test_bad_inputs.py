@@ -189,6 +189,26 @@ def test_a_non_finite_action_to_a_parallel_env_is_refused_in_this_process():
         env.close()
 
 
+class _StalledEnv(envs.MvlaEnv):
+    """An env whose step fails in the worker (a module-level class: spawned workers import it)."""
+
+    def _step(self, tensordict):
+        raise ZeroDivisionError("the belt motor stalled")
+
+
+def test_a_worker_failure_reaches_the_parent_with_its_message_and_close_does_not_raise_again():
+    import functools
+
+    from envs.torchrl_env import CheckedParallelEnv
+
+    create = functools.partial(_StalledEnv, "ShellGameTouch", image_size=32)
+    env = CheckedParallelEnv(2, create, mp_start_method="spawn")
+    td = env.reset()
+    with pytest.raises(RuntimeError, match="a worker env failed: ZeroDivisionError: the belt motor stalled"):
+        env.step(td.set("action", torch.zeros(2, 7)))
+    env.close()
+
+
 def _td(policy, b=2, texts=None):
     images = torch.randint(
         0, 256, (b, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(0)
@@ -408,18 +428,27 @@ def test_a_byte_flip_passes_the_size_check_when_checksums_are_skipped(dataset):
         DemoDataset(dataset)
 
 
-def test_a_resumed_collection_recollects_a_damaged_shard(tmp_path):
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    cfg = DemoConfig(
+        tasks=["ShellGameTouch"], episodes=3, image_size=32, out_dir=str(tmp_path_factory.mktemp("w"))
+    )
+    return DemoDataset(collect_demos(cfg, progress=False)).content_hash()
+
+
+@pytest.mark.parametrize("damage", ["truncated_frames", "no_meta_json", "no_manifest"])
+def test_a_resumed_collection_recollects_a_damaged_shard(tmp_path, uninterrupted, damage):
     """Silent before: the truncated shard was merged and the dataset differed."""
-    base = {"tasks": ["ShellGameTouch"], "episodes": 3, "image_size": 32}
-    whole = DemoDataset(collect_demos(DemoConfig(**base, out_dir=str(tmp_path / "whole")), progress=False))
-    cfg = DemoConfig(**base, out_dir=str(tmp_path / "resumed"))
+    cfg = DemoConfig(tasks=["ShellGameTouch"], episodes=3, image_size=32, out_dir=str(tmp_path / "resumed"))
     collect_demos(cfg, progress=False, limit=2)  # killed after two episodes
     shard = tmp_path / "resumed/episodes/ShellGameTouch/000001"
-    target = next(shard.rglob("image.memmap"))
-    with open(target, "r+b") as f:
-        f.truncate(target.stat().st_size - 64)
-    resumed = DemoDataset(collect_demos(cfg, progress=False))
-    assert resumed.content_hash() == whole.content_hash()
+    if damage == "truncated_frames":
+        target = next(shard.rglob("image.memmap"))
+        with open(target, "r+b") as f:
+            f.truncate(target.stat().st_size - 64)
+    else:
+        (shard / ("meta.json" if damage == "no_meta_json" else "manifest.json")).unlink()
+    assert DemoDataset(collect_demos(cfg, progress=False)).content_hash() == uninterrupted
 
 
 def test_a_resumed_run_refuses_a_changed_dataset(tmp_path):

@@ -119,6 +119,7 @@ class TrainConfig:
     out_dir: str = "runs/imitation"  # checkpoint.pt, logs, final/ and best/
     logger: str = "csv"  # csv | tensorboard | wandb
     progress: bool = True  # a tqdm progress bar
+    checksums: bool = True  # verify the datasets' checksums on open (false: their file sizes only)
 
     def __post_init__(self) -> None:
         if isinstance(self.augment, dict):
@@ -137,14 +138,14 @@ class TrainConfig:
 class FrameTable:
     """The training view of one or more demo datasets, held in memory (small at 64 px)."""
 
-    def __init__(self, paths: list[str]):
+    def __init__(self, paths: list[str], checksums: bool = True):
         if not paths:
             raise ValueError("no datasets given")
         parts, self.tasks, self.demo_seeds = [], [], set()
         self.content: list[str] = []  # each dataset's content hash (a resumed run checks them)
         offset = 0
         for path in paths:
-            ds = DemoDataset(path)
+            ds = DemoDataset(path, checksum=checksums)
             f = ds.frames
             part = {
                 "image": f["observation", "image"].contiguous().clone(),
@@ -262,6 +263,7 @@ _RESUMABLE = {
     "eval_every",
     "eval_episodes",
     "eval_envs",
+    "checksums",
 }
 
 
@@ -326,7 +328,7 @@ def train(cfg: TrainConfig) -> dict:
     if size > 1 and device.type == "cuda":
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
     torch.manual_seed(cfg.seed)  # the same initial weights on every rank
-    table = FrameTable(list(cfg.datasets))
+    table = FrameTable(list(cfg.datasets), cfg.checksums)
     policy = policy_for(table, cfg.policy, dict(cfg.overrides)).to(device)
     pcfg = policy.config
     if policy.imagination is not None and cfg.world_model:
