@@ -50,3 +50,23 @@ def obs(
     if policy is not None:
         td.update(policy.initial_state((b,)))
     return td
+
+
+def tiny_training(datasets: list, out_dir, **kw) -> dict:
+    """``TrainConfig`` keyword arguments of a short run of the tiny MemoryVLA on ``datasets``
+    (no augmentation, no progress bar); ``kw`` overrides any of them."""
+    sections = tiny_config().to_dict()
+    return {
+        "datasets": [str(d) for d in datasets],
+        "policy": "memoryvla",
+        "overrides": {k: sections[k] for k in ("vision", "perception", "cognition", "memory", "action")},
+        "batch": 2,
+        "window": 4,
+        "steps": 20,
+        "warmup": 2,
+        "checkpoint_every": 20,
+        "augment": {"enabled": False},
+        "out_dir": str(out_dir),
+        "progress": False,
+        **kw,
+    }

@@ -454,39 +454,23 @@ def test_a_resumed_collection_recollects_a_damaged_shard(tmp_path, uninterrupted
 def test_a_resumed_run_refuses_a_changed_dataset(tmp_path):
     """Silent before: the run went on with the new data mixed into the old run."""
     from mvla_rl.training.imitation import train
-    from tests.policy_utils import tiny_config
+    from tests.policy_utils import tiny_training
 
-    sections = tiny_config().to_dict()
     data = tmp_path / "d"
 
-    def cfg(steps):
-        c = TrainConfig(
-            datasets=[str(data)],
-            policy="memoryvla",
-            overrides={k: sections[k] for k in ("vision", "perception", "cognition", "memory", "action")},
-            batch=2,
-            window=4,
-            steps=steps,
-            warmup=1,
-            checkpoint_every=1,
-            out_dir=str(tmp_path / "run"),
-            progress=False,
-        )
-        c.augment.enabled = False
-        return c
+    def demos(seed: int) -> None:
+        cfg = DemoConfig(tasks=["ShellGameTouch"], episodes=2, image_size=32, seed=seed, out_dir=str(data))
+        collect_demos(cfg, progress=False)
 
-    collect_demos(
-        DemoConfig(tasks=["ShellGameTouch"], episodes=2, image_size=32, out_dir=str(data)), progress=False
-    )
-    train(cfg(2))
+    def run(steps: int) -> dict:
+        return train(TrainConfig(**tiny_training([data], tmp_path / "run", steps=steps, checkpoint_every=1)))
 
+    demos(0)
+    run(2)
     shutil.rmtree(data)  # the same path, other demos
-    collect_demos(
-        DemoConfig(tasks=["ShellGameTouch"], episodes=2, image_size=32, seed=9, out_dir=str(data)),
-        progress=False,
-    )
+    demos(9)
     with pytest.raises(ValueError, match="trained on other data.*resume=false"):
-        train(cfg(4))
+        run(4)
 
 
 # ---- a pinned episode through the wrappers ------------------------------------------------

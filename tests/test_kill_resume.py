@@ -87,28 +87,14 @@ def test_collection_killed_at_random_points_resumes_to_the_same_dataset(tmp_path
 @pytest.mark.slow
 def test_training_killed_at_random_points_resumes_to_the_same_weights(tmp_path):
     from mvla_rl.training.imitation import TrainConfig, train
-    from tests.policy_utils import tiny_config
+    from tests.policy_utils import tiny_training
 
     data = collect_demos(
         DemoConfig(tasks=["ShellGameTouch"], episodes=3, image_size=32, out_dir=str(tmp_path / "d")),
         progress=False,
     )
-    sections = tiny_config().to_dict()
-    kw = {
-        "datasets": [str(data)],
-        "policy": "memoryvla",
-        "overrides": {k: sections[k] for k in ("vision", "perception", "cognition", "memory", "action")},
-        "batch": 2,
-        "window": 4,
-        "steps": 200,
-        "warmup": 2,
-        "checkpoint_every": 1,
-        "augment": {"enabled": False},
-        "progress": False,
-    }
-    kills = _run_with_kills(
-        TRAIN, [json.dumps({**kw, "out_dir": str(tmp_path / "killed")})], seed=1, window=1.0
-    )
+    kw = tiny_training([data], tmp_path / "killed", steps=200, checkpoint_every=1)
+    kills = _run_with_kills(TRAIN, [json.dumps(kw)], seed=1, window=1.0)
     assert kills >= KILLS
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the killed runs: the same kernels, the same float results

@@ -55,23 +55,10 @@ def test_export_then_import_gives_back_actions_states_instructions_and_frames(de
 
 def test_a_policy_trains_twenty_steps_on_an_imported_dataset(demos, tmp_path):
     from mvla_rl.training.imitation import TrainConfig, train
-    from tests.policy_utils import tiny_config
+    from tests.policy_utils import tiny_training
 
     imported = import_lerobot(export_lerobot(demos, tmp_path / "lerobot"), tmp_path / "imported", task="mine")
-    sections = tiny_config().to_dict()
-    cfg = TrainConfig(
-        datasets=[str(imported)],
-        policy="memoryvla",
-        overrides={k: sections[k] for k in ("vision", "perception", "cognition", "memory", "action")},
-        batch=2,
-        window=4,
-        steps=20,
-        warmup=2,
-        checkpoint_every=20,
-        out_dir=str(tmp_path / "run"),
-        progress=False,
-    )
-    cfg.augment.enabled = False
+    cfg = TrainConfig(**tiny_training([imported], tmp_path / "run"))
     summary = train(cfg)
     assert summary["steps"] == 20 and summary["tasks"] == ["mine"]
     assert (tmp_path / "run/final/model.safetensors").exists()
