@@ -26,3 +26,22 @@ def test_the_quickstart_is_at_most_ten_lines_and_runs():
     printed = out.getvalue().strip()
     claimed = re.search(r"print\(.*\)\s*#\s*(\[[^\]]*\])", code).group(1)
     assert printed == claimed  # the memory bank was carried step to step
+
+
+def test_the_readme_tables_are_the_results_json_and_the_readme_stays_short():
+    from tools.readme_tables import render
+
+    text = README.read_text()
+    assert render(text) == text, (
+        "README's tables differ from results/*.json: run python tools/readme_tables.py"
+    )
+    assert "<!-- table:main -->\n| method |" in text  # the blocks are filled
+    assert len(text.splitlines()) <= 250
+
+
+def test_the_readme_names_only_files_and_recipes_that_exist():
+    root = README.parent
+    text = README.read_text()
+    for path in set(re.findall(r"(?:recipes|tools|docs|results)/[\w./-]+\.(?:py|md|json|png)", text)):
+        if "*" not in path:
+            assert (root / path).exists(), path

@@ -17,10 +17,10 @@ class ConvStem(nn.Module):
     Why: the linear patch embedding sees a small object differently at each place inside
     its patch, so two patches showing the same colour (a cue cube and its match) get
     unrelated tokens until training aligns them. Pooling local features makes the token
-    say *what* is in the patch wherever it sits: a from-scratch classifier on this ViT,
-    matching RememberColor3's cue colour, gets 62% held out from 500 layouts with it and
-    36% with the linear embedding, 92% and 43% from 1,000 (``recipes/diagnose_matching.py
-    net=vit_conv`` / ``net=vit_patch``; README).
+    say *what* is in the patch wherever it sits: a from-scratch classifier on this ViT
+    learns RememberColor3's colour match from fewer layouts with it than with the linear
+    embedding (``recipes/diagnose_matching.py net=vit_conv`` / ``net=vit_patch``;
+    docs/findings.md).
     """
 
     def __init__(self, patch_size: int, width: int, channels: int):

@@ -7,9 +7,9 @@ kornia's batched augmentations; off at evaluation (the policy never calls it).
 ``per="frame"`` (the default, the paper's "per-frame") draws the parameters for every
 frame on its own; ``per="clip"`` draws one set per training row and applies it to all
 the row's frames, as a camera that stays put between frames. On the suite's 32 px
-frames and a from-scratch encoder, MemoryVLA trained with either never learned to recall
-ShellGameTouch's cue, and without augmentation it did (README, "What kept the memory
-from being learned"): the benchmark's CPU preset trains with ``enabled=False``.
+frames and a from-scratch encoder, MemoryVLA trained with either does not learn to recall
+ShellGameTouch's cue, and without augmentation it does (docs/findings.md): the
+benchmark's CPU preset trains with ``enabled=False``.
 """
 
 from __future__ import annotations

@@ -301,8 +301,8 @@ def best_checkpoint(out_dir: str | Path) -> Path:
 def compile_for_training(policy: MemoryVLAPolicy) -> list[torch.nn.Module]:
     """``torch.compile`` the modules ``policy.loss`` calls that carry its compute: the
     encoder (vision towers, bottleneck, LM) and the DiT. The action expert itself has no
-    forward (its ``loss`` calls the DiT), so it is the DiT that is compiled. On this
-    project's 2-core CPU it does not pay: 154 s to compile, the step no faster (README)."""
+    forward (its ``loss`` calls the DiT), so it is the DiT that is compiled. On a 2-core CPU
+    it does not pay (the compile takes minutes and the step is no faster): off by default."""
     modules = [policy.encoder, policy.expert.model]
     for module in modules:
         module.compile()

@@ -1,11 +1,11 @@
 """Independent training jobs run side by side on one machine, the cores shared out.
 
 On 2 CPU cores a training step does not scale to both: two 1-thread steps at once run
-1.37x as many steps as one 2-thread step (``recipes/bench_train_step.py threads=1``, two
-at once; README), while 2 threads each at once are ruinous (OpenMP threads spinning on
-shared cores: 14x slower). So ``run_jobs`` gives each running job ``cores // running``
-threads and re-deals them whenever the count changes: a job left alone (the last of a
-table, or the only one) gets every core back at once, not at its next start.
+more steps than one 2-thread step, while 2 threads each at once are ruinous (OpenMP
+threads spinning on shared cores; docs/findings.md, "Cost"). So ``run_jobs`` gives each
+running job ``cores // running`` threads and re-deals them whenever the count changes: a
+job left alone (the last of a table, or the only one) gets every core back at once, not at
+its next start.
 
 A worker process gets its share when it starts and again on ``SIGUSR1`` (its handler runs
 ``torch.set_num_threads`` in the worker's main thread, between Python bytecodes, never
