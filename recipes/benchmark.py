@@ -137,6 +137,7 @@ def set_aside_if_stale(out: Path, recipe: dict, steps: int, rerun: bool = False)
     try:
         meta = torch.load(ckpt, map_location="cpu", weights_only=False, mmap=True)
         stored, step = with_defaults(meta.get("recipe"), training_identity()), meta.get("step", 0)
+        stored.pop("datasets_content", None)  # the data's identity: train() itself checks it on resume
     except Exception as e:  # a damaged checkpoint is not resumable either
         stored, step = f"unreadable ({e})", 0
     if stored != recipe:

@@ -52,5 +52,5 @@ def test_a_policy_with_the_conv_stem_acts_and_round_trips(tmp_path):
 
 
 def test_an_unknown_stem_is_a_clear_error():
-    with pytest.raises(ValueError, match="unknown vision stem 'pixel'"):
+    with pytest.raises(TypeError, match="vision.stem='pixel' must be one of 'patch', 'conv'"):
         MemoryVLAPolicy(tiny_config(vision={"stem": "pixel"}))
