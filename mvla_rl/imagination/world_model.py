@@ -41,6 +41,7 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from torch import Tensor, nn
 
 from mvla_rl.encoders.tokenizer import PAD, ByteTokenizer
+from mvla_rl.schema import check_types
 
 if TYPE_CHECKING:  # diffusers' model packages import every model they hold (seconds): loaded when built
     from diffusers import AutoencoderKL, UNetSpatioTemporalConditionModel
@@ -61,6 +62,7 @@ class WorldModelConfig:
     pretrained: str | None = None  # a local SVD directory (unet/, vae/): its weights and sizes
 
     def __post_init__(self):
+        check_types(self)
         if self.change_threshold <= 0:
             raise ValueError(f"change_threshold must be > 0, got {self.change_threshold}")
 

@@ -37,6 +37,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.objectives import LossModule
 
 from mvla_rl.action.dit import KeysValues
+from mvla_rl.schema import check_types
 
 CHAIN_KEY = "dppo"
 TOKENS_KEY = "dppo_tokens"
@@ -57,6 +58,7 @@ class DPPOConfig:
     lmbda: float = 0.95
 
     def __post_init__(self):
+        check_types(self)
         if self.log_ratio not in LOG_RATIOS:
             raise ValueError(f"dppo.log_ratio must be one of {LOG_RATIOS}, got {self.log_ratio!r}")
 

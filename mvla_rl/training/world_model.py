@@ -35,6 +35,7 @@ from mvla_rl.data.sampling import history_indices
 from mvla_rl.evaluation.video import write_png
 from mvla_rl.imagination.metrics import flow_epe, future_clips, mse, psnr_of_mse, ssim
 from mvla_rl.imagination.world_model import LatentVideoWorldModel, WorldModelConfig
+from mvla_rl.schema import check_types
 from mvla_rl.training import distributed
 from mvla_rl.training.checkpoint import load_checkpoint, make_logger, save_checkpoint
 from mvla_rl.training.optim import adamw
@@ -58,6 +59,16 @@ class WorldModelTrainConfig:
     progress: bool = True
     logger: str = "csv"  # csv | tensorboard
     out_dir: str = "runs/world_model"
+
+    def __post_init__(self) -> None:
+        if isinstance(self.model, dict):
+            self.model = WorldModelConfig(**self.model)
+        check_types(self)
+        for name, low in {"stride": 1, "steps": 0, "vae_steps": 0, "batch": 1, "held_out_every": 1}.items():
+            if getattr(self, name) < low:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= {low}")
+        if self.lr <= 0:
+            raise ValueError(f"lr={self.lr} must be > 0")
 
 
 _RESUMABLE = {
