@@ -43,10 +43,10 @@ bench: setup
 	$(BIN)/python recipes/bench_env_speed.py
 	$(BIN)/python recipes/bench_policy_speed.py
 
-# The temporal benchmark (CPU preset): results/benchmark_main.{json,md,png}, then the ablations
+# The temporal benchmark (CPU preset), published into results/: the main table, then the ablations
 benchmark: setup
-	$(BIN)/python recipes/benchmark.py table=main
-	$(BIN)/python recipes/benchmark.py table=ablations
+	$(BIN)/python recipes/benchmark.py table=main publish=true
+	$(BIN)/python recipes/benchmark.py table=ablations publish=true
 
 clean:
 	rm -rf $(VENV) data videos outputs runs

@@ -1,14 +1,18 @@
 """The temporal benchmark: train every method on the same demos with the same budget,
 evaluate on held-out seeds, write results JSON, a markdown table and a bar chart.
 
-    python recipes/benchmark.py                       # CPU preset, main table
+    python recipes/benchmark.py                       # CPU preset, main table, into outputs/benchmark/
+    python recipes/benchmark.py publish=true          # the same, and copy the table into results/
     python recipes/benchmark.py table=ablations       # the memory / imagination ablations
     python recipes/benchmark.py preset=gpu            # the larger GPU preset
     python recipes/benchmark.py only=[reactive,memoryvla]   # (re)train just these rows, keep the rest
     python recipes/benchmark.py only=[framestack4] rerun=true   # train a kept row again (new code)
 
-Resumable: a method already in the results file (for this preset, trained with the same
-recipe) is kept, and training inside a method resumes from its checkpoint. Each method is trained
+The table's JSON, markdown and chart go to ``results_dir`` (``outputs/benchmark`` by
+default, untracked); ``publish=true`` also copies them into ``results/``, the record
+README's tables are generated from (``tools/readme_tables.py``). Resumable: a method
+already in ``results_dir``'s file (for this preset, trained with the same recipe) is kept,
+and training inside a method resumes from its checkpoint. Each method is trained
 jointly on all the preset's tasks (one policy per method). MemoryVLA++ methods first adapt
 the world model on the same demos (once per table, ``<runs>/<table>/world_model``; the
 preset's ``world_model`` settings), then train with it frozen. A table with ``demos_of:
@@ -28,6 +32,7 @@ alone.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -37,7 +42,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from mvla_rl.data import DemoConfig, DemoDataset, collect_demos
-from mvla_rl.data.atomic import write_json
+from mvla_rl.data.atomic import tmp_path, write_json
 from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
 from mvla_rl.imagination.world_model import WorldModelConfig
 from mvla_rl.training.augment import AugmentConfig
@@ -45,6 +50,22 @@ from mvla_rl.training.checkpoint import with_defaults
 from mvla_rl.training.imitation import TrainConfig, train, training_identity
 from mvla_rl.training.jobs import Job, run_jobs
 from mvla_rl.training.world_model import WorldModelTrainConfig, adapt_world_model
+
+RECORD = Path(__file__).resolve().parents[1] / "results"  # the tables README is made from
+
+
+def publish(files: list[Path], record: Path) -> list[Path]:
+    """Copy a run's table files into the record directory (each atomically); returns the copies."""
+    record.mkdir(parents=True, exist_ok=True)
+    out = []
+    for f in files:
+        target = record / f.name
+        if f.resolve() != target.resolve():
+            tmp = tmp_path(target)
+            shutil.copyfile(f, tmp)
+            os.replace(tmp, target)
+        out.append(target)
+    return out
 
 
 def commit() -> str:
@@ -500,7 +521,10 @@ def main(cfg: DictConfig) -> None:
     Path(out_json.with_suffix(".md")).write_text(table_md)
     bar_chart(results, tasks, out_json.with_suffix(".png"))
     print(table_md)
-    print(f"wrote {out_json}, {out_json.with_suffix('.md')}, {out_json.with_suffix('.png')}")
+    written = [out_json.with_suffix(s) for s in (".json", ".md", ".png")]
+    print(f"wrote {', '.join(map(str, written))}")
+    if cfg.publish:
+        print(f"published {', '.join(map(str, publish(written, RECORD)))}")
 
 
 if __name__ == "__main__":

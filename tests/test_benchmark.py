@@ -216,3 +216,26 @@ def test_markdown_names_the_tested_checkpoint_and_execution_and_marks_a_row_test
         {"methods": {"new": row({"candidates": [{}], "episodes": 0, "validation": [], "chosen": {}})}}, ["A"]
     )
     assert as_trained.startswith("| method | A | average | train min |\n") and "§" not in as_trained
+
+
+def test_a_run_writes_outside_the_record_and_publish_copies_its_table_there(tmp_path):
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(ROOT / "recipes/configs/benchmark.yaml")
+    assert cfg.results_dir == "outputs/benchmark" and cfg.publish is False  # never the record by default
+    assert benchmark.RECORD == ROOT / "results"
+    run = tmp_path / "outputs"
+    run.mkdir()
+    files = []
+    for suffix, data in ((".json", b"{}"), (".md", b"| t |"), (".png", b"\x89PNG")):
+        files.append(run / f"benchmark_x{suffix}")
+        files[-1].write_bytes(data)
+    record = tmp_path / "results"
+    published = benchmark.publish(files, record)
+    assert [p.name for p in published] == ["benchmark_x.json", "benchmark_x.md", "benchmark_x.png"]
+    assert [p.read_bytes() for p in published] == [f.read_bytes() for f in files]
+    assert sorted(p.name for p in record.iterdir()) == [
+        "benchmark_x.json",
+        "benchmark_x.md",
+        "benchmark_x.png",
+    ]

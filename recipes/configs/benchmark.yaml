@@ -7,7 +7,8 @@ defaults:
 preset: cpu
 table: main
 runs_dir: runs/benchmark
-results_dir: results
+results_dir: outputs/benchmark   # where this run writes its table (JSON, MD, PNG); the record is results/
+publish: false               # also copy the table into results/ (the record README's tables are made from)
 progress: false
 only: null                   # a list of method names: run just those rows (the others are kept as they are)
 rerun: false                 # with only: train those rows again even where the results file has them
