@@ -219,6 +219,7 @@ def import_lerobot(
         )
         td.set("language_instruction", NonTensorStack.from_list([tasks[int(i)] for i in rows["task_index"]]))
         parts.append(td)
+    _DECODED.clear()  # the last v3 video file's frames: not kept past the import
     frames = torch.cat(parts)
     name = task or source.name
     write_memmap(frames, out / "frames")
