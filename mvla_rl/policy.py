@@ -476,9 +476,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
     def save_pretrained(self, directory: str | Path) -> Path:
         """config.json + model.safetensors + action_stats.json, written atomically."""
         directory = Path(directory)
-        remove_stale(directory)  # what killed writers left behind
+        remove_stale(directory)  # what killed writers (and an earlier try) left behind
         tmp = tmp_path(directory)
-        shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
         (tmp / CONFIG_FILE).write_text(
             json.dumps({"format": FORMAT, "config": self.config.to_dict()}, indent=1)

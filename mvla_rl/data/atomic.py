@@ -85,8 +85,6 @@ def write_memmap(td: TensorDictBase, path: Path) -> None:
     path = Path(path)
     remove_stale(path)
     tmp = tmp_path(path)
-    if tmp.exists():
-        shutil.rmtree(tmp)
     td.memmap_(prefix=tmp)
     manifest = directory_manifest(tmp)
     (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True))
@@ -96,8 +94,9 @@ def write_memmap(td: TensorDictBase, path: Path) -> None:
 
 
 def remove_stale(path: Path) -> int:
-    """Remove ``path``'s temporary siblings (``<name>.tmp-<pid>``) whose writer is no longer
-    running; returns the count."""
+    """Remove ``path``'s temporary siblings (``<name>.tmp-<pid>``) but those of other live
+    processes (a killed writer's, and this process's own from an earlier try); returns the
+    count."""
     path = Path(path)
     stale = 0
     for p in path.parent.glob(f"{path.name}{TMP_MARK}*"):
@@ -111,11 +110,11 @@ def remove_stale(path: Path) -> int:
 
 def _alive(pid: int) -> bool:
     try:
-        os.kill(pid, 0)
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists
     except ProcessLookupError:
         return False
-    except PermissionError:
-        return True
+    except PermissionError:  # it exists, another user's
+        pass
     return True
 
 

@@ -109,7 +109,7 @@ def make_logger(kind: str, out: Path, name: str, start: int = 0):
     if kind == "csv":
         for path in (Path(out) / name / "scalars").glob("*.csv"):
             rows = [r for r in path.read_text().splitlines() if r and int(float(r.split(",")[0])) < start]
-            tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+            tmp = tmp_path(path)
             tmp.write_text("".join(f"{r}\n" for r in rows))
             os.replace(tmp, path)
     if kind == "tensorboard":  # TorchRL's, with the steps from ``start`` on purged
