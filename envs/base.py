@@ -64,6 +64,11 @@ class Task:
         return Layout(cls.fields)
 
     @classmethod
+    def instructions(cls) -> tuple[str, ...]:
+        """Every instruction ``reset`` can return (a tokeniser's corpus)."""
+        return tuple(cls.INSTRUCTIONS)  # type: ignore[attr-defined]
+
+    @classmethod
     def objects_xml(cls) -> str:
         raise NotImplementedError
 

@@ -38,6 +38,7 @@ from mvla_rl.action import ActionNormalizer, ChunkExecutor, DiffusionActionExper
 from mvla_rl.config import PolicyConfig
 from mvla_rl.data.atomic import remove_stale, tmp_path
 from mvla_rl.encoders import VisionLanguageCognition
+from mvla_rl.encoders.tokenizer import BPETokenizer, PromptTokenizer
 from mvla_rl.imagination.cache import FEATURES_KEY, FRAMES_KEY
 from mvla_rl.imagination.module import LatentImagination
 from mvla_rl.memory import PerceptualCognitiveMemory
@@ -45,7 +46,10 @@ from mvla_rl.memory import PerceptualCognitiveMemory
 CHUNK_KEY = ("vla_action", "chunk")
 ATTENTION_KEY = ("vla_features", "memory_attention")  # {stream: [*B, L], stream_time, stream_valid}
 CONFIG_FILE, WEIGHTS_FILE, STATS_FILE = "config.json", "model.safetensors", "action_stats.json"
-FORMAT = "mvla-policy/1"
+TOKENIZER_FILE = "tokenizer.json"  # the built-in LM's BPE tokeniser (tokenizers' JSON)
+FORMAT = "mvla-policy/2"
+# format 1: the byte tokeniser and the visual-first LM, before those became switches
+_FORMAT1_COGNITION = {"tokenizer": "bytes", "vocab_size": 259, "layout": "visual_first"}
 STATE_FIX = (
     "append the policy's transforms to the env (TransformedEnv(env, Compose(*policy.env_transforms()))), "
     "or pass auto_register_policy_transforms=True to the Collector, so that the env carries the state; "
@@ -87,10 +91,16 @@ class MemoryVLAPolicy(TensorDictModuleBase):
     # get_primers_from_module asks the policy, not its parts: one primer for the whole state
     _owns_tensordict_primers = True
 
-    def __init__(self, config: PolicyConfig, seed: int | None = None, record_attention: bool = False):
+    def __init__(
+        self,
+        config: PolicyConfig,
+        seed: int | None = None,
+        record_attention: bool = False,
+        tokenizer: PromptTokenizer | None = None,
+    ):
         super().__init__()
         self.config = config
-        self.encoder = VisionLanguageCognition(config)
+        self.encoder = VisionLanguageCognition(config, tokenizer)
         history = config.vision.history
         if history < 1:
             raise ValueError(f"vision.history must be >= 1, got {history}")
@@ -474,7 +484,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
 
     # ---- checkpoints -------------------------------------------------------------------
     def save_pretrained(self, directory: str | Path) -> Path:
-        """config.json + model.safetensors + action_stats.json, written atomically."""
+        """config.json + model.safetensors + action_stats.json (+ tokenizer.json for the
+        built-in LM's BPE), written atomically."""
         directory = Path(directory)
         remove_stale(directory)  # what killed writers (and an earlier try) left behind
         tmp = tmp_path(directory)
@@ -485,6 +496,9 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         stats = {"low": self.normalizer.low.tolist(), "high": self.normalizer.high.tolist()}
         (tmp / STATS_FILE).write_text(json.dumps(stats, indent=1))
         save_model(self, str(tmp / WEIGHTS_FILE))
+        tokenizer = getattr(self.encoder.cognition, "tokenizer", None)
+        if isinstance(tokenizer, BPETokenizer):
+            (tmp / TOKENIZER_FILE).write_text(tokenizer.to_str())
         if directory.exists():
             shutil.rmtree(directory)
         os.rename(tmp, directory)
@@ -504,6 +518,17 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             meta = json.loads((directory / CONFIG_FILE).read_text())
         except json.JSONDecodeError as e:
             raise ValueError(f"{directory / CONFIG_FILE} is corrupt: {e}") from e
+        if (
+            isinstance(meta, dict)
+            and meta.get("format") == "mvla-policy/1"
+            and isinstance(meta.get("config"), dict)
+        ):
+            cognition = dict(meta["config"].get("cognition", {}))
+            cognition["max_prompt_tokens"] = cognition.pop("max_prompt_bytes", 128)
+            meta = {
+                "format": FORMAT,
+                "config": {**meta["config"], "cognition": {**_FORMAT1_COGNITION, **cognition}},
+            }
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
             found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
             raise ValueError(
@@ -518,6 +543,14 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             pcfg = PolicyConfig.from_dict(config)
         except (TypeError, ValueError) as e:
             raise ValueError(f"{directory / CONFIG_FILE} holds an invalid policy config: {e}") from e
+        if pcfg.cognition.tokenizer == "bpe" and not pcfg.cognition.lm_path:
+            if not (directory / TOKENIZER_FILE).exists():
+                raise FileNotFoundError(
+                    f"{directory} is not a policy checkpoint: {TOKENIZER_FILE} (its LM's tokeniser) is missing"
+                )
+            kwargs["tokenizer"] = BPETokenizer.from_str(
+                (directory / TOKENIZER_FILE).read_text(), pcfg.cognition.max_prompt_tokens
+            )
         policy = cls(pcfg, **kwargs)
         try:
             missing, unexpected = load_model(policy, str(directory / WEIGHTS_FILE), strict=False)

@@ -19,7 +19,7 @@ def tiny_config(with_memory: bool = True, **sections) -> PolicyConfig:
             "heads": 2,
         },
         "perception": {"hidden": 16, "se_reduction": 4, "width": 16},
-        "cognition": {"width": 32, "depth": 1, "heads": 2, "max_prompt_bytes": 128, "visual_tokens": 4},
+        "cognition": {"width": 32, "depth": 1, "heads": 2, "max_prompt_tokens": 128, "visual_tokens": 4},
         "memory": {"length": 4, "heads": 2, "enabled": with_memory},
         "action": {"width": 32, "depth": 1, "heads": 2, "chunk": 4, "inference_steps": 3},
         "proprio": {"enabled": False},  # images only; tests that feed a state turn it on

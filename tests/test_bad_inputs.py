@@ -246,9 +246,9 @@ def test_bad_policy_inputs_are_named():
 
 def test_an_instruction_longer_than_the_lm_raises_instead_of_being_cut():
     policy = tiny_policy()
-    long = "touch the cup " + "and then the other cup " * 6
+    long = "touch the cup " + "and then the other cup " * 25
     a, b = long + "on the left", long + "on the right"  # differ only past the LM's length
-    with pytest.raises(ValueError, match=r"more than the LM's 128 \(cognition.max_prompt_bytes\)"):
+    with pytest.raises(ValueError, match=r"more than the model's 128 \(cognition.max_prompt_tokens\)"):
         policy(_td(policy, texts=[a, b]))
 
 
@@ -281,6 +281,7 @@ def _broken(tmp_path, checkpoint, config_text=None, weights=None) -> Path:
     )
     data = (checkpoint / "model.safetensors").read_bytes()
     (bad / "model.safetensors").write_bytes(weights(data) if weights else data)
+    (bad / "tokenizer.json").write_text((checkpoint / "tokenizer.json").read_text())
     return bad
 
 

@@ -173,6 +173,9 @@ def test_save_and_load_give_the_same_policy_and_bad_checkpoints_are_clear_errors
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "config.json").write_text(json.dumps(meta))
     (tmp_path / "bad" / "model.safetensors").write_bytes((path / "model.safetensors").read_bytes())
+    with pytest.raises(FileNotFoundError, match="tokenizer.json .its LM's tokeniser. is missing"):
+        MemoryVLAPolicy.from_pretrained(tmp_path / "bad")
+    (tmp_path / "bad" / "tokenizer.json").write_text((path / "tokenizer.json").read_text())
     with pytest.raises(ValueError, match="does not match its config"):
         MemoryVLAPolicy.from_pretrained(tmp_path / "bad")
     data = (path / "model.safetensors").read_bytes()

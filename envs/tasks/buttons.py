@@ -7,6 +7,7 @@ press, +10 when all three are right; a wrong press ends the episode.
 
 from __future__ import annotations
 
+import itertools
 from typing import ClassVar
 
 import numpy as np
@@ -52,6 +53,10 @@ class PushButtonsInOrder(Task):
             f'rgba="0.2 0.2 0.2 1" contype="0" conaffinity="0"/></body>'
             for c in cls.COLORS
         )
+
+    @classmethod
+    def instructions(cls) -> tuple[str, ...]:
+        return tuple(t.format(*order) for t in cls.TEMPLATES for order in itertools.permutations(cls.COLORS))
 
     def bind(self, model) -> None:
         self.buttons = [mocap_id(model, f"button_{c}") for c in self.COLORS]

@@ -42,6 +42,10 @@ class PickPlace(Task):
     )
 
     @classmethod
+    def instructions(cls) -> tuple[str, ...]:
+        return tuple(t.format(c) for t in cls.TEMPLATES for c in cls.COLORS)
+
+    @classmethod
     def objects_xml(cls) -> str:
         cubes = "".join(
             f'<body name="obj_{c}" pos="{2 + i} 2 {HALF}"><freejoint/>'

@@ -68,12 +68,17 @@ def tmp_path(path: Path) -> Path:
 
 def write_json(path: Path, data: Any) -> None:
     """Write JSON so that ``path`` holds either the old or the whole new content."""
+    write_text(path, json.dumps(data, indent=1, sort_keys=True))
+
+
+def write_text(path: Path, text: str) -> None:
+    """Write ``text`` so that ``path`` holds either the old or the whole new content."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale(path)
     tmp = tmp_path(path)
     with open(tmp, "w") as f:
-        json.dump(data, f, indent=1, sort_keys=True)
+        f.write(text)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)

@@ -12,6 +12,7 @@ from mvla_rl.config import PolicyConfig
 from mvla_rl.encoders.cognitive import BuiltinCognition
 from mvla_rl.encoders.hf import HFCognition, HFVision
 from mvla_rl.encoders.perceptual import SEBottleneck
+from mvla_rl.encoders.tokenizer import PromptTokenizer, make_tokenizer
 from mvla_rl.encoders.vit import PatchViT
 
 
@@ -23,7 +24,8 @@ class VisionLanguageCognition(nn.Module):
     [projected visual tokens of every view; "What action should the robot take to ...?"].
     """
 
-    def __init__(self, cfg: PolicyConfig):
+    def __init__(self, cfg: PolicyConfig, tokenizer: PromptTokenizer | None = None):
+        """``tokenizer``: the built-in LM's (a checkpoint's own); default from ``cfg``."""
         super().__init__()
         v, pc, cc = cfg.vision, cfg.perception, cfg.cognition
 
@@ -43,7 +45,10 @@ class VisionLanguageCognition(nn.Module):
         if cc.lm_path:
             self.cognition = HFCognition(cc.lm_path, raw)
         else:
-            self.cognition = BuiltinCognition(raw, cc.width, cc.depth, cc.heads, cc.max_prompt_bytes, visual)
+            tokenizer = tokenizer or make_tokenizer(cc.tokenizer, cc.max_prompt_tokens)
+            self.cognition = BuiltinCognition(
+                raw, cc.width, cc.depth, cc.heads, tokenizer, cc.vocab_size, visual, cc.layout
+            )
         self.prompt = cc.prompt
         self.tokens_per_view = self.grid * self.grid
         self.perceptual_width = pc.width

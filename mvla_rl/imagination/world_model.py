@@ -40,7 +40,7 @@ import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
 from torch import Tensor, nn
 
-from mvla_rl.encoders.tokenizer import PAD, ByteTokenizer
+from mvla_rl.encoders.tokenizer import ByteTokenizer
 from mvla_rl.schema import check_types
 
 if TYPE_CHECKING:  # diffusers' model packages import every model they hold (seconds): loaded when built
@@ -124,7 +124,7 @@ class LatentVideoWorldModel(nn.Module):
         self._clip_decoder = "num_frames" in inspect.signature(self.vae.decode).parameters
         self.cfg = cfg
         self.latent_size = cfg.image_size // 2 ** (len(cfg.vae_channels) - 1)
-        self.tokenizer = ByteTokenizer(cfg.max_prompt_bytes)
+        self.tokenizer = ByteTokenizer(cfg.max_prompt_bytes, field="max_prompt_bytes")
         self.text = nn.Embedding(self.tokenizer.vocab_size, cfg.text_width)
         schedule = {
             "num_train_timesteps": cfg.train_steps,
@@ -195,7 +195,7 @@ class LatentVideoWorldModel(nn.Module):
     def context(self, instructions: list[str]) -> Tensor:
         ids, _ = self.tokenizer.encode(instructions)
         ids = ids.to(self.text.weight.device)
-        keep = (ids != PAD).float()[..., None]
+        keep = (ids != self.tokenizer.pad).float()[..., None]
         return ((self.text(ids) * keep).sum(1) / keep.sum(1)).unsqueeze(1)  # [B, 1, text_width]
 
     def condition(self, frames: Tensor) -> Tensor:
