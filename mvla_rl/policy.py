@@ -546,7 +546,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         if pcfg.cognition.tokenizer == "bpe" and not pcfg.cognition.lm_path:
             if not (directory / TOKENIZER_FILE).exists():
                 raise FileNotFoundError(
-                    f"{directory} is not a policy checkpoint: {TOKENIZER_FILE} (its LM's tokeniser) is missing"
+                    f"{directory} is not a policy checkpoint: {TOKENIZER_FILE} (its LM's tokeniser) "
+                    "is missing"
                 )
             kwargs["tokenizer"] = BPETokenizer.from_str(
                 (directory / TOKENIZER_FILE).read_text(), pcfg.cognition.max_prompt_tokens
