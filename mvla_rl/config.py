@@ -162,6 +162,9 @@ class ActionConfig:
     # token: the condition is only the prepended token (the paper); adaln: it also scales
     # and shifts every block's LayerNorms (DiT's adaLN), a stronger path for the condition
     conditioning: Literal["token", "adaln"] = "token"
+    # inference's denoising step (no gradients, eval mode): eager, or a graph compiled per
+    # input shape (action.compiled): torchscript (a second to trace) or inductor (tens of seconds)
+    denoiser: Literal["eager", "torchscript", "inductor"] = "torchscript"
 
 
 @dataclass

@@ -11,6 +11,7 @@ import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
 from torch import Tensor, nn
 
+from mvla_rl.action.compiled import CompiledDenoiser
 from mvla_rl.action.dit import DiT, KeysValues
 from mvla_rl.config import ActionConfig
 
@@ -34,6 +35,7 @@ class DiffusionActionExpert(nn.Module):
             perceptual_width,
             cfg.conditioning,
         )
+        self.denoise = CompiledDenoiser(self.model, cfg.denoiser)  # model.denoise, compiled in inference
         self.null_cognitive = nn.Parameter(torch.randn(cognitive_width) * 0.02)  # CFG's unconditional token
         schedule = {
             "num_train_timesteps": cfg.train_steps,
@@ -87,10 +89,10 @@ class DiffusionActionExpert(nn.Module):
         at scale <= 1. ``kv``: ``model.perceptual_kv(perceptual)``, the same for every step
         of a chain."""
         if scale <= 1.0:
-            return self.model.denoise(noisy, tau, cognitive, kv)
+            return self.denoise(noisy, tau, cognitive, kv)
         null = self.null_cognitive.expand_as(cognitive)
         pairs = torch.stack([cognitive, null], 1).flatten(0, 1)  # row b's pair at rows 2b, 2b + 1
-        eps = self.model.denoise(noisy.repeat_interleave(2, 0), tau.repeat_interleave(2), pairs, kv)
+        eps = self.denoise(noisy.repeat_interleave(2, 0), tau.repeat_interleave(2), pairs, kv)
         cond, uncond = eps.view(-1, 2, *eps.shape[1:]).unbind(1)
         return uncond + scale * (cond - uncond)
 

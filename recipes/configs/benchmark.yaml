@@ -118,6 +118,18 @@ presets:
           # half the steps: this task's frames in the joint main table (80k), the other task's rows left out
           memoryvla_1250: {policy: memoryvla, steps: 1250, eval_every: 625}
           memoryvla_1250_seed1: {policy: memoryvla, steps: 1250, eval_every: 625, seed: 1}
+      cost:                  # the training-cost switches' learning, ShellGameTouch alone (table shell's demos)
+        tasks: [ShellGameTouch]
+        demos_of: shell
+        methods:
+          memoryvla: {policy: memoryvla}   # the prompt-first LM with the BPE tokeniser (the defaults)
+          memoryvla_seed1: {policy: memoryvla, seed: 1}
+          # the LM as before: the paper's visual-first order on byte tokens, every frame its own pass
+          memoryvla_visual_first: {policy: memoryvla, overrides: {cognition: {layout: visual_first, tokenizer: bytes}}}
+          memoryvla_visual_first_seed1: {policy: memoryvla, seed: 1, overrides: {cognition: {layout: visual_first, tokenizer: bytes}}}
+          # one diffusion draw per frame, not four: the DiT is most of a step once the LM is cheap
+          memoryvla_repeat1: {policy: memoryvla, overrides: {action: {repeat: 1}}}
+          memoryvla_repeat1_seed1: {policy: memoryvla, seed: 1, overrides: {action: {repeat: 1}}}
       ablations_shell:       # the memory ablations where the memory is learned: ShellGameTouch alone,
         tasks: [ShellGameTouch]   # on table shell's demos (rows of the same recipe there are kept, not rerun)
         demos_of: shell
