@@ -92,6 +92,13 @@ class MemoryConfig:
     # content similarity (a current cube attends to the stored cube of its colour). The
     # paper's projections are separate; a lookup by position (the shell game's) needs none
     shared_qk: bool = False
+    # random (the paper) | query: the key projection starts as a copy of the query one and
+    # is trained apart, so a current token starts by attending to the stored tokens most like it
+    key_init: Literal["random", "query"] = "random"
+    qk_norm: bool = False  # cosine attention scores times a learnable per-head temperature (QK-norm)
+    # the fusion gate's initial bias: sigmoid(gate_bias) is the retrieved tokens' initial share
+    # (0: half, the paper's; > 0 toward the memory, < 0 toward the current frame)
+    gate_bias: float = 0.0
 
 
 @dataclass

@@ -66,6 +66,7 @@ def test_a_weight_change_rebuilds_the_graph_and_training_runs_eager():
         kv = dit.perceptual_kv(p)
         before = denoiser(noisy, tau, c, kv)
         dit.out.weight.mul_(2.0)  # as an optimiser step does, in place
+        kv = dit.perceptual_kv(p)  # the next chain
         after = denoiser(noisy, tau, c, kv)
     torch.testing.assert_close(after, dit.denoise(noisy, tau, c, kv), rtol=1e-4, atol=1e-4)
     assert not torch.allclose(before, after)

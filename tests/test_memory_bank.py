@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import copy
+import math
 
+import pytest
 import torch
 from tensordict import TensorDict
 
@@ -205,3 +207,56 @@ def test_backprop_writes_lets_a_later_loss_reach_the_recalled_frame():
         first_frame = p.grad[0, 0].abs().sum()
         assert (first_frame > 0) == backprop
         assert p.grad[0, 1].abs().sum() > 0
+
+
+def test_query_initialised_keys_start_as_a_content_lookup_and_then_learn_apart():
+    stored = torch.randn(256, 12, 16, generator=torch.Generator().manual_seed(2))
+    current = stored[:, :4] + 0.1 * torch.randn(256, 4, 16, generator=torch.Generator().manual_seed(3))
+    hits = {}
+    for init in ("query", "random"):
+        torch.manual_seed(1)
+        layer = RetrievalLayer(16, heads=4, key_init=init).eval()
+        _, weights = layer(current, stored, stored, None, need_weights=True)
+        hits[init] = float((weights.argmax(-1) == torch.arange(4)).float().mean())
+    assert hits["query"] > 0.8 and hits["random"] < 0.3, hits  # chance: 1 in 12
+    torch.manual_seed(1)
+    layer = RetrievalLayer(16, heads=4, key_init="query")
+    w = layer.attn.in_proj_weight
+    torch.testing.assert_close(w[16:32], w[:16])
+    layer(current[:2], stored[:2], stored[:2], None)[0].square().sum().backward()
+    assert not torch.allclose(w.grad[16:32], w.grad[:16])  # separate parameters: untied after init
+    with pytest.raises(ValueError, match="unknown memory.key_init 'copy'"):
+        RetrievalLayer(16, heads=4, key_init="copy")
+
+
+def test_qk_norm_bounds_the_scores_by_the_learnable_temperature():
+    torch.manual_seed(0)
+    layer = RetrievalLayer(16, heads=4, qk_norm=True).eval()
+    assert torch.allclose(layer.log_temperature.exp(), torch.full((4, 1, 1), 2.0))  # sqrt(16 / 4)
+    q, k = 100 * torch.randn(2, 3, 16), 100 * torch.randn(2, 7, 16)  # large inputs: bounded scores anyway
+    _, weights = layer(q, k, k, None, need_weights=True)
+    ratio = weights.amax(-1) / weights.amin(-1)
+    assert float(ratio.max()) <= math.exp(2 * 2.0) + 1e-3  # cosine in [-1, 1] times 2, per head
+    fast, _ = layer(q, k, k, None)  # the fused kernel computes the same attention
+    slow, _ = layer(q, k, k, None, need_weights=True)
+    torch.testing.assert_close(fast, slow, rtol=1e-5, atol=1e-5)
+    with torch.no_grad():
+        layer.log_temperature.fill_(math.log(50.0))  # sharper: the best key takes nearly all
+    _, sharp = layer(q, k, k, None, need_weights=True)
+    assert float(sharp.amax(-1).mean()) > float(weights.amax(-1).mean())
+
+
+@pytest.mark.parametrize(("bias", "share"), [(0.0, 0.5), (2.0, 0.8808), (-2.0, 0.1192)])
+def test_the_gate_bias_sets_the_retrieved_tokens_initial_share(bias, share):
+    torch.manual_seed(0)
+    stream = MemoryStream(16, layers=1, heads=4, fusion="gate", timestep_encoding=False, gate_bias=bias)
+    x = torch.randn(2, 5, 16)
+    entries = torch.randn(2, 4, 5, 16)
+    out, _ = stream(x, entries, torch.zeros(2, 4), torch.ones(2, 4, dtype=torch.bool))
+    h = x
+    for layer in stream.layers:
+        h, _ = layer(h, entries.flatten(1, 2), entries.flatten(1, 2), None)
+    g = (out - x) / (h - x)  # out = g h + (1 - g) x
+    # the gate's weights start near zero (std 1e-3): its bias alone sets the share, to a few 1e-3
+    torch.testing.assert_close(g, torch.full_like(g, share), rtol=0, atol=1e-2)
+    assert abs(float(g.mean()) - share) < 1e-3

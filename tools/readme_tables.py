@@ -29,12 +29,12 @@ TABLES = {
     ),
     "imagination": ("benchmark_imagination.json", None, "python recipes/benchmark.py table=imagination"),
 }
-SPEED = ("bench_policy_speed.json", "python recipes/bench_policy_speed.py")
-SPEED_ROWS = {
+COST = ("bench_cost.json", "python recipes/bench_cost.py")
+COST_ROWS = {
     "reactive": "reactive",
-    "memoryvla_step16": "MemoryVLA (bank full, 16 entries)",
-    "memoryvla_pp": "MemoryVLA++ (world model every call)",
-    "memoryvla_pp_refresh4": "MemoryVLA++ (world model every 4th call)",
+    "framestack8": "framestack8",
+    "memoryvla": "MemoryVLA",
+    "memoryvla_pp": "MemoryVLA++",
 }
 
 
@@ -79,17 +79,29 @@ def benchmark_table(name: str) -> str:
 
 
 def speed_table() -> str:
-    file, command = SPEED
-    data = json.loads((ROOT / "results" / file).read_text())
-    lines = ["| policy call | batch 1 (ms) | batch 8 (ms) |", "|---|---|---|"]
-    for key, label in SPEED_ROWS.items():
-        one, eight = data["batch1"]["latency_ms"][key], data["batch8"]["latency_ms"][key]
-        lines.append(f"| {label} | {one:.0f} | {eight:.0f} |")
-    lines.append("")
-    lines.append(
-        f"{data['image_size']} px, {data['threads']} threads; `{command}` (results/{file}, which also "
-        "holds the FLOP counts and the ratios)."
-    )
+    file, command = COST
+    d = json.loads((ROOT / "results" / file).read_text())
+    lines = [
+        "| policy | training step (GFLOP) | training step (s) | call, batch 1 (ms) | call, batch 8 (ms) |",
+        "|---|---|---|---|---|",
+    ]
+    for key, label in COST_ROWS.items():
+        step = d["train_step"][key]
+        one, eight = d["latency_ms"]["batch1"][key], d["latency_ms"]["batch8"][key]
+        lines.append(f"| {label} | {step['gflop']:.1f} | {step['seconds']:.2f} | {one:.0f} | {eight:.0f} |")
+    before = d["train_step"]["memoryvla_visual_first"]
+    fr, tr, pr = d["flops_ratio"], d["time_ratio"], d["paper_scale_flops_ratio"]
+    lines += [
+        "",
+        f"Training: 8 windows x 8 frames at 32 px (MemoryVLA with the paper's visual-first LM on "
+        f"bytes: {before['gflop']:.1f} GFLOP, {before['seconds']:.2f} s; with `policy.action.repeat=1`: "
+        f"{d['train_step']['memoryvla_repeat1']['gflop']:.1f} GFLOP). Calls: 64 px, a full memory bank. "
+        f"Batch 1: memory {tr['memory']:.2f}x the reactive call's time ({fr['memory']:.2f}x its FLOPs), "
+        f"imagination {tr['imagination']:.2f}x MemoryVLA's ({fr['imagination']:.2f}x); at paper scale "
+        f"(a 7B-sized LM, 256 perceptual tokens) the FLOPs are {pr['memory']:.3f}x and "
+        f"{pr['imagination']:.2f}x. {d['threads']} threads, matmul {d['matmul_gflops']:.0f} GFLOP/s; "
+        f"`{command}` (results/{file}).",
+    ]
     return "\n".join(lines)
 
 

@@ -11,8 +11,9 @@ goes to per-operation overhead, not arithmetic. ``CompiledDenoiser`` runs
 
 Either is used only where it is exact: without gradients and in eval mode; otherwise
 (training, RL log-probabilities) the eager step runs. Compiled graphs hold the weights as
-constants, so they are dropped when any weight changes (an optimiser step,
-``load_state_dict``, a move to another device) and rebuilt on the next call.
+constants, so they are dropped when any weight has changed (an optimiser step,
+``load_state_dict``, a move to another device) at the start of a denoising chain (a new
+set of perceptual keys and values), and rebuilt.
 """
 
 from __future__ import annotations
@@ -54,9 +55,10 @@ class CompiledDenoiser:
         self.backend = backend
         self._graphs: OrderedDict[tuple, object] = OrderedDict()
         self._stamp: tuple = ()
+        self._chain: KeysValues | None = None  # the keys and values of the chain last run
 
     def __getstate__(self) -> dict:  # copies and pickles (collector workers) rebuild their graphs
-        return {**self.__dict__, "_graphs": OrderedDict(), "_stamp": ()}
+        return {**self.__dict__, "_graphs": OrderedDict(), "_stamp": (), "_chain": None}
 
     def usable(self) -> bool:
         return self.backend != "eager" and not torch.is_grad_enabled() and not self.model.training
@@ -66,10 +68,12 @@ class CompiledDenoiser:
             return self.model.denoise(noisy, tau, cognitive, kv)
         flat = [t for pair in kv for t in pair]
         args = (noisy, tau, cognitive, *flat)
-        stamp = tuple((p.data_ptr(), p._version) for p in self.model.parameters())
-        if stamp != self._stamp:
-            self._graphs.clear()
-            self._stamp = stamp
+        if kv is not self._chain:  # a new chain (its keys and values): have the weights changed?
+            self._chain = kv
+            stamp = tuple((p.data_ptr(), p._version) for p in self.model.parameters())
+            if stamp != self._stamp:
+                self._graphs.clear()
+                self._stamp = stamp
         key = tuple((tuple(a.shape), a.dtype, a.device) for a in args)
         graph = self._graphs.get(key)
         if graph is None:

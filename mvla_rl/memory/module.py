@@ -41,7 +41,15 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
         self.stream = nn.ModuleDict(
             {
                 s: MemoryStream(
-                    self.shapes[s][1], cfg.layers, cfg.heads, cfg.fusion, cfg.timestep_encoding, cfg.shared_qk
+                    self.shapes[s][1],
+                    cfg.layers,
+                    cfg.heads,
+                    cfg.fusion,
+                    cfg.timestep_encoding,
+                    cfg.shared_qk,
+                    cfg.key_init,
+                    cfg.qk_norm,
+                    cfg.gate_bias,
                 )
                 for s in self.streams
             }

@@ -54,14 +54,35 @@ class RetrievalLayer(nn.Module):
     arithmetic, and a policy call runs four of these layers. ``shared_qk``: the keys are
     projected with the queries' weights (the key rows of ``in_proj_*`` go unused), so a
     current token attends most to the stored tokens most like it from the start: a lookup
-    by content, where separate projections begin with none.
+    by content, where separate projections begin with none. ``key_init="query"`` starts
+    the key projection as a copy of the query one and lets them learn apart. ``qk_norm``:
+    cosine scores times a learnable per-head temperature (QK-norm, as in ViT-22B), so the
+    attention's sharpness is one parameter, not the norms of two projections.
     """
 
-    def __init__(self, width: int, heads: int, shared_qk: bool = False):
+    def __init__(
+        self,
+        width: int,
+        heads: int,
+        shared_qk: bool = False,
+        key_init: str = "random",
+        qk_norm: bool = False,
+    ):
         super().__init__()
+        if key_init not in ("random", "query"):
+            raise ValueError(f"unknown memory.key_init {key_init!r}: use 'random' or 'query'")
         self.heads = heads
         self.shared_qk = shared_qk
         self.attn = nn.MultiheadAttention(width, heads, batch_first=True)
+        if key_init == "query":  # the key projection starts as a copy of the query one (then learns apart)
+            with torch.no_grad():
+                self.attn.in_proj_weight[width : 2 * width] = self.attn.in_proj_weight[:width]
+                self.attn.in_proj_bias[width : 2 * width] = self.attn.in_proj_bias[:width]
+        # QK-norm: unit queries and keys per head, scores = cosine x a learnable temperature
+        # per head (started at sqrt(head width), the dot product's scale for unit-variance rows)
+        self.log_temperature = (
+            nn.Parameter(torch.full((heads, 1, 1), 0.5 * math.log(width // heads))) if qk_norm else None
+        )
         self.norm1 = nn.LayerNorm(width)
         self.ffn = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width))
         self.norm2 = nn.LayerNorm(width)
@@ -77,16 +98,20 @@ class RetrievalLayer(nn.Module):
         rows = slice(0, d) if self.shared_qk else slice(d, 2 * d)
         kh = project_heads(k, w[rows], bias[rows], self.heads)
         vh = project_heads(v, w[2 * d :], bias[2 * d :], self.heads)
+        scale = 1.0 / math.sqrt(d // self.heads)
+        if self.log_temperature is not None:
+            qh = F.normalize(qh, dim=-1) * self.log_temperature.exp()
+            kh, scale = F.normalize(kh, dim=-1), 1.0
         keep = None if ignore is None else ~ignore[:, None, None, :]
         weights = None
         if need_weights:
-            scores = (qh @ kh.transpose(-1, -2)) / math.sqrt(d // self.heads)
+            scores = (qh @ kh.transpose(-1, -2)) * scale
             if keep is not None:
                 scores = scores.masked_fill(~keep, float("-inf"))
             attention = scores.softmax(-1)
             h, weights = attention @ vh, attention.mean(1)
         else:
-            h = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=keep)
+            h = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=keep, scale=scale)
         h = self.attn.out_proj(h.transpose(1, 2).reshape(b, n, d))
         q = self.norm1(q + h)
         return self.norm2(q + self.ffn(q)), weights
@@ -118,17 +143,22 @@ class MemoryStream(nn.Module):
         fusion: str,
         timestep_encoding: bool,
         shared_qk: bool = False,
+        key_init: str = "random",
+        qk_norm: bool = False,
+        gate_bias: float = 0.0,
     ):
         super().__init__()
         if fusion not in ("gate", "add"):
             raise ValueError(f"unknown fusion {fusion!r}: use 'gate' or 'add'")
-        self.layers = nn.ModuleList(RetrievalLayer(width, heads, shared_qk) for _ in range(layers))
+        self.layers = nn.ModuleList(
+            RetrievalLayer(width, heads, shared_qk, key_init, qk_norm) for _ in range(layers)
+        )
         self.te = TimestepEncoder(width) if timestep_encoding else None
         self.fusion = fusion
         if fusion == "gate":
             self.gate = nn.Linear(2 * width, width)
             nn.init.normal_(self.gate.weight, std=1e-3)
-            nn.init.zeros_(self.gate.bias)
+            nn.init.constant_(self.gate.bias, gate_bias)  # sigmoid(gate_bias): the retrieved side's share
 
     def forward(
         self, x: Tensor, entries: Tensor, times: Tensor, valid: Tensor, need_weights: bool = False
