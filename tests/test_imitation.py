@@ -15,7 +15,7 @@ import envs
 from mvla_rl import MemoryVLAPolicy
 from mvla_rl.action import ActionNormalizer
 from mvla_rl.data import DemoConfig, DemoDataset, collect_demos
-from mvla_rl.data.sampling import history_indices, keyframe_weights
+from mvla_rl.data.sampling import decision_frames, history_indices, keyframe_weights
 from mvla_rl.training.augment import AugmentConfig, FrameAugmentation
 from mvla_rl.training.imitation import (
     BatchBuilder,
@@ -202,3 +202,43 @@ def test_augmentation_keeps_uint8_frames_and_is_off_when_disabled():
     ) * 255 + 1  # brightness, then contrast
     with pytest.raises(ValueError, match="uint8"):
         FrameAugmentation(AugmentConfig(), 32)(images.float())
+
+
+def test_decision_weights_and_high_noise_timesteps_reach_the_batch(demos):
+    table = FrameTable([demos])
+    config = policy_config("reactive", TINY)
+    decision = decision_frames(table.action, table.episode)
+    assert decision.any()
+    idx = torch.arange(table.episode.shape[0])[None]
+    is_init = torch.zeros_like(idx, dtype=torch.bool)
+    batch = BatchBuilder(table, config, None, decision_weight=5.0)(idx, is_init)
+    torch.testing.assert_close(batch["loss_weight"][0], torch.where(decision, 5.0, 1.0))
+    both = BatchBuilder(table, config, None, keyframe_weight=2.0, decision_weight=5.0)(idx, is_init)
+    key = keyframe_weights(table.action, table.episode, 2.0)
+    torch.testing.assert_close(both["loss_weight"][0], torch.where(decision, 5.0 * key, key))
+    assert ("vla_action", "tau") not in batch.keys(True)
+    torch.manual_seed(0)
+    build = BatchBuilder(table, config, None, noise_bias="decisions")
+    taus = torch.stack([build.timesteps(idx) for _ in range(200)])  # [200, 1, N, repeat]
+    steps = config.action.train_steps
+    assert taus.shape[-1] == config.action.repeat and int(taus.max()) < steps and int(taus.min()) >= 0
+    at_decisions, elsewhere = taus[:, 0, decision].float().mean(), taus[:, 0, ~decision].float().mean()
+    assert abs(float(elsewhere) / steps - 0.495) < 0.03  # uniform
+    assert abs(float(at_decisions) / steps - 0.6) < 0.05  # Beta(1.5, 1): mean 0.6
+    assert ("vla_action", "tau") in build(idx, is_init).keys(True)
+    everywhere = BatchBuilder(table, config, None, noise_bias="all").timesteps(idx).float().mean() / steps
+    assert abs(float(everywhere) - 0.6) < 0.05
+    with pytest.raises(ValueError, match="unknown noise_bias 'low'"):
+        BatchBuilder(table, config, None, noise_bias="low")
+
+
+def test_decision_switches_are_checked_and_train(demos, tmp_path):
+    with pytest.raises(ValueError, match="decision_windows=true samples groups: use sampler=group"):
+        _cfg(demos, tmp_path, decision_windows=True, sampler="stream")
+    with pytest.raises(ValueError, match="decision_weight=-1.0 must be >= 0"):
+        _cfg(demos, tmp_path, decision_weight=-1.0)
+    cfg = _cfg(
+        demos, tmp_path, sampler="group", decision_windows=True, decision_weight=3.0, noise_bias="decisions"
+    )
+    summary = train(cfg)
+    assert summary["steps"] == cfg.steps

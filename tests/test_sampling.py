@@ -97,3 +97,36 @@ def test_stream_sampler_resumes_exactly_from_its_state():
     b.load_state_dict(state)
     for (i1, f1), (i2, f2) in zip(expected, [b.sample() for _ in range(3)], strict=True):
         assert torch.equal(i1, i2) and torch.equal(f1, f2)
+
+
+def test_anchored_groups_hold_the_decision_frame_and_the_episodes_first_frame():
+    # episodes of 12, 3 and 9 frames; decisions at offsets 7 (frame 7) and 5 (frame 20), none in the second
+    episode = torch.tensor([0] * 12 + [1] * 3 + [2] * 9)
+    anchors = torch.zeros(24, dtype=torch.bool)
+    anchors[[7, 9, 20]] = True  # a second anchor in episode 0 (frame 9): the first one counts
+    sampler = GroupSampler(episode, batch=64, group=4, seed=0, anchors=anchors)
+    assert sampler.anchor.tolist() == [7, -1, 5]
+    seen = {0: set(), 1: set(), 2: set()}
+    for _ in range(20):
+        idx, _ = sampler.sample()
+        for row in idx.tolist():
+            e = int(episode[row[0]])
+            assert row == sorted(row) and all(int(episode[i]) == e for i in row)
+            if e == 0:
+                assert 0 in row and 7 in row and len(set(row)) == 4
+            if e == 2:
+                assert 15 in row and 20 in row and len(set(row)) == 4
+            seen[e].update(row)
+    assert seen[0] == set(range(12)) and seen[2] == set(range(15, 24))  # the other frames stay random
+    assert seen[1] == {12, 13, 14}  # short episode (with replacement), no anchor: as before
+    plain = GroupSampler(episode, batch=64, group=4, seed=0)
+    hits = sum(7 in row for _ in range(20) for row in plain.sample()[0].tolist())
+    assert hits < 20 * 64 / 3 * 0.6  # unanchored: the decision frame in about a third of episode 0's groups
+
+
+def test_anchored_groups_of_short_episodes_still_hold_both():
+    episode = torch.tensor([0, 0, 0])
+    anchors = torch.tensor([False, False, True])
+    idx, _ = GroupSampler(episode, batch=16, group=5, seed=1, anchors=anchors).sample()
+    for row in idx.tolist():
+        assert row[0] == 0 and 2 in row and row == sorted(row)

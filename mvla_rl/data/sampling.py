@@ -96,11 +96,27 @@ class _EpisodeIndex:
 
 class GroupSampler(_EpisodeIndex):
     """``batch`` groups of ``group`` time-sorted frames, each from one random episode
-    (sampled with replacement when an episode is shorter than the group)."""
+    (sampled with replacement when an episode is shorter than the group).
 
-    def __init__(self, episode: Tensor, batch: int, group: int, seed: int = 0):
+    ``anchors [N]`` (a frame mask, e.g. ``decision_frames``): a group from an episode with
+    an anchor holds that frame and the episode's first, so a decision is never sampled
+    without the opening frames where a memory task shows its cue (the other frames stay
+    random). Without anchors every frame is equally likely, the paper's sampling."""
+
+    def __init__(self, episode: Tensor, batch: int, group: int, seed: int = 0, anchors: Tensor | None = None):
         super().__init__(episode, seed)
         self.batch, self.group = batch, group
+        self.anchor = None  # per episode: its first anchor's offset, -1 for none
+        if anchors is not None:
+            if group < 2:
+                raise ValueError(f"anchored groups hold the first frame and the anchor: group={group} < 2")
+            n = int(self.lengths.sum())
+            offset = torch.arange(n) - self.starts.repeat_interleave(self.lengths)
+            ep = torch.arange(self.num_episodes).repeat_interleave(self.lengths)
+            marked = torch.as_tensor(anchors, dtype=torch.bool)
+            first = torch.full((self.num_episodes,), n, dtype=torch.long)
+            first.scatter_reduce_(0, ep[marked], offset[marked], reduce="amin")
+            self.anchor = torch.where(first < n, first, -1)
 
     def sample(self) -> tuple[Tensor, Tensor]:
         eps = torch.randint(0, self.num_episodes, (self.batch,), generator=self.generator)
@@ -109,6 +125,11 @@ class GroupSampler(_EpisodeIndex):
         width = int(lengths.max())
         keys = torch.rand(self.batch, width, generator=self.generator)
         keys[torch.arange(width)[None] >= lengths[:, None]] = 2.0
+        anchor = None if self.anchor is None else self.anchor[eps]
+        if anchor is not None:  # the smallest keys: always drawn
+            rows = torch.nonzero(anchor >= 0).squeeze(-1)
+            keys[rows, 0] = -1.0
+            keys[rows, anchor[rows]] = -1.0
         if width >= self.group:
             offsets = keys.topk(self.group, dim=1, largest=False).indices
         else:
@@ -116,6 +137,9 @@ class GroupSampler(_EpisodeIndex):
         short = lengths < self.group
         if short.any():  # with replacement for the rows whose episode is too short
             draw = (torch.rand(self.batch, self.group, generator=self.generator) * lengths[:, None]).long()
+            if anchor is not None:
+                draw[:, 0] = torch.where(anchor >= 0, 0, draw[:, 0])
+                draw[:, 1] = torch.where(anchor >= 0, anchor, draw[:, 1])
             offsets = draw if offsets.numel() == 0 else torch.where(short[:, None], draw, offsets)
         offsets = offsets.sort(1).values
         is_init = torch.zeros(self.batch, self.group, dtype=torch.bool)

@@ -21,7 +21,7 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from tensordict import NonTensorStack, TensorDict
@@ -31,7 +31,14 @@ from tqdm import tqdm
 from mvla_rl.config import PolicyConfig
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.demos import DemoDataset
-from mvla_rl.data.sampling import SAMPLERS, chunk_indices, history_indices, keyframe_weights
+from mvla_rl.data.sampling import (
+    SAMPLERS,
+    GroupSampler,
+    chunk_indices,
+    decision_frames,
+    history_indices,
+    keyframe_weights,
+)
 from mvla_rl.evaluation.selection import validation_success
 from mvla_rl.imagination.cache import FEATURES_KEY, FRAMES_KEY
 from mvla_rl.policy import CHUNK_KEY, MemoryVLAPolicy
@@ -98,6 +105,14 @@ class TrainConfig:
     # up-weight the frames where the expert's action changes (keyframe-focused imitation,
     # data.sampling.keyframe_weights); 0: uniform, the paper's loss
     keyframe_weight: float = 0.0
+    # denser memory signal (departures from the paper's uniform sampling and loss; off by
+    # default). Decision frames: each demo's first move after its opening hold, found from
+    # the actions (data.sampling.decision_frames), where a memory task's cue decides the action
+    decision_windows: bool = False  # a window with a decision frame also holds its episode's first frame
+    decision_weight: float = 1.0  # loss weight of decision frames (times keyframe_weight's)
+    # diffusion timesteps toward high noise (Beta(1.5, 1) over the schedule, as pi0's) for:
+    # none (uniform, the paper) | decisions (decision frames only) | all
+    noise_bias: Literal["none", "decisions", "all"] = "none"
     max_minutes: float = 0.0  # stop early when the wall-clock budget is spent (0: no budget)
     lr: float = 3e-4  # peak learning rate (AdamW)
     weight_decay: float = 0.01  # AdamW weight decay
@@ -133,6 +148,10 @@ class TrainConfig:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= {low}")
         if self.lr <= 0:
             raise ValueError(f"lr={self.lr} must be > 0")
+        if self.decision_weight < 0:
+            raise ValueError(f"decision_weight={self.decision_weight} must be >= 0")
+        if self.decision_windows and self.sampler != "group":
+            raise ValueError("decision_windows=true samples groups: use sampler=group")
 
 
 class FrameTable:
@@ -207,11 +226,21 @@ class BatchBuilder:
         config: PolicyConfig,
         augment: FrameAugmentation | None,
         keyframe_weight: float = 0.0,
+        decision_weight: float = 1.0,
+        noise_bias: str = "none",
     ):
+        """``keyframe_weight``, ``decision_weight``, ``noise_bias``: ``TrainConfig``'s."""
+        if noise_bias not in ("none", "decisions", "all"):
+            raise ValueError(f"unknown noise_bias {noise_bias!r}: use 'none', 'decisions' or 'all'")
         self.table = table
-        self.weight = (
-            keyframe_weights(table.action, table.episode, keyframe_weight) if keyframe_weight else None
-        )
+        self.decision = decision_frames(table.action, table.episode)
+        weight = keyframe_weights(table.action, table.episode, keyframe_weight) if keyframe_weight else None
+        if decision_weight != 1.0:
+            weight = torch.ones(table.episode.shape[0]) if weight is None else weight
+            weight = torch.where(self.decision, weight * decision_weight, weight)
+        self.weight = weight
+        self.noise_bias = noise_bias
+        self.repeat, self.train_steps = config.action.repeat, config.action.train_steps
         self.chunk, self.pad = chunk_indices(table.episode, config.action.chunk)
         k = config.vision.history
         self.history = history_indices(table.episode, k) if k > 1 else None
@@ -240,6 +269,8 @@ class BatchBuilder:
         )
         if self.weight is not None:
             td.set("loss_weight", self.weight[idx])
+        if self.noise_bias != "none":
+            td.set(("vla_action", "tau"), self.timesteps(idx))
         if t_.features is not None:
             td.set(FEATURES_KEY, TensorDict({f"f{i}": f[idx] for i, f in enumerate(t_.features)}, [b, t]))
         elif self.world_model_history is not None:  # un-augmented, as the feature cache
@@ -247,6 +278,18 @@ class BatchBuilder:
         texts = [[t_.text[j] for j in row] for row in idx.tolist()]
         td.set("language_instruction", NonTensorStack.from_list(texts))
         return td
+
+    def timesteps(self, idx: torch.Tensor) -> torch.Tensor:
+        """Diffusion timesteps [B, T, repeat] for the frames ``idx``: uniform, and drawn
+        from Beta(1.5, 1) over the schedule (toward the noisy end, where the chunk alone
+        cannot be recovered and the condition must say it) for the biased frames."""
+        shape = (*idx.shape, self.repeat)
+        tau = torch.randint(0, self.train_steps, shape)
+        high = (torch.distributions.Beta(1.5, 1.0).sample(shape) * self.train_steps).long()
+        biased = (
+            self.decision[idx] if self.noise_bias == "decisions" else torch.ones(idx.shape, dtype=torch.bool)
+        )
+        return torch.where(biased[..., None], high.clamp(max=self.train_steps - 1), tau)
 
 
 # settings a resumed run may change: how long, where it reports, on what hardware
@@ -337,9 +380,14 @@ def train(cfg: TrainConfig) -> dict:
     if policy.imagination is not None and not pcfg.imagination.trainable_world_model and cfg.feature_cache:
         table.attach_features(policy.imagination, cfg.progress)  # the frozen world model runs once per frame
     augment = FrameAugmentation(cfg.augment, table.image_size) if cfg.augment.enabled else None
-    build = BatchBuilder(table, pcfg, augment, cfg.keyframe_weight)
+    build = BatchBuilder(table, pcfg, augment, cfg.keyframe_weight, cfg.decision_weight, cfg.noise_bias)
     frames = distributed.shard(table.episode, rank, size)  # this rank's episodes (all of them alone)
-    sampler = SAMPLERS[cfg.sampler](table.episode[frames], cfg.batch, cfg.window, cfg.seed + rank)
+    if cfg.decision_windows:
+        sampler = GroupSampler(
+            table.episode[frames], cfg.batch, cfg.window, cfg.seed + rank, anchors=build.decision[frames]
+        )
+    else:
+        sampler = SAMPLERS[cfg.sampler](table.episode[frames], cfg.batch, cfg.window, cfg.seed + rank)
     ema = (  # made before FSDP shards the policy: a full copy
         AveragedModel(policy, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema), use_buffers=True)
         if cfg.ema
