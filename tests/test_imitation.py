@@ -242,3 +242,89 @@ def test_decision_switches_are_checked_and_train(demos, tmp_path):
     )
     summary = train(cfg)
     assert summary["steps"] == cfg.steps
+
+
+def test_the_memory_probe_measures_known_values_on_a_hand_made_policy(demos):
+    """A policy whose every chunk is the demos' action at the decision frames (an oracle)
+    has zero decision error; one that always answers zeros has the error of zeros."""
+    from mvla_rl.training.memory_probe import MemoryProbe, emerged, held_out_episodes
+
+    table = FrameTable([demos])
+    policy = policy_for(table, "memoryvla", {**TINY, "memory": {"length": 4, "heads": 2}})
+    build = BatchBuilder(table, policy.config, None)
+    ids = held_out_episodes(table.action, table.episode, 2)
+    probe = MemoryProbe(build, ids)
+    assert len(probe.decision) == 2
+    rows = probe(policy)
+    assert set(rows) >= {"decision_error", "guess_error", "attention_first/perceptual", "gate/cognitive"}
+    true = table.action[probe.decision, 0]
+    assert abs(rows["guess_error"] - float((true - true.median()).abs().mean())) < 1e-6
+    assert 0.0 <= rows["attention_first/perceptual"] <= 1.0 + 1e-6
+    assert 0.0 <= rows["attention_entropy/perceptual"] <= 1.0 + 1e-6
+    assert 0.0 < rows["gate/perceptual"] < 1.0
+    assert abs(rows["gate/perceptual"] - 0.5) < 0.05  # the gate starts half open (bias 0)
+
+    def answer(chunk_of):
+        def forward(td):
+            out = original(td)
+            out.set(("vla_action", "chunk"), chunk_of(out))
+            return out
+
+        return forward
+
+    original = policy.forward
+    decision_action = table.action[probe.decision]  # in probe order: one row per replayed episode
+    policy.forward = answer(
+        lambda out: decision_action[:, None].expand_as(out["vla_action", "chunk"]).clone()
+    )
+    assert probe(policy)["decision_error"] < 1e-6
+    policy.forward = answer(lambda out: torch.zeros_like(out["vla_action", "chunk"]))
+    assert abs(probe(policy)["decision_error"] - float(true.abs().mean())) < 1e-6
+    steps = [
+        {"step": 10, "decision_error": 0.9, "guess_error": 1.0},
+        {"step": 20, "decision_error": 0.3, "guess_error": 1.0},
+    ]
+    assert emerged(steps, 0.5) == 20 and emerged(steps, 0.2) is None
+    with pytest.raises(ValueError, match="probe_episodes=99, but only"):
+        held_out_episodes(table.action, table.episode, 99)
+
+
+def test_training_with_the_probe_holds_its_episodes_out_and_writes_probes_json(demos, tmp_path):
+    import json
+
+    cfg = _cfg(demos, tmp_path, sampler="group", probe_every=2, probe_episodes=1, steps=4)
+    summary = train(cfg)
+    written = json.loads((tmp_path / "probes.json").read_text())
+    assert [r["step"] for r in written["rows"]] == [2, 4]
+    assert "memory_emerged_step" in summary
+    scalars = tmp_path / "imitation" / "scalars"  # the CSV logger: a directory per "/" prefix
+    for name in (
+        "probe/decision_error",
+        "probe/attention_first/perceptual",
+        "grad_norm/retrieval_perceptual",
+    ):
+        assert (scalars / f"{name}.csv").exists(), name
+
+
+def test_the_probe_plot_reads_probes_json_and_names_the_emergence(tmp_path):
+    import json
+
+    from tools.plot_probes import plot
+
+    run = tmp_path / "run"
+    run.mkdir()
+    rows = [
+        {
+            "step": s,
+            "decision_error": e,
+            "guess_error": 1.0,
+            "attention_first/perceptual": a,
+            "gate/perceptual": 0.5,
+        }
+        for s, e, a in [(100, 0.9, 0.1), (200, 0.4, 0.5)]
+    ]
+    (run / "probes.json").write_text(json.dumps({"rows": rows, "emerged_step": 200}))
+    lines = plot([run], tmp_path / "p.png")
+    assert lines == [f"{run}: memory emerged at step 200"] and (tmp_path / "p.png").stat().st_size > 0
+    with pytest.raises(FileNotFoundError, match="train with probe_every=N"):
+        plot([tmp_path], tmp_path / "q.png")

@@ -16,6 +16,7 @@ nor test seeds); the best EMA policy so far is kept in ``best/``, the last in ``
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import time
@@ -47,6 +48,7 @@ from mvla_rl.training import distributed
 from mvla_rl.training.augment import AugmentConfig, FrameAugmentation
 from mvla_rl.training.checkpoint import load_checkpoint, make_logger, save_checkpoint
 from mvla_rl.training.loss import DiffusionImitationLoss
+from mvla_rl.training.memory_probe import MemoryProbe, emerged, held_out_episodes, retrieval_grad_norms
 from mvla_rl.training.optim import adamw
 
 PRESETS = ("reactive", "memoryvla", "memoryvla_pp", "lstm", "framestack4", "framestack8")
@@ -130,6 +132,12 @@ class TrainConfig:
     eval_every: int = 0  # 0: evaluate only at the end (if eval_episodes)
     eval_episodes: int = 0  # validation episodes per task for periodic evaluation / best checkpoint
     eval_envs: int = 10  # scenes stepped at once in periodic evaluation
+    # the memory probe (training.memory_probe): every probe_every steps (0: never), replay
+    # probe_episodes held-out demos (kept out of training) to their decision frames and log
+    # the decision error, the attention on the first frame's entries and the gates (probes.json)
+    probe_every: int = 0
+    probe_episodes: int = 16
+    probe_emergence: float = 0.5  # memory emerged: decision error below this fraction of guessing's
     resume: bool = True  # continue from out_dir/checkpoint.pt if there is one (false: start over)
     out_dir: str = "runs/imitation"  # checkpoint.pt, logs, final/ and best/
     logger: str = "csv"  # csv | tensorboard | wandb
@@ -292,6 +300,9 @@ class BatchBuilder:
         return torch.where(biased[..., None], high.clamp(max=self.train_steps - 1), tau)
 
 
+PROBES_FILE = "probes.json"  # the memory probe's rows, in the run directory
+
+
 # settings a resumed run may change: how long, where it reports, on what hardware
 _RESUMABLE = {
     "steps",
@@ -307,6 +318,7 @@ _RESUMABLE = {
     "eval_episodes",
     "eval_envs",
     "checksums",
+    "probe_emergence",
 }
 
 
@@ -382,6 +394,11 @@ def train(cfg: TrainConfig) -> dict:
     augment = FrameAugmentation(cfg.augment, table.image_size) if cfg.augment.enabled else None
     build = BatchBuilder(table, pcfg, augment, cfg.keyframe_weight, cfg.decision_weight, cfg.noise_bias)
     frames = distributed.shard(table.episode, rank, size)  # this rank's episodes (all of them alone)
+    probe, probe_rows = None, []
+    if cfg.probe_every:
+        held = held_out_episodes(table.action, table.episode, cfg.probe_episodes)
+        frames = frames[~torch.isin(table.episode[frames], held)]
+        probe = MemoryProbe(build, held)
     if cfg.decision_windows:
         sampler = GroupSampler(
             table.episode[frames], cfg.batch, cfg.window, cfg.seed + rank, anchors=build.decision[frames]
@@ -410,6 +427,10 @@ def train(cfg: TrainConfig) -> dict:
         sampler.load_state_dict(meta["sampler"])
         start, elapsed, best, carry = meta["step"], meta["seconds"], meta["best"], meta["carry"]
         carry = TensorDict(carry, batch_size=[cfg.batch]).to(device) if carry is not None else None
+        if probe is not None and (out / PROBES_FILE).exists():  # the probes up to the checkpoint
+            probe_rows = [
+                r for r in json.loads((out / PROBES_FILE).read_text())["rows"] if r["step"] <= start
+            ]
     if size > 1 and start == 0:
         torch.manual_seed(cfg.seed + rank)  # each rank its own augmentation and diffusion draws
     logger = make_logger(cfg.logger, out, "imitation", start) if rank == 0 else None
@@ -456,6 +477,9 @@ def train(cfg: TrainConfig) -> dict:
                 logger.log_scalar("loss", loss.item(), step=step)
                 logger.log_scalar("grad_norm", norm, step=step)
                 logger.log_scalar("lr", sched.get_last_lr()[0], step=step)
+                if cfg.parallel != "fsdp" or size == 1:  # (sharded gradients: not gathered here)
+                    for name, value in retrieval_grad_norms(policy).items():
+                        logger.log_scalar(f"grad_norm/retrieval_{name}", value, step=step)
                 bar.set_postfix(
                     loss=f"{loss.item():.4f}",
                     steps_s=f"{(step + 1 - start) / (time.perf_counter() - t0):.2f}",
@@ -473,6 +497,16 @@ def train(cfg: TrainConfig) -> dict:
             if rate > best:
                 best = rate
                 final_policy.save_pretrained(out / "best")
+        if rank == 0 and probe is not None and ((step + 1) % cfg.probe_every == 0 or done):
+            row = {"step": step + 1, **probe(final_policy)}
+            probe_rows.append(row)
+            for name, value in row.items():
+                if name != "step":
+                    logger.log_scalar(f"probe/{name}", value, step=step)
+            write_json(
+                out / PROBES_FILE,
+                {"rows": probe_rows, "emerged_step": emerged(probe_rows, cfg.probe_emergence)},
+            )
         if (step + 1) % cfg.checkpoint_every == 0 or done:
             save(step + 1, seconds)
         if done:
@@ -488,6 +522,7 @@ def train(cfg: TrainConfig) -> dict:
         "steps": step + 1,
         "train_minutes": seconds / 60,
         "best_val_success": best if best >= 0 else None,
+        "memory_emerged_step": emerged(probe_rows, cfg.probe_emergence) if probe is not None else None,
         "tasks": table.tasks,
         "datasets": list(cfg.datasets),
         "frames": len(table),
