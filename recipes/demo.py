@@ -1,0 +1,95 @@
+"""The ten-minute demonstration: a policy with memory against one without, on a memory task.
+
+    python recipes/demo.py        # make demo
+
+Collects scripted demos of one memory task (ShellGameTouch: the ball is shown, the cups
+cover it, the robot must touch the cup that hides it), trains MemoryVLA and the reactive
+policy on them side by side (one process each, the cores shared out), tests both on the
+same held-out seeds, and prints their success with 95% intervals; writes a video of each
+and the memory-attention figure of MemoryVLA's first test episode under ``out_dir``. The
+last line reads ``demo: memoryvla NN% [lo, hi] vs reactive NN% [lo, hi] on TASK (N
+episodes)``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from mvla_rl import MemoryVLAPolicy
+from mvla_rl.data import DemoConfig, collect_demos
+from mvla_rl.data.atomic import write_json
+from mvla_rl.evaluation.attention import save_attention_figure
+from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
+from mvla_rl.evaluation.video import write_video
+from mvla_rl.training.imitation import TrainConfig, train
+from mvla_rl.training.jobs import Job, run_jobs
+from recipes.evaluate import demo_seeds
+
+METHODS = ("memoryvla", "reactive")
+
+
+def train_one(cfg: dict) -> dict:
+    return train(TrainConfig(**cfg))
+
+
+@hydra.main(config_path="configs", config_name="demo", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    out = Path(cfg.out_dir)
+    data = collect_demos(
+        DemoConfig(
+            tasks=[cfg.task],
+            episodes=cfg.demo_episodes,
+            image_size=cfg.image_size,
+            out_dir=str(out / "demos"),
+        ),
+        progress=False,
+    )
+    train_cfg = OmegaConf.to_container(cfg.train, resolve=True)
+    work = {
+        m: Job(
+            train_one,
+            (
+                {
+                    **train_cfg,
+                    "datasets": [str(data)],
+                    "policy": m,
+                    "out_dir": str(out / m),
+                    "progress": False,
+                },
+            ),
+        )
+        for m in METHODS
+    }
+    trained: dict[str, dict] = {}
+    run_jobs(work, cfg.jobs, lambda name, result: trained.__setitem__(name, result))
+    report = {"task": cfg.task, "episodes": cfg.eval_episodes, "methods": {}}
+    ecfg = EvalConfig(episodes=cfg.eval_episodes, num_envs=cfg.eval_envs, video_episodes=1)
+    for m in METHODS:
+        policy = MemoryVLAPolicy.from_pretrained(out / m / "final", seed=0)
+        policy.record_memory_attention(policy.memory is not None)
+        r = evaluate_policy(policy, cfg.task, ecfg, demo_seeds(out / m / "final"))
+        report["methods"][m] = {k: r[k] for k in ("success", "ci95", "episodes")} | {
+            "train_minutes": trained[m]["train_minutes"]
+        }
+        for ep in (e for e in r["results"] if e.frames is not None):
+            write_video(ep.frames, out / f"{m}_{cfg.task}_{'success' if ep.success else 'fail'}.mp4")
+            if ep.extra.get("attention"):
+                save_attention_figure(
+                    ep.extra["attention"], out / f"{m}_{cfg.task}_memory_attention.png", policy.memory.streams
+                )
+    write_json(out / "demo.json", report)
+
+    def cell(m: str) -> str:
+        r = report["methods"][m]
+        lo, hi = r["ci95"]
+        return f"{m} {100 * r['success']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+    print(f"wrote {out / 'demo.json'}")
+    print(f"demo: {cell('memoryvla')} vs {cell('reactive')} on {cfg.task} ({cfg.eval_episodes} episodes)")
+
+
+if __name__ == "__main__":
+    main()
