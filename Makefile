@@ -18,13 +18,11 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/python -m envs.check_gl
 	touch $@
 
-# The main job on the embedded default, end to end in minutes: expert demos of a memory
-# task, a short imitation run of MemoryVLA, evaluation on held-out seeds (success rate,
-# a video and the memory-attention figure).
+# Memory at work, end to end in minutes (recipes/demo.py): expert demos of a memory task,
+# MemoryVLA and the reactive policy trained side by side, both tested on held-out seeds
+# (success with intervals, videos and the memory-attention figure).
 demo: setup
-	$(BIN)/python recipes/collect_demos.py tasks=[ShellGameTouch] episodes=40 image_size=32 out_dir=data/demo_ShellGameTouch32
-	$(BIN)/python recipes/train_imitation.py datasets=[data/demo_ShellGameTouch32] policy=memoryvla steps=600 warmup=50 lr=5e-4 window=8 policy.action.chunk=8 augment.enabled=false resume=false out_dir=runs/demo
-	$(BIN)/python recipes/evaluate.py policy=runs/demo/final tasks=[ShellGameTouch] episodes=20 out_dir=videos/demo
+	$(BIN)/python recipes/demo.py
 
 test: setup
 	$(BIN)/python -m pytest -q
