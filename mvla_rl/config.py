@@ -180,7 +180,9 @@ class ExecutionConfig:
     ``open_loop_steps`` actions as one macro action the env executes (``chunk``)."""
 
     mode: Literal["ensemble", "open_loop", "chunk"] = "ensemble"  # ensemble | open_loop | chunk
-    ensemble_chunks: int = 2  # K
+    # K chunks averaged (CogACT's adaptive ensemble); 1: each step's own chunk, the protocol
+    # the benchmark tests (K = 2 lifts the reactive policy and costs MemoryVLA: docs/findings.md)
+    ensemble_chunks: int = 1
     ensemble_alpha: float = 0.1  # ensemble weight exp(alpha * cos)
     open_loop_steps: int = 8  # actions per chunk executed (open_loop and chunk)
     binarize_gripper: bool = True  # the gripper dim to -1 / +1 at execution

@@ -23,6 +23,7 @@ def tiny_config(with_memory: bool = True, **sections) -> PolicyConfig:
         "memory": {"length": 4, "heads": 2, "enabled": with_memory},
         "action": {"width": 32, "depth": 1, "heads": 2, "chunk": 4, "inference_steps": 3},
         "proprio": {"enabled": False},  # images only; tests that feed a state turn it on
+        "execution": {"ensemble_chunks": 2},  # the ensemble's two-chunk history, which the tests exercise
     }
     for name, values in sections.items():
         base[name] = {**base.get(name, {}), **values}

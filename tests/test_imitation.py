@@ -178,30 +178,30 @@ def test_clip_augmentation_draws_once_per_row_and_frame_augmentation_per_frame()
     frame = torch.randint(0, 256, (1, 1, 3, 32, 32), dtype=torch.uint8)
     images = frame.expand(3, 4, 3, 32, 32).clone()  # 3 rows of 4 identical frames
     torch.manual_seed(0)
-    clip = FrameAugmentation(AugmentConfig(per="clip"), 32)(images)
+    clip = FrameAugmentation(AugmentConfig(enabled=True, per="clip"), 32)(images)
     assert all(torch.equal(clip[b, t], clip[b, 0]) for b in range(3) for t in range(4))
     assert not torch.equal(clip[0, 0], clip[1, 0]) and not torch.equal(clip[0, 0], images[0, 0])
-    per_frame = FrameAugmentation(AugmentConfig(), 32)(images)  # the default
+    per_frame = FrameAugmentation(AugmentConfig(enabled=True), 32)(images)  # per frame, the default
     assert not torch.equal(per_frame[0, 0], per_frame[0, 1])
     with pytest.raises(ValueError, match="per="):
-        FrameAugmentation(AugmentConfig(per="row"), 32)
+        FrameAugmentation(AugmentConfig(enabled=True, per="row"), 32)
 
 
 def test_augmentation_keeps_uint8_frames_and_is_off_when_disabled():
     images = torch.randint(0, 256, (2, 5, 6, 32, 32), dtype=torch.uint8)  # [B, T, 3k=6, H, W]
     assert FrameAugmentation(AugmentConfig(enabled=False), 32)(images) is images
     torch.manual_seed(0)
-    out = FrameAugmentation(AugmentConfig(), 32)(images)
+    out = FrameAugmentation(AugmentConfig(enabled=True), 32)(images)
     assert out.dtype == torch.uint8 and out.shape == images.shape
     assert not torch.equal(out, images)
     grey = torch.full((4, 3, 32, 32), 128, dtype=torch.uint8)  # crop and colour ops keep a grey frame uniform
-    g = FrameAugmentation(AugmentConfig(hue=0.0, saturation=0.0), 32)(grey).float()
+    g = FrameAugmentation(AugmentConfig(enabled=True, hue=0.0, saturation=0.0), 32)(grey).float()
     assert (g.amax((1, 2, 3)) - g.amin((1, 2, 3))).max() <= 1
     assert (g.mean((1, 2, 3)) - 128).abs().max() <= (
         (128 / 255 + 0.2) * 1.2 - 128 / 255
     ) * 255 + 1  # brightness, then contrast
     with pytest.raises(ValueError, match="uint8"):
-        FrameAugmentation(AugmentConfig(), 32)(images.float())
+        FrameAugmentation(AugmentConfig(enabled=True), 32)(images.float())
 
 
 def test_decision_weights_and_high_noise_timesteps_reach_the_batch(demos):

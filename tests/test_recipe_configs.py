@@ -111,5 +111,5 @@ def test_the_other_recipes_yaml_match_their_dataclasses():
 
 
 def test_augment_fields_are_all_reachable():
-    cfg = to_train_config(_compose("augment.per=clip", "augment.enabled=false"))
-    assert cfg.augment.per == "clip" and cfg.augment.enabled is False
+    cfg = to_train_config(_compose("augment.per=clip", "augment.enabled=true"))  # on, as given
+    assert cfg.augment.per == "clip" and cfg.augment.enabled is True

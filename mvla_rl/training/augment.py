@@ -8,8 +8,8 @@ kornia's batched augmentations; off at evaluation (the policy never calls it).
 frame on its own; ``per="clip"`` draws one set per training row and applies it to all
 the row's frames, as a camera that stays put between frames. On the suite's 32 px
 frames and a from-scratch encoder, MemoryVLA trained with either does not learn to recall
-ShellGameTouch's cue, and without augmentation it does (docs/findings.md): the
-benchmark's CPU preset trains with ``enabled=False``.
+ShellGameTouch's cue, and without augmentation it does (docs/findings.md): so it is off
+by default (``enabled=True`` is the paper's recipe, for larger models and real images).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from torch import Tensor, nn
 
 @dataclass
 class AugmentConfig:
-    enabled: bool = True  # frame augmentation of the training images
+    enabled: bool = False  # frame augmentation of the training images (the paper's; off: docs/findings.md)
     crop_area: float = 0.9  # random resized crop of this fraction of the area
     brightness: float = 0.2  # colour jitter: brightness
     contrast: float = 0.2  # colour jitter: contrast

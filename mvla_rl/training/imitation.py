@@ -132,11 +132,10 @@ class TrainConfig:
     eval_every: int = 0  # 0: evaluate only at the end (if eval_episodes)
     eval_episodes: int = 0  # validation episodes per task for periodic evaluation / best checkpoint
     eval_envs: int = 10  # scenes stepped at once in periodic evaluation
-    # the memory probe (training.memory_probe): every probe_every steps (0: never), replay
-    # probe_episodes held-out demos (kept out of training) to their decision frames and log
-    # the decision error, the attention on the first frame's entries and the gates (probes.json)
-    probe_every: int = 0
-    probe_episodes: int = 16
+    # the memory probe (training.memory_probe): replay held-out demos to their decision frames
+    # and log the decision error, the attention on the first frame's entries and the gates
+    probe_every: int = 0  # steps between probes (0: never); rows in out_dir/probes.json
+    probe_episodes: int = 16  # held-out demo episodes the probe replays (kept out of training)
     probe_emergence: float = 0.5  # memory emerged: decision error below this fraction of guessing's
     resume: bool = True  # continue from out_dir/checkpoint.pt if there is one (false: start over)
     out_dir: str = "runs/imitation"  # checkpoint.pt, logs, final/ and best/
