@@ -127,9 +127,9 @@ presets:
           # the LM as before: the paper's visual-first order on byte tokens, every frame its own pass
           memoryvla_visual_first: {policy: memoryvla, overrides: {cognition: {layout: visual_first, tokenizer: bytes}}}
           memoryvla_visual_first_seed1: {policy: memoryvla, seed: 1, overrides: {cognition: {layout: visual_first, tokenizer: bytes}}}
-          # one diffusion draw per frame, not four: the DiT is most of a step once the LM is cheap
-          memoryvla_repeat1: {policy: memoryvla, overrides: {action: {repeat: 1}}}
-          memoryvla_repeat1_seed1: {policy: memoryvla, seed: 1, overrides: {action: {repeat: 1}}}
+          # the prompt first on byte tokens: the layout or the tokeniser?
+          memoryvla_prompt_first_bytes: {policy: memoryvla, overrides: {cognition: {layout: prompt_first, tokenizer: bytes}}}
+          memoryvla_prompt_first_bytes_seed1: {policy: memoryvla, seed: 1, overrides: {cognition: {layout: prompt_first, tokenizer: bytes}}}
       ablations_shell:       # the memory ablations where the memory is learned: ShellGameTouch alone,
         tasks: [ShellGameTouch]   # on table shell's demos (rows of the same recipe there are kept, not rerun)
         demos_of: shell
