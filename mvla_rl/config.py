@@ -131,6 +131,9 @@ class ImaginationConfig:
     unet_channels: tuple[int, ...] = (32, 64)  # multiples of 32 (the SVD UNet's GroupNorm)
     text_width: int = 64  # the world model's instruction embedding width
     world_model_path: str | None = None  # a local SVD directory (unet/, vae/): replaces the sizes above
+    # inference's UNet call (no gradients, eval mode): eager, or a graph traced per input
+    # shape (mvla_rl.compiled): torchscript (a second) or inductor (tens of seconds)
+    compiled: Literal["eager", "torchscript", "inductor"] = "torchscript"
 
 
 @dataclass

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 
@@ -64,7 +66,17 @@ def _pp_policy(refresh: int):
         "heads": 2,
         "queries": 2,
     }
-    return tiny_policy(imagination={"enabled": True, "refresh": refresh, "horizon": 2, "tokens": 4, **small})
+    # eager UNet calls: the tests count them through a forward hook, which a traced graph skips
+    return tiny_policy(
+        imagination={
+            "enabled": True,
+            "refresh": refresh,
+            "horizon": 2,
+            "tokens": 4,
+            "compiled": "eager",
+            **small,
+        }
+    )
 
 
 def _roll(policy, frames: torch.Tensor, resets: list[list[bool]]):
@@ -162,3 +174,21 @@ def test_memoryvla_pp_trains_the_former_not_the_frozen_world_model():
     assert all(p.grad is None for p in policy.imagination.world_model.parameters())
     assert policy.imagination.former.queries.grad is not None
     assert policy.imagination.integration.attn.in_proj_weight.grad.abs().sum() > 0
+
+
+def test_the_traced_unet_gives_the_eager_features_and_training_runs_eager():
+    policy = _pp_policy(refresh=1)
+    traced = copy.deepcopy(policy)
+    traced.imagination.world_model.unet_features.backend = "torchscript"
+    frames = torch.randint(
+        0, 256, (3, 2, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(1)
+    )
+    texts = ["push", "pull", "push"]
+    with torch.no_grad():
+        eager = policy.imagination.features(frames, texts)
+        for _ in range(2):  # traced, then from the graph
+            for a, b in zip(traced.imagination.features(frames, texts), eager, strict=True):
+                torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    assert len(traced.imagination.world_model.unet_features._graphs) == 1
+    traced.imagination.world_model.train()
+    assert not traced.imagination.world_model.unet_features.usable()

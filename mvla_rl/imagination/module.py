@@ -44,7 +44,8 @@ class LatentImagination(nn.Module):
                 text_width=cfg.text_width,
                 past_frames=cfg.past_frames,
                 pretrained=cfg.world_model_path,
-            )
+            ),
+            cfg.compiled,
         )
         self.world_model.requires_grad_(cfg.trainable_world_model)
         self.fpn = FeaturePyramid(self.world_model.feature_channels, width, cfg.tokens)

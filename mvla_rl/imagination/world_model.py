@@ -40,6 +40,7 @@ import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
 from torch import Tensor, nn
 
+from mvla_rl.compiled import Backend, CompiledCall
 from mvla_rl.encoders.tokenizer import ByteTokenizer
 from mvla_rl.schema import check_types
 
@@ -107,7 +108,8 @@ class LatentVideoWorldModel(nn.Module):
     replace ``latent_channels``, ``vae_channels``, ``unet_channels`` and ``text_width``);
     otherwise the small configuration of ``cfg``, trained from scratch."""
 
-    def __init__(self, cfg: WorldModelConfig):
+    def __init__(self, cfg: WorldModelConfig, compiled: Backend = "eager"):
+        """``compiled``: how inference runs the UNet for features (``mvla_rl.compiled``)."""
         super().__init__()
         if cfg.pretrained:
             self.vae, self.unet = _load_svd(cfg.pretrained, cfg.past_frames)
@@ -123,6 +125,9 @@ class LatentVideoWorldModel(nn.Module):
         # SVD's temporal decoder mixes a clip's frames, so it is told how many a clip holds
         self._clip_decoder = "num_frames" in inspect.signature(self.vae.decode).parameters
         self.cfg = cfg
+        self.unet_features = CompiledCall(
+            UNetFeatures(self.unet), compiled, owner=self.unet, field="imagination.compiled"
+        )
         self.latent_size = cfg.image_size // 2 ** (len(cfg.vae_channels) - 1)
         self.tokenizer = ByteTokenizer(cfg.max_prompt_bytes, field="max_prompt_bytes")
         self.text = nn.Embedding(self.tokenizer.vocab_size, cfg.text_width)
@@ -213,10 +218,17 @@ class LatentVideoWorldModel(nn.Module):
         """The current frame's latents [B, C, h, w] from the stacked conditioning."""
         return zc[:, -self.cfg.latent_channels :]
 
-    def _unet(self, noisy: Tensor, tau: Tensor, zc: Tensor, context: Tensor) -> Tensor:
+    def _unet(
+        self, noisy: Tensor, tau: Tensor, zc: Tensor, context: Tensor, features: bool = False
+    ) -> Tensor | tuple[Tensor, ...]:
+        """The UNet's predicted latents; with ``features``, also its mid and up blocks'
+        outputs (``latent_features``), through the compiled call in inference."""
         cond = zc[:, None].expand(-1, noisy.shape[1], -1, -1, -1)
         ids = torch.zeros(noisy.shape[0], 3, device=noisy.device)
-        return self.unet(torch.cat([noisy, cond], 2), tau, context, ids).sample
+        x = torch.cat([noisy, cond], 2)
+        if features:
+            return self.unet_features(x, tau, context, ids)
+        return self.unet(x, tau, context, ids).sample
 
     # ---- training -------------------------------------------------------------------------
     def vae_loss(self, frames: Tensor) -> Tensor:
@@ -255,16 +267,29 @@ class LatentVideoWorldModel(nn.Module):
         conditioning latents zc (see ``condition``). ``shared_noise``: one noise sample for
         every row, so that a frame's result does not depend on the batch it is in (what
         makes imagination features cacheable)."""
+        return self._denoise_chain(zc, instructions, steps, generator, shared_noise)[0]
+
+    def _denoise_chain(
+        self,
+        zc: Tensor,
+        instructions: list[str],
+        steps: int,
+        generator: torch.Generator | None,
+        shared_noise: bool,
+        features: bool = False,
+    ) -> tuple[Tensor, tuple[Tensor, ...]]:
+        """``_denoise``'s latents and, with ``features``, the last step's block outputs."""
         ctx = self.context(instructions)
         b = zc.shape[0]
         shape = (1 if shared_noise else b, self.cfg.horizon, self.cfg.latent_channels, *zc.shape[-2:])
         x = torch.randn(shape, generator=generator, device=zc.device).expand(b, *shape[1:])
         self.sampler.set_timesteps(steps)
-        x0 = x
+        x0, blocks = x, ()
         for tau in self.sampler.timesteps:
-            x0 = self._unet(x, torch.full((b,), int(tau), device=x.device), zc, ctx)
+            out = self._unet(x, torch.full((b,), int(tau), device=x.device), zc, ctx, features)
+            x0, blocks = (out[0], out[1:]) if features else (out, ())
             x = self.sampler.step(x0, tau, x, eta=0.0).prev_sample
-        return x0
+        return x0, blocks
 
     @torch.no_grad()
     def imagine(
@@ -320,21 +345,33 @@ class LatentVideoWorldModel(nn.Module):
         """``features`` from conditioning latents already encoded (zc [B, (P+1) C, h, w],
         see ``condition``): a policy carries its past frames' latents, so that each frame
         is encoded once, not P+1 times."""
+        _, last = self._denoise_chain(zc, instructions, steps, generator, shared_noise=True, features=True)
+        b, k = zc.shape[0], self.cfg.horizon
+        return [f.reshape(b, k, *f.shape[1:]) for f in last]
+
+
+class UNetFeatures(nn.Module):
+    """The UNet's predicted latents and its mid and up blocks' outputs (what imagination
+    reads), as one function of tensors: forward hooks are Python, so a traced graph would
+    not run them, but it returns what they capture while tracing."""
+
+    def __init__(self, unet: nn.Module):
+        super().__init__()
+        self.unet = unet
+
+    def forward(self, x: Tensor, tau: Tensor, context: Tensor, ids: Tensor) -> tuple[Tensor, ...]:
         captured: list[Tensor] = []
 
         def grab(module, args, out):
             captured.append(out if torch.is_tensor(out) else out[0])
 
-        blocks = [self.unet.mid_block, *self.unet.up_blocks]
-        hooks = [blk.register_forward_hook(grab) for blk in blocks]
+        hooks = [blk.register_forward_hook(grab) for blk in (self.unet.mid_block, *self.unet.up_blocks)]
         try:
-            self._denoise(zc, instructions, steps, generator, shared_noise=True)
+            sample = self.unet(x, tau, context, ids, return_dict=False)[0]
         finally:
             for h in hooks:
                 h.remove()
-        last = captured[-len(blocks) :]
-        b, k = zc.shape[0], self.cfg.horizon
-        return [f.reshape(b, k, *f.shape[1:]) for f in last]
+        return (sample, *captured)
 
 
 class FeaturePyramid(nn.Module):
