@@ -14,9 +14,9 @@ Sections, every ratio from one process with the variants timed in alternating ro
    (``action.repeat=1``): FLOPs (``torch.utils.flop_counter``, forward and backward),
    seconds, achieved GFLOP/s;
 3. a policy call at 64 px, batch 1 and 8 (a full memory bank; MemoryVLA++ refreshing its
-   imagination every call), with the compiled denoiser (the default) and with the eager
-   one; FLOPs and milliseconds, and the memory's and the imagination's ratios of each
-   (MemoryVLA over reactive, MemoryVLA++ over MemoryVLA);
+   imagination every call), with the compiled denoiser and world-model UNet (the
+   defaults) and with the eager ones; FLOPs and milliseconds, and the memory's and the
+   imagination's ratios of each (MemoryVLA over reactive, MemoryVLA++ over MemoryVLA);
 4. the same FLOP ratios at a paper-scale configuration (a 4096-wide 32-layer LM,
    1024/1152-wide 24-layer towers on 224 px (256 perceptual tokens), a DiT-B expert,
    SVD's UNet widths), counted on the ``meta`` device: no memory, no time.
@@ -150,7 +150,11 @@ def train_step(policy: MemoryVLAPolicy, batch: TensorDict) -> None:
 
 # ---- inference --------------------------------------------------------------------------------
 def inference_policies(image_size: int, denoiser: str) -> dict[str, MemoryVLAPolicy]:
-    overrides = {"vision": {"image_size": image_size}, "action": {"denoiser": denoiser}}
+    overrides = {
+        "vision": {"image_size": image_size},
+        "action": {"denoiser": denoiser},
+        "imagination": {"compiled": denoiser},
+    }
     out = {}
     for name in METHODS:
         torch.manual_seed(0)
@@ -186,6 +190,7 @@ PAPER_SCALE = {
     "memory": {"heads": 8},
     "action": {"width": 768, "depth": 12, "heads": 12, "denoiser": "eager"},
     "imagination": {
+        "compiled": "eager",
         "vae_channels": (128, 256, 512, 512),
         "unet_channels": (320, 640, 1280, 1280),
         "text_width": 1024,
@@ -330,7 +335,13 @@ def main(cfg: DictConfig) -> None:
         "imagination": b1["memoryvla_pp"] / b1["memoryvla"],
     }
     # the meta count checked against the CPU one at the default config, then at paper scale
-    check = meta_gflop({"vision": {"image_size": cfg.image_size}, "action": {"denoiser": "eager"}})
+    check = meta_gflop(
+        {
+            "vision": {"image_size": cfg.image_size},
+            "action": {"denoiser": "eager"},
+            "imagination": {"compiled": "eager"},
+        }
+    )
     checked = results["meta_check_mflop"] = {k: {"meta": v * 1e3, "cpu": f1[k]} for k, v in check.items()}
     print(
         "batch-1 MFLOP counted on meta vs on the CPU: "
