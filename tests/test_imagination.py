@@ -192,3 +192,21 @@ def test_the_traced_unet_gives_the_eager_features_and_training_runs_eager():
     assert len(traced.imagination.world_model.unet_features._graphs) == 1
     traced.imagination.world_model.train()
     assert not traced.imagination.world_model.unet_features.usable()
+
+
+def test_a_rollout_with_the_traced_imagination_equals_the_eager_one():
+    eager = _pp_policy(refresh=1)
+    traced = copy.deepcopy(eager)
+    im = traced.imagination
+    for call in (im.world_model.unet_features, im.head, im.integrate):
+        call.backend = "torchscript"
+    frames = torch.randint(
+        0, 256, (3, 2, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(2)
+    )
+    resets = [[True, True], [False, False], [False, True]]
+    with torch.no_grad():
+        a, _, _ = _roll(eager, frames, resets)
+        b, _, _ = _roll(traced, frames, resets)
+    for x, y in zip(a, b, strict=True):
+        torch.testing.assert_close(x["latents"], y["latents"], rtol=1e-4, atol=1e-5)
+    assert im.head._graphs and im.integrate._graphs and im.world_model.unet_features._graphs

@@ -24,10 +24,22 @@ from torch import Tensor, nn
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
+from mvla_rl.compiled import CompiledCall
 from mvla_rl.config import ImaginationConfig
 from mvla_rl.imagination.former import ImaginationFormer
 from mvla_rl.imagination.integration import MemoryGuidedIntegration
 from mvla_rl.imagination.world_model import FeaturePyramid, LatentVideoWorldModel, WorldModelConfig
+
+
+class _Head(nn.Module):
+    """The FPN and the former over the world model's features as flat tensor arguments."""
+
+    def __init__(self, fpn: FeaturePyramid, former: ImaginationFormer):
+        super().__init__()
+        self.fpn, self.former = fpn, former
+
+    def forward(self, *features: Tensor) -> Tensor:
+        return self.former(self.fpn(list(features)))
 
 
 class LatentImagination(nn.Module):
@@ -51,6 +63,11 @@ class LatentImagination(nn.Module):
         self.fpn = FeaturePyramid(self.world_model.feature_channels, width, cfg.tokens)
         self.former = ImaginationFormer(cfg.horizon, cfg.queries, width, cfg.heads)
         self.integration = MemoryGuidedIntegration(width, cfg.heads, cfg.integration)
+        # a rollout's calls of the two, traced per input shape (mvla_rl.compiled)
+        self.head = CompiledCall(
+            _Head(self.fpn, self.former), cfg.compiled, owner=self, field="imagination.compiled"
+        )
+        self.integrate = CompiledCall(self.integration, cfg.compiled, field="imagination.compiled")
         self.state_keys = [("imagination", "latents"), ("imagination", "age"), ("imagination", "valid")]
         spec = {
             "latents": Unbounded((cfg.horizon, cfg.queries, width)),
@@ -129,9 +146,9 @@ class LatentImagination(nn.Module):
         if refresh.any():
             rows = refresh.nonzero().squeeze(-1)
             feats = self.latent_features(frames[rows].flatten(1, 2), [instructions[i] for i in rows.tolist()])
-            latents = latents.index_copy(0, rows, self.former(self.fpn(feats)).to(latents.dtype))
+            latents = latents.index_copy(0, rows, self.head(*feats).to(latents.dtype))
         new["latents"] = latents.detach()
-        return self.integration(p, latents), TensorDict(new, batch_size=state.batch_size), refresh
+        return self.integrate(p, latents), TensorDict(new, batch_size=state.batch_size), refresh
 
     def _encode(self, image: Tensor, rows: Tensor) -> Tensor:
         """The latents [B, C, h, w] of the frames uint8 [B, 3, H, W] where ``rows`` [B] bool
