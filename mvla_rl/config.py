@@ -131,9 +131,6 @@ class ImaginationConfig:
     unet_channels: tuple[int, ...] = (32, 64)  # multiples of 32 (the SVD UNet's GroupNorm)
     text_width: int = 64  # the world model's instruction embedding width
     world_model_path: str | None = None  # a local SVD directory (unet/, vae/): replaces the sizes above
-    # inference's UNet call (no gradients, eval mode): eager, or a graph traced per input
-    # shape (mvla_rl.compiled): torchscript (a second) or inductor (tens of seconds)
-    compiled: Literal["eager", "torchscript", "inductor"] = "torchscript"
 
 
 @dataclass
@@ -172,9 +169,6 @@ class ActionConfig:
     # token: the condition is only the prepended token (the paper); adaln: it also scales
     # and shifts every block's LayerNorms (DiT's adaLN), a stronger path for the condition
     conditioning: Literal["token", "adaln"] = "token"
-    # inference's denoising step (no gradients, eval mode): eager, or a graph compiled per
-    # input shape (action.compiled): torchscript (a second to trace) or inductor (tens of seconds)
-    denoiser: Literal["eager", "torchscript", "inductor"] = "torchscript"
 
 
 @dataclass
@@ -189,6 +183,10 @@ class ExecutionConfig:
     ensemble_alpha: float = 0.1  # ensemble weight exp(alpha * cos)
     open_loop_steps: int = 8  # actions per chunk executed (open_loop and chunk)
     binarize_gripper: bool = True  # the gripper dim to -1 / +1 at execution
+    # inference's small modules (the DiT's denoising step, the world model's UNet, the
+    # imagination head): eager, or graphs compiled per input shape (mvla_rl.compiled),
+    # torchscript (a second to trace) or inductor (tens of seconds); training is always eager
+    compiled: Literal["eager", "torchscript", "inductor"] = "torchscript"
 
 
 @dataclass

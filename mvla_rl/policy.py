@@ -112,7 +112,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             PerceptualCognitiveMemory(config.memory, n_tokens, pw, cw) if config.memory.enabled else None
         )
         self.imagination = (
-            LatentImagination(config.imagination, config.vision.image_size, pw)
+            LatentImagination(config.imagination, config.vision.image_size, pw, config.execution.compiled)
             if config.imagination.enabled
             else None
         )
@@ -138,7 +138,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             nn.Sequential(nn.Linear(pc.dim, cw), nn.GELU(), nn.Linear(cw, cw)) if pc.enabled else None
         )
         self.state_normalizer = ActionNormalizer(pc.dim) if pc.enabled else None
-        self.expert = DiffusionActionExpert(config.action, cw, pw)
+        self.expert = DiffusionActionExpert(config.action, cw, pw, config.execution.compiled)
         self.normalizer = ActionNormalizer(config.action.action_dim)
         self.executor = ChunkExecutor(config.execution, config.action.chunk, config.action.action_dim)
         self.image_keys = [("observation", cam) for cam in config.vision.cameras]

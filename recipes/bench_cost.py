@@ -152,8 +152,7 @@ def train_step(policy: MemoryVLAPolicy, batch: TensorDict) -> None:
 def inference_policies(image_size: int, denoiser: str) -> dict[str, MemoryVLAPolicy]:
     overrides = {
         "vision": {"image_size": image_size},
-        "action": {"denoiser": denoiser},
-        "imagination": {"compiled": denoiser},
+        "execution": {"compiled": denoiser},
     }
     out = {}
     for name in METHODS:
@@ -188,9 +187,9 @@ PAPER_SCALE = {
     "perception": {"hidden": 512, "se_reduction": 16, "width": 256},
     "cognition": {"width": 4096, "depth": 32, "heads": 32, "visual_tokens": 256},
     "memory": {"heads": 8},
-    "action": {"width": 768, "depth": 12, "heads": 12, "denoiser": "eager"},
+    "action": {"width": 768, "depth": 12, "heads": 12},
+    "execution": {"compiled": "eager"},
     "imagination": {
-        "compiled": "eager",
         "vae_channels": (128, 256, 512, 512),
         "unet_channels": (320, 640, 1280, 1280),
         "text_width": 1024,
@@ -320,7 +319,7 @@ def main(cfg: DictConfig) -> None:
             latency[f"batch{batch}"] = ms
             print(
                 f"batch {batch} call: "
-                + " | ".join(f"{m} {ms[m]:.1f} ms (eager denoiser {ms[m + '_eager']:.1f})" for m in METHODS),
+                + " | ".join(f"{m} {ms[m]:.1f} ms (eager {ms[m + '_eager']:.1f})" for m in METHODS),
                 flush=True,
             )
     results["latency_ms"] = latency
@@ -338,8 +337,7 @@ def main(cfg: DictConfig) -> None:
     check = meta_gflop(
         {
             "vision": {"image_size": cfg.image_size},
-            "action": {"denoiser": "eager"},
-            "imagination": {"compiled": "eager"},
+            "execution": {"compiled": "eager"},
         }
     )
     checked = results["meta_check_mflop"] = {k: {"meta": v * 1e3, "cpu": f1[k]} for k, v in check.items()}

@@ -91,8 +91,8 @@ def test_copies_and_pickles_drop_their_graphs_and_bad_backends_are_refused():
         assert other.expert.denoise.model is other.expert.model
         with torch.no_grad():
             torch.testing.assert_close(other(td.clone())["action"], action)
-    eager = tiny_policy(action={"denoiser": "eager"})
+    eager = tiny_policy(execution={"compiled": "eager", "ensemble_chunks": 2})
     with torch.no_grad():
         torch.testing.assert_close(eager(td.clone())["action"], action, rtol=1e-4, atol=1e-4)
-    with pytest.raises(TypeError, match="action.denoiser='jit' must be one of"):
-        tiny_policy(action={"denoiser": "jit"})
+    with pytest.raises(TypeError, match="execution.compiled='jit' must be one of"):
+        tiny_policy(execution={"compiled": "jit"})

@@ -73,9 +73,9 @@ def _pp_policy(refresh: int):
             "refresh": refresh,
             "horizon": 2,
             "tokens": 4,
-            "compiled": "eager",
             **small,
-        }
+        },
+        execution={"compiled": "eager", "ensemble_chunks": 2},
     )
 
 

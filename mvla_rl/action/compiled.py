@@ -29,7 +29,7 @@ class _Flat(nn.Module):
 class CompiledDenoiser:
     def __init__(self, model: DiT, backend: Backend):
         self.model = model
-        self.call = CompiledCall(_Flat(model), backend, frozen=True, owner=model, field="action.denoiser")
+        self.call = CompiledCall(_Flat(model), backend, frozen=True, owner=model, field="execution.compiled")
         self._chain: KeysValues | None = None  # the keys and values of the chain last run
 
     def __getstate__(self) -> dict:

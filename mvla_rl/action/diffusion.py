@@ -13,6 +13,7 @@ from torch import Tensor, nn
 
 from mvla_rl.action.compiled import CompiledDenoiser
 from mvla_rl.action.dit import DiT, KeysValues
+from mvla_rl.compiled import Backend
 from mvla_rl.config import ActionConfig
 
 
@@ -20,7 +21,10 @@ class DiffusionActionExpert(nn.Module):
     """Diffusion over normalised chunks [B, T, A] in [-1, 1]; the DiT predicts the noise
     (``prediction="epsilon"``, the paper) or the clean chunk (``"sample"``)."""
 
-    def __init__(self, cfg: ActionConfig, cognitive_width: int, perceptual_width: int):
+    def __init__(
+        self, cfg: ActionConfig, cognitive_width: int, perceptual_width: int, compiled: Backend = "eager"
+    ):
+        """``compiled``: how inference runs the denoising step (``mvla_rl.compiled``)."""
         super().__init__()
         if cfg.prediction not in ("epsilon", "sample"):
             raise ValueError(f"unknown prediction {cfg.prediction!r}: use 'epsilon' or 'sample'")
@@ -35,7 +39,7 @@ class DiffusionActionExpert(nn.Module):
             perceptual_width,
             cfg.conditioning,
         )
-        self.denoise = CompiledDenoiser(self.model, cfg.denoiser)  # model.denoise, compiled in inference
+        self.denoise = CompiledDenoiser(self.model, compiled)  # model.denoise, compiled in inference
         self.null_cognitive = nn.Parameter(torch.randn(cognitive_width) * 0.02)  # CFG's unconditional token
         schedule = {
             "num_train_timesteps": cfg.train_steps,

@@ -24,7 +24,7 @@ from torch import Tensor, nn
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
-from mvla_rl.compiled import CompiledCall
+from mvla_rl.compiled import Backend, CompiledCall
 from mvla_rl.config import ImaginationConfig
 from mvla_rl.imagination.former import ImaginationFormer
 from mvla_rl.imagination.integration import MemoryGuidedIntegration
@@ -43,7 +43,8 @@ class _Head(nn.Module):
 
 
 class LatentImagination(nn.Module):
-    def __init__(self, cfg: ImaginationConfig, image_size: int, width: int):
+    def __init__(self, cfg: ImaginationConfig, image_size: int, width: int, compiled: Backend = "eager"):
+        """``compiled``: how inference runs the world model and the head (``mvla_rl.compiled``)."""
         super().__init__()
         self.cfg = cfg
         self.world_model = LatentVideoWorldModel(
@@ -57,7 +58,7 @@ class LatentImagination(nn.Module):
                 past_frames=cfg.past_frames,
                 pretrained=cfg.world_model_path,
             ),
-            cfg.compiled,
+            compiled,
         )
         self.world_model.requires_grad_(cfg.trainable_world_model)
         self.fpn = FeaturePyramid(self.world_model.feature_channels, width, cfg.tokens)
@@ -65,9 +66,9 @@ class LatentImagination(nn.Module):
         self.integration = MemoryGuidedIntegration(width, cfg.heads, cfg.integration)
         # a rollout's calls of the two, traced per input shape (mvla_rl.compiled)
         self.head = CompiledCall(
-            _Head(self.fpn, self.former), cfg.compiled, owner=self, field="imagination.compiled"
+            _Head(self.fpn, self.former), compiled, owner=self, field="execution.compiled"
         )
-        self.integrate = CompiledCall(self.integration, cfg.compiled, field="imagination.compiled")
+        self.integrate = CompiledCall(self.integration, compiled, field="execution.compiled")
         self.state_keys = [("imagination", "latents"), ("imagination", "age"), ("imagination", "valid")]
         spec = {
             "latents": Unbounded((cfg.horizon, cfg.queries, width)),

@@ -126,7 +126,7 @@ class LatentVideoWorldModel(nn.Module):
         self._clip_decoder = "num_frames" in inspect.signature(self.vae.decode).parameters
         self.cfg = cfg
         self.unet_features = CompiledCall(
-            UNetFeatures(self.unet), compiled, owner=self.unet, field="imagination.compiled"
+            UNetFeatures(self.unet), compiled, owner=self.unet, field="execution.compiled"
         )
         self.latent_size = cfg.image_size // 2 ** (len(cfg.vae_channels) - 1)
         self.tokenizer = ByteTokenizer(cfg.max_prompt_bytes, field="max_prompt_bytes")
