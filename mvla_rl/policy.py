@@ -109,7 +109,9 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         # frame stacks: which of the k frames a perceptual token comes from (oldest first)
         self.frame_embedding = nn.Parameter(torch.zeros(history, 1, pw)) if history > 1 else None
         self.memory = (
-            PerceptualCognitiveMemory(config.memory, n_tokens, pw, cw) if config.memory.enabled else None
+            PerceptualCognitiveMemory(config.memory, n_tokens, pw, cw, config.execution.compiled)
+            if config.memory.enabled
+            else None
         )
         self.imagination = (
             LatentImagination(config.imagination, config.vision.image_size, pw, config.execution.compiled)

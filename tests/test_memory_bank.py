@@ -260,3 +260,25 @@ def test_the_gate_bias_sets_the_retrieved_tokens_initial_share(bias, share):
     # the gate's weights start near zero (std 1e-3): its bias alone sets the share, to a few 1e-3
     torch.testing.assert_close(g, torch.full_like(g, share), rtol=0, atol=1e-2)
     assert abs(float(g.mean()) - share) < 1e-3
+
+
+def test_a_full_banks_traced_retrieval_equals_the_eager_one_and_partial_banks_run_eager():
+    torch.manual_seed(0)
+    eager = MemoryStream(16, layers=2, heads=4, fusion="gate", timestep_encoding=True)
+    traced = copy.deepcopy(eager)
+    traced.full_bank.backend = "torchscript"
+    eager.eval(), traced.eval()
+    x, entries, times = torch.randn(2, 5, 16), torch.randn(2, 4, 5, 16), torch.rand(2, 4) * 10
+    full = torch.ones(2, 4, dtype=torch.bool)
+    partial = torch.tensor([[True, True, False, False], [True, False, False, False]])
+    with torch.no_grad():
+        for _ in range(2):  # traced, then from the graph
+            torch.testing.assert_close(
+                traced(x, entries, times, full)[0], eager(x, entries, times, full)[0], rtol=1e-5, atol=1e-5
+            )
+        torch.testing.assert_close(
+            traced(x, entries, times, partial)[0], eager(x, entries, times, partial)[0]
+        )
+    assert len(traced.full_bank._graphs) == 1  # the partial bank took the eager path
+    out, _ = traced(x, entries, times, full)  # gradients on: eager, differentiable
+    assert out.requires_grad

@@ -18,6 +18,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 from torchrl.modules.tensordict_module.rnn import recurrent_mode
 
+from mvla_rl.compiled import Backend
 from mvla_rl.config import MemoryConfig
 from mvla_rl.memory import bank
 from mvla_rl.memory.retrieval import MemoryStream
@@ -31,7 +32,15 @@ STREAMS = {"perceptual": ("perceptual",), "cognitive": ("cognitive",), "both": (
 class PerceptualCognitiveMemory(TensorDictModuleBase):
     """Retrieval + fusion + write-back/consolidation for the enabled streams."""
 
-    def __init__(self, cfg: MemoryConfig, n_tokens: int, perceptual_width: int, cognitive_width: int):
+    def __init__(
+        self,
+        cfg: MemoryConfig,
+        n_tokens: int,
+        perceptual_width: int,
+        cognitive_width: int,
+        compiled: Backend = "eager",
+    ):
+        """``compiled``: how inference runs a full bank's retrieval (``mvla_rl.compiled``)."""
         super().__init__()
         if cfg.streams not in STREAMS:
             raise ValueError(f"unknown memory streams {cfg.streams!r}: use {list(STREAMS)}")
@@ -50,6 +59,7 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
                     cfg.key_init,
                     cfg.qk_norm,
                     cfg.gate_bias,
+                    compiled,
                 )
                 for s in self.streams
             }

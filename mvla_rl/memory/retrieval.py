@@ -8,6 +8,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mvla_rl.compiled import Backend, CompiledCall
+
 
 def sinusoidal(t: Tensor, dim: int, max_period: float = 10000.0) -> Tensor:
     """Sinusoidal embedding of (possibly fractional) steps ``t [...] -> [..., dim]``."""
@@ -146,7 +148,9 @@ class MemoryStream(nn.Module):
         key_init: str = "random",
         qk_norm: bool = False,
         gate_bias: float = 0.0,
+        compiled: Backend = "eager",
     ):
+        """``compiled``: how inference runs a full bank's retrieval (``mvla_rl.compiled``)."""
         super().__init__()
         if fusion not in ("gate", "add"):
             raise ValueError(f"unknown fusion {fusion!r}: use 'gate' or 'add'")
@@ -159,6 +163,8 @@ class MemoryStream(nn.Module):
             self.gate = nn.Linear(2 * width, width)
             nn.init.normal_(self.gate.weight, std=1e-3)
             nn.init.constant_(self.gate.bias, gate_bias)  # sigmoid(gate_bias): the retrieved side's share
+        # every slot valid (a rollout's steady state): no mask, no empty bank, one traced graph
+        self.full_bank = CompiledCall(_FullBank(self), compiled, owner=self, field="execution.compiled")
 
     def forward(
         self, x: Tensor, entries: Tensor, times: Tensor, valid: Tensor, need_weights: bool = False
@@ -167,9 +173,10 @@ class MemoryStream(nn.Module):
         used = occupied(valid)
         if used < capacity:  # slots past every row's last entry: no keys to project or attend to
             entries, times, valid = entries[:, :used], times[:, :used], valid[:, :used]
+        if not need_weights and bool(valid.all()):
+            return self.full_bank(x, entries, times), None
         b, cap, n, d = entries.shape
-        values = entries.flatten(1, 2)
-        keys = values if self.te is None else (entries + self.te(times)[:, :, None]).flatten(1, 2)
+        values, keys = self._keys_values(entries, times)
         empty = ~valid.any(-1)
         any_empty = bool(empty.any())
         ignore = None  # a full bank (the steady state of a rollout) needs no attention mask
@@ -186,5 +193,34 @@ class MemoryStream(nn.Module):
         if self.fusion == "add":  # nothing to add from an empty bank
             added = torch.where(empty[:, None, None], torch.zeros_like(h), h) if any_empty else h
             return x + added, weights
+        return self._fuse(x, retrieved), weights
+
+    def _keys_values(self, entries: Tensor, times: Tensor) -> tuple[Tensor, Tensor]:
+        """The bank's values [B, L N, D] and keys (with the timestep encoding) [B, L N, D]."""
+        values = entries.flatten(1, 2)
+        return values, values if self.te is None else (entries + self.te(times)[:, :, None]).flatten(1, 2)
+
+    def _fuse(self, x: Tensor, retrieved: Tensor) -> Tensor:
+        if self.fusion == "add":
+            return x + retrieved
         g = torch.sigmoid(self.gate(torch.cat([x, retrieved], -1)))
-        return g * retrieved + (1 - g) * x, weights
+        return g * retrieved + (1 - g) * x
+
+    def retrieve_full(self, x: Tensor, entries: Tensor, times: Tensor) -> Tensor:
+        """``forward`` where every slot is valid (no attention weights)."""
+        values, keys = self._keys_values(entries, times)
+        h = x
+        for layer in self.layers:
+            h, _ = layer(h, keys, values, None)
+        return self._fuse(x, h)
+
+
+class _FullBank(nn.Module):
+    """``MemoryStream.retrieve_full`` as a module (what tracing takes)."""
+
+    def __init__(self, stream: MemoryStream):
+        super().__init__()
+        self.stream = stream
+
+    def forward(self, x: Tensor, entries: Tensor, times: Tensor) -> Tensor:
+        return self.stream.retrieve_full(x, entries, times)
