@@ -9,9 +9,9 @@ Sections, every ratio from one process with the variants timed in alternating ro
 2. a training step (``policy.loss`` and backward) at the CPU benchmark's settings (8
    windows x 8 frames, 32 px, chunk 8, the two memory tasks' instructions) for reactive /
    MemoryVLA / MemoryVLA++ (its world-model features precomputed, as training reads them)
-   / framestack8, plus MemoryVLA with the LM as it was before the prompt-first layout
-   (``visual_first`` on byte tokens) and with one diffusion draw per frame
-   (``action.repeat=1``): FLOPs (``torch.utils.flop_counter``, forward and backward),
+   / framestack8 (the defaults), plus MemoryVLA with the prompt-first LM on BPE tokens
+   (``cognition.layout=prompt_first tokenizer=bpe``), and that with one diffusion draw per
+   frame (``action.repeat=1``): FLOPs (``torch.utils.flop_counter``, forward and backward),
    seconds, achieved GFLOP/s;
 3. a policy call at 64 px, batch 1 and 8 (a full memory bank; MemoryVLA++ refreshing its
    imagination every call), with the compiled denoiser and world-model UNet (the
@@ -49,6 +49,7 @@ from recipes.bench_train_step import training_batch
 from recipes.benchmark import commit
 
 METHODS = ("reactive", "memoryvla", "memoryvla_pp", "framestack8")
+PROMPT_FIRST = {"layout": "prompt_first", "tokenizer": "bpe"}
 
 
 def _attention_flops(query_shape, key_shape, value_shape, *args, **kwargs) -> int:
@@ -106,11 +107,8 @@ def training_cases(cfg: DictConfig) -> dict[str, tuple[MemoryVLAPolicy, TensorDi
     overrides = {"vision": {"image_size": cfg.train.image_size}, "action": {"chunk": cfg.train.chunk}}
     variants = {
         **{m: (m, {}) for m in METHODS},
-        "memoryvla_visual_first": (
-            "memoryvla",
-            {"cognition": {"layout": "visual_first", "tokenizer": "bytes"}},
-        ),
-        "memoryvla_repeat1": ("memoryvla", {"action": {"repeat": 1}}),
+        "memoryvla_prompt_first": ("memoryvla", {"cognition": PROMPT_FIRST}),
+        "memoryvla_prompt_first_repeat1": ("memoryvla", {"cognition": PROMPT_FIRST, "action": {"repeat": 1}}),
     }
     cases = {}
     for name, (preset, extra) in variants.items():
@@ -298,12 +296,10 @@ def main(cfg: DictConfig) -> None:
             f"{row['gflops_per_s']:.1f} GFLOP/s",
             flush=True,
         )
-    before = results["train_step"]["memoryvla_visual_first"]
-    results["memoryvla_cheaper_than_visual_first"] = {
-        "gflop": before["gflop"] / flops["memoryvla"],
-        "seconds": before["seconds"] / seconds["memoryvla"],
-        "gflop_repeat1": before["gflop"] / flops["memoryvla_repeat1"],
-        "seconds_repeat1": before["seconds"] / seconds["memoryvla_repeat1"],
+    base = results["train_step"]["memoryvla"]
+    results["memoryvla_cheaper"] = {  # the default step over the prompt-first ones
+        name: {"gflop": base["gflop"] / flops[name], "seconds": base["seconds"] / seconds[name]}
+        for name in ("memoryvla_prompt_first", "memoryvla_prompt_first_repeat1")
     }
     del cases
 

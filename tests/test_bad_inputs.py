@@ -281,7 +281,8 @@ def _broken(tmp_path, checkpoint, config_text=None, weights=None) -> Path:
     )
     data = (checkpoint / "model.safetensors").read_bytes()
     (bad / "model.safetensors").write_bytes(weights(data) if weights else data)
-    (bad / "tokenizer.json").write_text((checkpoint / "tokenizer.json").read_text())
+    if (checkpoint / "tokenizer.json").exists():
+        (bad / "tokenizer.json").write_text((checkpoint / "tokenizer.json").read_text())
     return bad
 
 

@@ -152,7 +152,7 @@ def test_parallel_env_and_multisync_collector_carry_the_memory():
 
 
 def test_save_and_load_give_the_same_policy_and_bad_checkpoints_are_clear_errors(tmp_path):
-    policy = tiny_policy()
+    policy = tiny_policy(cognition={"tokenizer": "bpe"})  # with its tokeniser file
     policy.normalizer.low.fill_(-2.0)
     path = policy.save_pretrained(tmp_path / "ckpt")
     loaded = MemoryVLAPolicy.from_pretrained(path, seed=0).eval()

@@ -168,7 +168,8 @@ def test_the_visual_first_layout_is_the_paper_order():
 
 # ---- the policy: cached and uncached episodes act alike ----------------------------------------
 def test_an_episode_with_the_prompt_cache_acts_as_one_without_it_across_a_reset():
-    cached, uncached = tiny_policy(), tiny_policy()
+    prompt_first = {"layout": "prompt_first", "tokenizer": "bpe"}
+    cached, uncached = tiny_policy(cognition=prompt_first), tiny_policy(cognition=prompt_first)
     uncached.encoder.cognition.cache_size = 0  # forgets every prompt after the call
     g = torch.Generator().manual_seed(0)
     frames = [torch.randint(0, 256, (3, 3, 32, 32), dtype=torch.uint8, generator=g) for _ in range(5)]
@@ -195,7 +196,7 @@ def test_an_episode_with_the_prompt_cache_acts_as_one_without_it_across_a_reset(
 
 
 def test_a_checkpoint_keeps_its_tokeniser_and_an_old_format_loads_as_it_was(tmp_path):
-    policy = tiny_policy()
+    policy = tiny_policy(cognition={"tokenizer": "bpe"})
     path = policy.save_pretrained(tmp_path / "bpe")
     assert json.loads((path / "tokenizer.json").read_text()) == json.loads(SUITE_BPE.read_text())
     old = tiny_policy(cognition={"tokenizer": "bytes", "layout": "visual_first", "vocab_size": 259})
