@@ -12,14 +12,14 @@ eval_envs: 10
 jobs: 2                   # the two policies trained side by side, one core each
 out_dir: outputs/demo
 train:                    # TrainConfig fields (both methods)
-  steps: 1500
+  steps: 600               # what fits ten minutes on 2 cores with both policies training
   batch: 8
   window: 8
   lr: 5e-4
   warmup: 100
   checkpoint_every: 250
   augment: {enabled: false}
-  overrides: {action: {chunk: 8, repeat: 1}, execution: {ensemble_chunks: 1}}
+  overrides: {action: {chunk: 8}}   # the memory task's episodes are 6-16 steps long
 
 hydra:
   run:
