@@ -55,15 +55,16 @@ class CognitionConfig:
     depth: int = 2  # LM blocks
     heads: int = 4  # LM attention heads
     # bytes: one token per UTF-8 byte; bpe: the byte-level BPE trained on the suite's prompts
-    # (a word a token, unknown words in pieces down to bytes; saved with the checkpoint)
+    # (a word a token, unknown words in pieces down to bytes; saved with the checkpoint;
+    # cheaper, but learned the shell game's memory less: docs/findings.md)
     tokenizer: Literal["bpe", "bytes"] = "bytes"
     vocab_size: int = 512  # the LM's token embeddings (at least the tokeniser's vocabulary)
     max_prompt_tokens: int = 128  # longest prompt, in tokens (the suite's longest: 22 BPE, 103 bytes)
+    # prompt_first: [prompt; visual; EOS], the prompt's keys and values computed once per
+    # distinct prompt (a departure from the paper, learned as well: docs/findings.md);
     # visual_first: [visual; prompt; EOS], the paper's order, the whole sequence for every
-    # frame; prompt_first: [prompt; visual; EOS], the prompt's keys and values computed once
-    # per distinct prompt (cheaper; learned the shell game's memory less: docs/findings.md).
-    # The built-in LM's; an HF LM reads visual first
-    layout: Literal["prompt_first", "visual_first"] = "visual_first"
+    # frame. The built-in LM's; an HF LM reads visual first
+    layout: Literal["prompt_first", "visual_first"] = "prompt_first"
     visual_tokens: int = 16  # visual tokens fed to the LM (patch grid average-pooled to this)
     # the prompt template around the instruction
     prompt: str = "What action should the robot take to {instruction}?"

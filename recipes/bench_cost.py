@@ -9,9 +9,10 @@ Sections, every ratio from one process with the variants timed in alternating ro
 2. a training step (``policy.loss`` and backward) at the CPU benchmark's settings (8
    windows x 8 frames, 32 px, chunk 8, the two memory tasks' instructions) for reactive /
    MemoryVLA / MemoryVLA++ (its world-model features precomputed, as training reads them)
-   / framestack8 (the defaults), plus MemoryVLA with the prompt-first LM on BPE tokens
-   (``cognition.layout=prompt_first tokenizer=bpe``), and that with one diffusion draw per
-   frame (``action.repeat=1``): FLOPs (``torch.utils.flop_counter``, forward and backward),
+   / framestack8 (the defaults), plus MemoryVLA with the paper's LM (``cognition.layout=
+   visual_first tokenizer=bytes``: every frame its own pass over the prompt), with the
+   prompt-first LM on BPE tokens, and with one diffusion draw per frame
+   (``action.repeat=1``): FLOPs (``torch.utils.flop_counter``, forward and backward),
    seconds, achieved GFLOP/s;
 3. a policy call at 64 px, batch 1 and 8 (a full memory bank; MemoryVLA++ refreshing its
    imagination every call), with the compiled denoiser and world-model UNet (the
@@ -49,7 +50,6 @@ from recipes.bench_train_step import training_batch
 from recipes.benchmark import commit
 
 METHODS = ("reactive", "memoryvla", "memoryvla_pp", "framestack8")
-PROMPT_FIRST = {"layout": "prompt_first", "tokenizer": "bpe"}
 
 
 def _attention_flops(query_shape, key_shape, value_shape, *args, **kwargs) -> int:
@@ -107,8 +107,15 @@ def training_cases(cfg: DictConfig) -> dict[str, tuple[MemoryVLAPolicy, TensorDi
     overrides = {"vision": {"image_size": cfg.train.image_size}, "action": {"chunk": cfg.train.chunk}}
     variants = {
         **{m: (m, {}) for m in METHODS},
-        "memoryvla_prompt_first": ("memoryvla", {"cognition": PROMPT_FIRST}),
-        "memoryvla_prompt_first_repeat1": ("memoryvla", {"cognition": PROMPT_FIRST, "action": {"repeat": 1}}),
+        "memoryvla_visual_first": (
+            "memoryvla",
+            {"cognition": {"layout": "visual_first", "tokenizer": "bytes"}},
+        ),
+        "memoryvla_prompt_first_bpe": (
+            "memoryvla",
+            {"cognition": {"layout": "prompt_first", "tokenizer": "bpe"}},
+        ),
+        "memoryvla_repeat1": ("memoryvla", {"action": {"repeat": 1}}),
     }
     cases = {}
     for name, (preset, extra) in variants.items():
@@ -296,10 +303,10 @@ def main(cfg: DictConfig) -> None:
             f"{row['gflops_per_s']:.1f} GFLOP/s",
             flush=True,
         )
-    base = results["train_step"]["memoryvla"]
-    results["memoryvla_cheaper"] = {  # the default step over the prompt-first ones
-        name: {"gflop": base["gflop"] / flops[name], "seconds": base["seconds"] / seconds[name]}
-        for name in ("memoryvla_prompt_first", "memoryvla_prompt_first_repeat1")
+    paper = results["train_step"]["memoryvla_visual_first"]
+    results["cheaper_than_visual_first"] = {  # the paper's LM's step over the others'
+        name: {"gflop": paper["gflop"] / flops[name], "seconds": paper["seconds"] / seconds[name]}
+        for name in ("memoryvla", "memoryvla_prompt_first_bpe", "memoryvla_repeat1")
     }
     del cases
 

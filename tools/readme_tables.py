@@ -89,12 +89,13 @@ def speed_table() -> str:
         step = d["train_step"][key]
         one, eight = d["latency_ms"]["batch1"][key], d["latency_ms"]["batch8"][key]
         lines.append(f"| {label} | {step['gflop']:.1f} | {step['seconds']:.2f} | {one:.0f} | {eight:.0f} |")
-    first, once = d["train_step"]["memoryvla_prompt_first"], d["train_step"]["memoryvla_prompt_first_repeat1"]
+    step = d["train_step"]
+    paper, once = step["memoryvla_visual_first"], step["memoryvla_repeat1"]
     fr, tr, pr = d["flops_ratio"], d["time_ratio"], d["paper_scale_flops_ratio"]
     lines += [
         "",
-        f"Training: 8 windows x 8 frames at 32 px; MemoryVLA with the prompt-first LM on BPE tokens "
-        f"{first['gflop']:.1f} GFLOP, {first['seconds']:.2f} s, and with `policy.action.repeat=1` "
+        f"Training: 8 windows x 8 frames at 32 px; MemoryVLA with the paper's visual-first LM "
+        f"{paper['gflop']:.1f} GFLOP, {paper['seconds']:.2f} s; with `policy.action.repeat=1` "
         f"{once['gflop']:.1f} GFLOP, {once['seconds']:.2f} s. Calls: 64 px, a full memory bank. "
         f"Batch 1: memory {tr['memory']:.2f}x the reactive call's time ({fr['memory']:.2f}x its FLOPs), "
         f"imagination {tr['imagination']:.2f}x MemoryVLA's ({fr['imagination']:.2f}x); at paper scale "
