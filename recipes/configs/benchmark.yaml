@@ -118,18 +118,19 @@ presets:
           # half the steps: this task's frames in the joint main table (80k), the other task's rows left out
           memoryvla_1250: {policy: memoryvla, steps: 1250, eval_every: 625}
           memoryvla_1250_seed1: {policy: memoryvla, steps: 1250, eval_every: 625, seed: 1}
-      cost:                  # the training-cost switches' learning, ShellGameTouch alone (table shell's demos)
+      cost:                  # the LM's layout and tokeniser: is the memory learned as well? (table shell's demos)
         tasks: [ShellGameTouch]
         demos_of: shell
         methods:
-          memoryvla: {policy: memoryvla}   # the prompt-first LM with the BPE tokeniser (the defaults)
-          memoryvla_seed1: {policy: memoryvla, seed: 1}
-          # the LM as before: the paper's visual-first order on byte tokens, every frame its own pass
-          memoryvla_visual_first: {policy: memoryvla, overrides: {cognition: {layout: visual_first, tokenizer: bytes}}}
-          memoryvla_visual_first_seed1: {policy: memoryvla, seed: 1, overrides: {cognition: {layout: visual_first, tokenizer: bytes}}}
-          # the prompt first on byte tokens: the layout or the tokeniser?
+          # the defaults: the prompt first (its keys and values once per distinct prompt), byte tokens
           memoryvla_prompt_first_bytes: {policy: memoryvla, overrides: {cognition: {layout: prompt_first, tokenizer: bytes}}}
           memoryvla_prompt_first_bytes_seed1: {policy: memoryvla, seed: 1, overrides: {cognition: {layout: prompt_first, tokenizer: bytes}}}
+          # the paper's order: every frame its own pass over the prompt
+          memoryvla_visual_first: {policy: memoryvla, overrides: {cognition: {layout: visual_first, tokenizer: bytes}}}
+          memoryvla_visual_first_seed1: {policy: memoryvla, seed: 1, overrides: {cognition: {layout: visual_first, tokenizer: bytes}}}
+          # the prompt first on BPE tokens (a word a token): cheaper still
+          memoryvla_prompt_first_bpe: {policy: memoryvla, overrides: {cognition: {layout: prompt_first, tokenizer: bpe}}}
+          memoryvla_prompt_first_bpe_seed1: {policy: memoryvla, seed: 1, overrides: {cognition: {layout: prompt_first, tokenizer: bpe}}}
       ablations_shell:       # the memory ablations where the memory is learned: ShellGameTouch alone,
         tasks: [ShellGameTouch]   # on table shell's demos (rows of the same recipe there are kept, not rerun)
         demos_of: shell
