@@ -25,6 +25,7 @@ from typing import Literal
 
 import torch
 from torch import Tensor, nn
+from torch.utils._python_dispatch import _get_current_dispatch_mode
 
 Backend = Literal["eager", "torchscript", "inductor"]
 BACKENDS = ("eager", "torchscript", "inductor")
@@ -57,7 +58,14 @@ class CompiledCall:
         return {**self.__dict__, "_graphs": OrderedDict(), "_stamp": ()}
 
     def usable(self) -> bool:
-        return self.backend != "eager" and not torch.is_grad_enabled() and not self.owner.training
+        """Inference only, and outside Python dispatch modes (``FlopCounterMode``, fake
+        tensors), which see eager operators but not a traced graph's."""
+        return (
+            self.backend != "eager"
+            and not torch.is_grad_enabled()
+            and not self.owner.training
+            and _get_current_dispatch_mode() is None
+        )
 
     def refresh(self) -> None:
         """Drop the frozen graphs if any weight changed since they were built."""

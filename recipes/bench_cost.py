@@ -69,7 +69,9 @@ CPU_ATTENTION = {
 
 def gflop(fn) -> float:
     """The floating-point operations of ``fn()``, in billions (the fused inference fast
-    path of ``nn.TransformerEncoderLayer`` is off while counting: it has no formula)."""
+    path of ``nn.TransformerEncoderLayer`` is off while counting: it has no formula). A
+    policy call is counted on a fresh policy: an episode's first call, which computes the
+    instruction's keys and values (later calls read them from the cache)."""
     fastpath = torch.backends.mha.get_fastpath_enabled()
     torch.backends.mha.set_fastpath_enabled(False)
     try:

@@ -115,6 +115,7 @@ def megaflops(fn) -> float:
     """The floating-point operations of one ``fn()``, in millions. ``FlopCounterMode``
     has no formula for the CPU attention kernel (given here, as for the GPU ones) nor for
     the fused fast path of ``nn.TransformerEncoderLayer`` in inference (off while counting)."""
+    fn()  # the steady state: the instruction's keys and values cached, as after an episode's first call
     cpu_attention = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_attention_flops}
     fastpath = torch.backends.mha.get_fastpath_enabled()
     torch.backends.mha.set_fastpath_enabled(False)

@@ -96,3 +96,18 @@ def test_copies_and_pickles_drop_their_graphs_and_bad_backends_are_refused():
         torch.testing.assert_close(eager(td.clone())["action"], action, rtol=1e-4, atol=1e-4)
     with pytest.raises(TypeError, match="execution.compiled='jit' must be one of"):
         tiny_policy(execution={"compiled": "jit"})
+
+
+def test_flop_counting_sees_the_eager_operators_not_a_graph():
+    from torch.utils.flop_counter import FlopCounterMode
+
+    dit = _dit()
+    denoiser = CompiledDenoiser(dit, "torchscript")
+    noisy, tau, c, p = _inputs()
+    with torch.no_grad():
+        kv = dit.perceptual_kv(p)
+        denoiser(noisy, tau, c, kv)  # a graph is built
+        with FlopCounterMode(display=False) as counter:
+            out = denoiser(noisy, tau, c, kv)
+    assert counter.get_total_flops() > 0
+    torch.testing.assert_close(out, dit.denoise(noisy, tau, c, kv))
