@@ -97,7 +97,9 @@ class MemoryProbe:
         streams = list(policy.memory.streams) if has_memory else []
         first = {s: torch.zeros(n) for s in streams}
         entropy = {s: torch.zeros(n) for s in streams}
-        gate = {s: torch.zeros(n) for s in streams if s in dict(policy.memory.stream.items())}
+        gate = {
+            s: torch.zeros(n) for s in streams if getattr(policy.memory.stream[s], "gate", None) is not None
+        }
         for t in range(span):
             td = policy_inputs(rows[:, t]).to(device)
             td.update(state)
@@ -115,7 +117,7 @@ class MemoryProbe:
                 p = mass.clamp(min=1e-12)
                 count = valid.sum(-1).clamp(min=2).float()
                 entropy[s][at] = -(p * p.log() * valid).sum(-1) / count.log()
-                if s in gates:
+                if s in gate:  # fusion="add" has no gate
                     gate[s][at] = gates[s][at.to(gates[s].device)].float().mean(-1).cpu()
         err = (pred - self.true).abs()
         out = {
