@@ -54,8 +54,9 @@ def _run_with_kills(code: str, args: list[str], seed: int, window: float) -> int
         )
         assert proc.stdout.readline().strip() == "ready"
         if kills >= KILLS:
-            out, _ = proc.communicate(timeout=600)
-            assert proc.returncode == 0 and "done" in out
+            # read() drains what readline() already buffered; communicate() would not
+            out = proc.stdout.read()
+            assert proc.wait(timeout=600) == 0 and "done" in out
             return kills
         time.sleep(rng.uniform(0.0, window))
         if proc.poll() is None:
