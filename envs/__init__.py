@@ -2,8 +2,8 @@
 
 ``TASKS`` names every task; ``make(task, num_envs=...)`` gives a TorchRL env that
 speaks the ``torchrl.data.vla`` schema; ``make_expert(task)`` gives the scripted
-expert as a TensorDictModule; ``gymnasium.make("mvla/<Task>-v0")`` gives the
-gymnasium env.
+expert as a TensorDictModule; ``gymnasium.make("mvla/<Task>-v<version>")`` gives the
+gymnasium env (``task_class(task).gym_id()``).
 """
 
 from __future__ import annotations
@@ -90,9 +90,9 @@ def make_gym(task: str, **kwargs) -> TaskEnv:
 
 
 for _name in TASKS:
-    if f"mvla/{_name}-v0" not in gym.registry:
+    if task_class(_name).gym_id() not in gym.registry:
         gym.register(
-            id=f"mvla/{_name}-v0",
+            id=task_class(_name).gym_id(),
             entry_point="envs:make_gym",
             kwargs={"task": _name},
             max_episode_steps=None,

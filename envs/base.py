@@ -55,6 +55,8 @@ class Task:
     max_steps: ClassVar[int]
     kind: ClassVar[str]  # "memory" | "imagination" | "general"
     chance: ClassVar[float | None] = None
+    # bumped when what an episode shows or scores changes: demos of another version are refused
+    version: ClassVar[int] = 0
     fields: ClassVar[dict[str, int]] = {}
     home: ClassVar[tuple[float, ...]] = (0.0, -0.2, 0.2, 0.0, 0.0, 0.0)  # x y z yaw pitch roll
     home_gap: ClassVar[float] = 0.08
@@ -62,6 +64,11 @@ class Task:
     @classmethod
     def layout(cls) -> Layout:
         return Layout(cls.fields)
+
+    @classmethod
+    def gym_id(cls) -> str:
+        """The gymnasium id, ``mvla/<name>-v<version>``."""
+        return f"mvla/{cls.name}-v{cls.version}"
 
     @classmethod
     def instructions(cls) -> tuple[str, ...]:
@@ -184,7 +191,7 @@ def check_action(action: Any, batch_shape: tuple[int, ...] = ()) -> np.ndarray:
 
 
 class TaskEnv(gym.Env):
-    """Gymnasium env of one task: ``mvla/<Task>-v0``.
+    """Gymnasium env of one task: ``mvla/<Task>-v<version>``.
 
     Observation (a Dict): ``image`` uint8 [H, W, 3] from the front camera,
     ``state`` float32 [10] (``[x, y, z, roll, pitch, yaw, gap, cmd_x, cmd_y, cmd_z]``: the

@@ -43,6 +43,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from mvla_rl.data import DemoConfig, DemoDataset, collect_demos
 from mvla_rl.data.atomic import tmp_path, write_json
+from mvla_rl.data.demos import task_versions
 from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
 from mvla_rl.imagination.world_model import WorldModelConfig
 from mvla_rl.training.augment import AugmentConfig
@@ -119,7 +120,7 @@ def recipe_of(spec: dict, base: dict, adapted: Path) -> dict:
     return run
 
 
-def shared_rows(results_dir: Path, other: str, preset: str, recipes: dict) -> dict:
+def shared_rows(results_dir: Path, other: str, preset: str, recipes: dict, versions: dict) -> dict:
     """The rows of table ``other`` (whose demos this table trains on) with this table's
     recipe for the same method name: the same run, so kept and marked with where it is
     from instead of trained again. A MemoryVLA++ row is never shared (its recipe names its
@@ -128,7 +129,7 @@ def shared_rows(results_dir: Path, other: str, preset: str, recipes: dict) -> di
     if not path.exists():
         return {}
     theirs = json.loads(path.read_text())
-    if theirs.get("preset") != preset:
+    if theirs.get("preset") != preset or theirs.get("task_versions", {}) != versions:
         return {}
     return {
         name: row | {"from_table": other}
@@ -443,12 +444,19 @@ def main(cfg: DictConfig) -> None:
     )
     demo_seeds = {e["seed"] for e in DemoDataset(data).card["episodes"]}
     out_json = Path(cfg.results_dir) / f"benchmark_{cfg.table}.json"
+    versions = task_versions(tasks)
     results = {"preset": cfg.preset, "commit": commit(), "demo_episodes": episodes, "methods": {}}
+    if versions:  # tasks past their first version; results without the key are of v0 tasks
+        results["task_versions"] = versions
     if out_json.exists():
         old = json.loads(out_json.read_text())
         # a file without demo_episodes predates the key (its demos are the directory's, as now)
         was = old.get("demo_episodes", episodes)
-        if old.get("preset") == cfg.preset and was == episodes:
+        if old.get("preset") == cfg.preset and old.get("task_versions", {}) != versions:
+            print(
+                f"{out_json}: its rows are of other task versions ({old.get('task_versions', {})}): not kept"
+            )
+        elif old.get("preset") == cfg.preset and was == episodes:
             results["methods"], results["commit"] = old["methods"], old["commit"]  # until a row trains
         elif old.get("preset") == cfg.preset:
             print(f"{out_json}: its rows were trained on {was} demos per task, not {episodes}")
@@ -456,7 +464,7 @@ def main(cfg: DictConfig) -> None:
     adapted = root / cfg.table / "world_model" / "checkpoint.pt"
     recipes = {name: recipe_of(spec, base, adapted) for name, spec in specs.items()}
     if demos_of != cfg.table:  # rows copied from that table follow it (retrained or tested again there)
-        shared = shared_rows(Path(cfg.results_dir), demos_of, cfg.preset, recipes)
+        shared = shared_rows(Path(cfg.results_dir), demos_of, cfg.preset, recipes, versions)
         own = {
             n: r for n, r in results["methods"].items() if n not in shared or r.get("from_table") != demos_of
         }

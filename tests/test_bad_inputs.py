@@ -420,6 +420,29 @@ def test_damaged_datasets_are_one_clear_error_each(dataset, damage, match):
         DemoDataset(dataset)
 
 
+def test_demos_of_another_task_version_are_refused(tmp_path, monkeypatch):
+    """RememberColor3 is at v1: a dataset that records no version (v0, the task before its
+    change) or another one is refused, naming both versions; a change of version also
+    makes a resumed collection refuse the directory."""
+    cfg = DemoConfig(tasks=["RememberColor3"], episodes=1, image_size=32, out_dir=str(tmp_path / "d"))
+    root = collect_demos(cfg, progress=False)
+    card = root / "card.json"
+    meta = json.loads(card.read_text())
+    assert meta["task_versions"] == {"RememberColor3": 1}
+    assert "task_versions" not in DemoConfig(tasks=["ShellGameTouch"]).identity()  # v0: unmarked
+    DemoDataset(root)
+    card.write_text(json.dumps({k: v for k, v in meta.items() if k != "task_versions"}))
+    old = "holds RememberColor3-v0 episodes, but the suite's RememberColor3 is now v1"
+    with pytest.raises(ValueError, match=old):
+        DemoDataset(root)
+    card.write_text(json.dumps(meta))
+    monkeypatch.setattr(envs.task_class("RememberColor3"), "version", 2)
+    with pytest.raises(ValueError, match=r"RememberColor3-v1 episodes, but .* now v2 .*: collect its demos"):
+        DemoDataset(root)
+    with pytest.raises(ValueError, match="made with other settings"):
+        collect_demos(cfg, progress=False)
+
+
 def test_a_byte_flip_passes_the_size_check_when_checksums_are_skipped(dataset):
     path = _memmap(dataset, "image.memmap")
     data = bytearray(path.read_bytes())

@@ -115,6 +115,11 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     recount = run_recipe("benchmark.py", kept)
     assert "its rows were trained on 99 demos per task, not 3" in recount
     assert set(json.loads(path.read_text())["methods"]) == {"reactive"}
+    # nor rows of another version of a task (the file's versions are not the suite's)
+    path.write_text(json.dumps(json.loads(path.read_text()) | {"task_versions": {"ShellGameTouch": 7}}))
+    reversion = run_recipe("benchmark.py", kept)
+    assert "its rows are of other task versions ({'ShellGameTouch': 7}): not kept" in reversion
+    assert "task_versions" not in json.loads(path.read_text())  # ShellGameTouch is at v0
     # another execution choice (more validation episodes) evaluates the trained run again, untrained
     before = json.loads(path.read_text())["methods"]["reactive"]
     chosen = run_recipe("benchmark.py", kept + ["presets.smoke.select_episodes=4"])

@@ -43,7 +43,7 @@ def test_layout_labels_are_the_layouts_hidden_cue_and_target(tmp_path):
         cue_on_view("PickPlace", ds.frames["privileged"])
     remember = layout_labels("RememberColor3", [1, 2, 3, 4, 5, 6])
     colours = remember["cue"]  # palette indices of the cued cube
-    assert colours.min() >= 0 and colours.max() < len(envs.task_class("RememberColor3").PALETTE)
+    assert colours.min() >= 0 and colours.max() < len(envs.task_class("RememberColor3").palette())
     assert len(colours.unique()) > 1 and torch.equal(
         colours, layout_labels("RememberColor3", [1, 2, 3, 4, 5, 6])["cue"]
     )

@@ -40,7 +40,10 @@ def expert_success(task: str, seeds: list[int], memoryless: bool = False) -> lis
 def test_suite_lists_every_task_and_registers_gym_ids():
     assert len(envs.TASKS) == 12
     for name in envs.TASKS:
-        assert f"mvla/{name}-v0" in gym.registry
+        assert envs.task_class(name).gym_id() in gym.registry
+    assert "mvla/RememberColor3-v1" in gym.registry and "mvla/ShellGameTouch-v0" in gym.registry
+    with pytest.raises(gym.error.Error, match="RememberColor3-v1"):  # the old version names the new
+        gym.make("mvla/RememberColor3-v0")
 
 
 @pytest.mark.parametrize("task", envs.TASKS)
@@ -102,6 +105,58 @@ def test_memory_task_frames_after_cue_do_not_depend_on_target(task, variants):
         np.testing.assert_array_equal(runs[0][cue_len:], other[cue_len:])
 
 
+@pytest.mark.parametrize("task", ["RememberColor3", "RememberColor5", "RememberColor9"])
+def test_remember_color_is_mikasas(task):
+    """A fixed palette (only the cue varies), the cue alone at one place, the choices in
+    fixed slots (shuffled, jittered) after an empty delay, cubes >= 4 px wide at 32 px."""
+    cls = envs.task_class(task)
+    n = cls.n_choices
+    mikasa = ("red", "lime", "blue", "yellow", "magenta", "cyan", "maroon", "orange", "teal")
+    assert cls.palette() == mikasa[:n]
+    sim = TaskSim(cls)
+    expert = ExpertPolicy(cls)
+    renderer = mujoco.Renderer(sim.model, 32, 32)
+
+    def shot():
+        mujoco.mj_forward(sim.model, sim.data)
+        renderer.update_scene(sim.data, camera="front")
+        return renderer.render().copy()
+
+    cues, orders, widths = set(), set(), []
+    for seed in range(40):
+        sim.reset(seed)
+        task = sim.task
+        cue = task.cubes[task.colors[task.target]]
+        np.testing.assert_allclose(sim.data.mocap_pos[cue], [*cls.CUE_AT, cls.HALF])
+        assert [c for c in task.cubes if sim.data.mocap_pos[c][2] > 0] == [cue]  # the cue alone
+        cues.add(int(task.colors[task.target]))
+        orders.add(tuple(task.colors.tolist()))
+        assert sorted(task.colors.tolist()) == list(range(n))  # every colour, once
+        np.testing.assert_allclose(task.slots[:, :2], cls.slot_centres(), atol=2 * cls.JITTER + 1e-9)
+        if seed >= 3:
+            continue
+        frames = [shot()]
+        decision = cls.CUE_STEPS + cls.DELAY  # the first frame that shows the choices
+        for _ in range(decision):
+            sim.step(expert(torch.from_numpy(sim.privileged())).numpy())
+            frames.append(shot())
+        assert task.phase == 2 and decision - (cls.CUE_STEPS - 1) >= 9  # the cue is >= 9 frames old
+        empty = frames[cls.CUE_STEPS + 1 : decision]  # (the first one: the arm settling)
+        assert all(np.array_equal(f, empty[0]) for f in empty)  # the delay shows nothing new
+        assert not any(np.array_equal(frames[decision], f) for f in empty)
+        for slot in range(n):  # each cube's width in pixels: hide it, count the columns that change
+            body = task.cubes[task.colors[slot]]
+            pos = sim.data.mocap_pos[body].copy()
+            sim.data.mocap_pos[body] = (2.5, 2.5, -1.0)
+            without = shot()
+            sim.data.mocap_pos[body] = pos
+            changed = np.abs(shot().astype(int) - without.astype(int)).sum(-1) > 30
+            widths.append(int(changed.any(0).sum()))
+    renderer.close()
+    assert len(cues) == n and len(orders) > 1
+    assert min(widths) >= 4, widths
+
+
 def test_pressed_buttons_look_as_before():
     seed = 3
     actions = _expert_actions("PushButtonsInOrder", seed, 30)
@@ -154,12 +209,13 @@ def test_doing_nothing_never_succeeds():
 def test_gymnasium_and_sb3_checkers_pass(task):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        gym_check_env(gym.make(f"mvla/{task}-v0").unwrapped, skip_render_check=False)
-        sb3_check_env(gym.make(f"mvla/{task}-v0", instruction_format="bytes").unwrapped)
+        gym_id = envs.task_class(task).gym_id()
+        gym_check_env(gym.make(gym_id).unwrapped, skip_render_check=False)
+        sb3_check_env(gym.make(gym_id, instruction_format="bytes").unwrapped)
 
 
 def test_gym_env_observation_and_bytes_instruction():
-    env = gym.make("mvla/RememberColor5-v0", image_size=32, wrist_camera=True)
+    env = gym.make("mvla/RememberColor5-v1", image_size=32, wrist_camera=True)
     obs, info = env.reset(seed=0)
     assert obs["image"].shape == (32, 32, 3) and obs["wrist_image"].shape == (32, 32, 3)
     assert isinstance(obs["instruction"], str) and "colour" in obs["instruction"]
@@ -169,7 +225,7 @@ def test_gym_env_observation_and_bytes_instruction():
     sim = env.unwrapped.sim
     np.testing.assert_array_equal(info["privileged"], sim.privileged())
     text = obs["instruction"]
-    env2 = gym.make("mvla/RememberColor5-v0", instruction_format="bytes")
+    env2 = gym.make("mvla/RememberColor5-v1", instruction_format="bytes")
     obs2, _ = env2.reset(seed=0)
     assert decode_instruction(obs2["instruction"]) == text
     np.testing.assert_array_equal(obs["state"], obs2["state"])

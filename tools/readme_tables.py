@@ -17,6 +17,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
+sys.path.insert(0, str(ROOT))
+
+from mvla_rl.data.demos import task_label  # noqa: E402
 
 # name: (results file, rows to show (None: all), the command that reproduces it)
 TABLES = {
@@ -56,8 +59,9 @@ def benchmark_table(name: str) -> str:
     data = json.loads((ROOT / "results" / file).read_text())
     methods = data["methods"]
     tasks = list(next(iter(methods.values()))["tasks"])
+    recorded = data.get("task_versions", {})
     lines = [
-        "| method | " + " | ".join(tasks) + " | average |",
+        "| method | " + " | ".join(task_label(t, recorded.get(t, 0)) for t in tasks) + " | average |",
         "|---|" + "---|" * (len(tasks) + 1),
     ]
     for method in rows or _ordered(list(methods)):

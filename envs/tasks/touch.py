@@ -13,7 +13,7 @@ import mujoco
 import numpy as np
 
 from envs.base import Outcome, Task, hide, mocap_id
-from envs.scene import COLORS, rgba
+from envs.scene import rgba
 
 TOUCH_RADIUS = 0.035  # horizontal distance from an object's centre that counts as a touch
 TOUCH_HEIGHT = 0.03  # how far above the object's top the tool point may be
@@ -107,14 +107,37 @@ class ShellGameTouch(Task):
         return np.concatenate([[float(not self.covered)], [self.target], top[self.target], top.ravel()])
 
 
-class RememberColor(Task):
-    """A cube of the target colour, an empty delay, then N coloured cubes: touch the match."""
+# Mikasa-Robo's palette: RememberColorN uses the first N (only which one is the cue varies)
+PALETTE: dict[str, tuple[float, float, float]] = {
+    "red": (1.0, 0.0, 0.0),
+    "lime": (0.0, 1.0, 0.0),
+    "blue": (0.0, 0.0, 1.0),
+    "yellow": (1.0, 1.0, 0.0),
+    "magenta": (1.0, 0.0, 1.0),
+    "cyan": (0.0, 1.0, 1.0),
+    "maroon": (0.5, 0.0, 0.0),
+    "orange": (1.0, 0.5, 0.0),
+    "teal": (0.0, 0.5, 0.5),
+}
 
+
+class RememberColor(Task):
+    """Mikasa-Robo's RememberColor: a cube of one of the task's N colours alone at the table
+    centre (the cue, ``CUE_STEPS`` frames), ``DELAY`` empty frames (the robot holds), then
+    the N cubes in fixed slots shuffled per episode: touch the one of the cue's colour.
+
+    At the first frame that shows the choices the cue is ``DELAY + 1`` frames old, beyond
+    an 8-frame stack. Cubes are 8 cm wide: at least 4 px at 32 px."""
+
+    version = 1
     kind = "memory"
     max_steps = 60
     n_choices: ClassVar[int]
-    HALF = 0.022
-    PALETTE = tuple(COLORS)  # 9 colours
+    HALF = 0.04  # cube half size
+    CUE_STEPS = 5  # frames that show the cue
+    DELAY = 8  # empty frames between the cue and the choices
+    CUE_AT = (0.0, 0.05)  # the cue's fixed place (x, y)
+    JITTER = HALF / 4  # std of a slot's Gaussian jitter, clipped at two std
     INSTRUCTIONS = (
         "touch the cube with the colour you were shown",
         "remember the colour and touch the matching cube",
@@ -123,11 +146,26 @@ class RememberColor(Task):
     )
 
     @classmethod
+    def palette(cls) -> tuple[str, ...]:
+        return tuple(PALETTE)[: cls.n_choices]
+
+    @classmethod
+    def slot_centres(cls) -> np.ndarray:
+        """The N fixed slots ``[N, 2]`` (x, y): a row of 3; 3 + 2 rows for 5; a 3 x 3 grid."""
+        if cls.n_choices == 3:
+            return np.stack([np.array([-0.14, 0.0, 0.14]), np.full(3, 0.05)], 1)
+        if cls.n_choices == 5:
+            return np.array([[-0.15, 0.15], [0.0, 0.15], [0.15, 0.15], [-0.075, -0.01], [0.075, -0.01]])
+        xs, ys = np.array([-0.15, 0.0, 0.15]), np.array([-0.1, 0.04, 0.18])
+        return np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)
+
+    @classmethod
     def objects_xml(cls) -> str:
+        h = cls.HALF
         return "".join(
             f'<body name="cube_{c}" mocap="true" pos="0 0 -1">'
-            f'<geom type="box" size="{cls.HALF} {cls.HALF} {cls.HALF}" rgba="{rgba(c)}"/></body>'
-            for c in cls.PALETTE
+            f'<geom type="box" size="{h} {h} {h}" rgba="{" ".join(map(str, PALETTE[c]))} 1"/></body>'
+            for c in cls.palette()
         )
 
     def __init_subclass__(cls, **kwargs):
@@ -135,32 +173,21 @@ class RememberColor(Task):
         cls.fields = {"phase": 1, "target": 1, "target_pos": 3, "slots": 3 * cls.n_choices}
 
     def bind(self, model) -> None:
-        self.cubes = [mocap_id(model, f"cube_{c}") for c in self.PALETTE]
-
-    def _slots(self, rng) -> np.ndarray:
-        n = self.n_choices
-        if n <= 3:
-            xy = np.stack([np.array([-0.14, 0.0, 0.14]), np.zeros(3)], 1)
-        elif n <= 5:
-            xy = np.array([[-0.14, 0.12], [0.0, 0.12], [0.14, 0.12], [-0.07, -0.02], [0.07, -0.02]])
-        else:
-            g = np.array([-0.11, 0.0, 0.11])
-            xy = np.stack(np.meshgrid(g, g + 0.05), -1).reshape(-1, 2)
-        xy = xy + rng.uniform(-0.04, 0.04, 2) + rng.uniform(-0.01, 0.01, xy.shape)
-        return np.concatenate([xy, np.full((len(xy), 1), self.HALF)], 1)
+        self.cubes = [mocap_id(model, f"cube_{c}") for c in self.palette()]
 
     def reset(self, model, data, rng) -> str:
         n = self.n_choices
-        self.slots = self._slots(rng)
-        self.colors = rng.permutation(len(self.PALETTE))[:n]  # palette index per slot
-        self.target = int(rng.integers(n))  # slot index holding the target colour
-        self.cue_len = int(rng.integers(2, 6))
-        self.delay = int(rng.integers(3, 6))
+        jitter = np.clip(rng.normal(0.0, self.JITTER, (n, 2)), -2 * self.JITTER, 2 * self.JITTER)
+        xy = self.slot_centres() + jitter
+        self.slots = np.concatenate([xy, np.full((n, 1), self.HALF)], 1)
+        self.colors = rng.permutation(n)  # palette index per slot
+        self.target = int(rng.integers(n))  # slot index holding the cue's colour
+        self.cue_len = self.CUE_STEPS
+        self.delay = self.DELAY
         self.phase = 0
         for c in self.cubes:
             hide(data, c)
-        cue = self.cubes[self.colors[self.target]]
-        data.mocap_pos[cue] = [rng.uniform(-0.05, 0.05), rng.uniform(0.0, 0.08), self.HALF]
+        data.mocap_pos[self.cubes[self.colors[self.target]]] = [*self.CUE_AT, self.HALF]
         return str(rng.choice(self.INSTRUCTIONS))
 
     def set_hidden(self, model, data, value: int) -> None:

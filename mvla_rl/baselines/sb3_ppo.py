@@ -37,9 +37,10 @@ class ImageOnly(gym.ObservationWrapper):
 
 
 def _make(task: str, image_size: int):
-    import envs  # noqa: F401  (registers the gymnasium ids)
+    import envs  # registers the gymnasium ids
 
-    return ImageOnly(gym.make(f"mvla/{task}-v0", image_size=image_size, instruction_format="bytes"))
+    gym_id = envs.task_class(task).gym_id()
+    return ImageOnly(gym.make(gym_id, image_size=image_size, instruction_format="bytes"))
 
 
 def vec_env(task: str, n: int, image_size: int, frames: int, seed: int):

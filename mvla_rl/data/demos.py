@@ -93,7 +93,45 @@ class DemoConfig:
 
             d.pop("oracle_dir")
             d["expert_version"] = EXPERT_VERSION
+        versions = task_versions(self.tasks)
+        if versions:  # tasks past their first version (v0 is the unmarked default)
+            d["task_versions"] = versions
         return d
+
+
+def task_versions(tasks: list[str]) -> dict[str, int]:
+    """The suite tasks among ``tasks`` whose version is above 0, with their version."""
+    import envs
+
+    return {t: envs.task_class(t).version for t in tasks if not envs.is_dmc(t) and envs.task_class(t).version}
+
+
+def task_label(task: str, version: int) -> str:
+    """``task``, or ``task-vN`` when results of it came from version N, not the current one."""
+    import envs
+
+    if envs.is_dmc(task) or task not in envs.TASKS or envs.task_class(task).version == version:
+        return task
+    return f"{task}-v{version}"
+
+
+def check_task_versions(path: Path, card: dict) -> None:
+    """Refuse a dataset whose episodes come from another version of a suite task (its
+    frames would be mixed, silently, with the current task's)."""
+    import envs
+
+    if "source" in card:  # imported (LeRobot): its tasks are the source's, not the suite's
+        return
+    recorded = card.get("task_versions", {})
+    for task in card.get("tasks", []):
+        if envs.is_dmc(task) or task not in envs.TASKS:
+            continue
+        now, then = envs.task_class(task).version, int(recorded.get(task, 0))
+        if now != then:
+            raise ValueError(
+                f"{path} holds {task}-v{then} episodes, but the suite's {task} is now v{now} "
+                f"(what an episode shows or scores changed): collect its demos again, into a new out_dir"
+            )
 
 
 def episode_seed(seed: int, task: str, index: int) -> int:
@@ -292,6 +330,7 @@ class DemoDataset:
                 f"{self.path} was made before datasets carried checksums: collect it again "
                 "(collect_demos with the same settings into a new out_dir)"
             )
+        check_task_versions(self.path, self.card)
         verify_directory(frames, checksum=checksum)
         if file_digest(frames / MANIFEST) != self.card["frames_manifest"]:
             raise DamagedDataError(f"{frames / MANIFEST} does not belong to {card}: the dataset was altered")

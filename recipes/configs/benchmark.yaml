@@ -131,6 +131,9 @@ presets:
           # the prompt first on BPE tokens (a word a token): cheaper still
           memoryvla_prompt_first_bpe: {policy: memoryvla, overrides: {cognition: {layout: prompt_first, tokenizer: bpe}}}
           memoryvla_prompt_first_bpe_seed1: {policy: memoryvla, seed: 1, overrides: {cognition: {layout: prompt_first, tokenizer: bpe}}}
+          # one noise draw per window instead of the default four: a third of the step's FLOPs
+          memoryvla_repeat1: {policy: memoryvla, overrides: {cognition: {layout: prompt_first, tokenizer: bytes}, action: {repeat: 1}}}
+          memoryvla_repeat1_seed1: {policy: memoryvla, seed: 1, overrides: {cognition: {layout: prompt_first, tokenizer: bytes}, action: {repeat: 1}}}
       ablations_shell:       # the memory ablations where the memory is learned: ShellGameTouch alone,
         tasks: [ShellGameTouch]   # on table shell's demos (rows of the same recipe there are kept, not rerun)
         demos_of: shell
