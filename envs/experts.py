@@ -53,11 +53,11 @@ def touch(layout: Layout, priv: Tensor, top: Tensor) -> Tensor:
 
 
 def shell_game(layout: Layout, priv: Tensor, memoryless: bool) -> Tensor:
-    cue = layout.get(priv, "cue_on") > 0.5
+    go = layout.get(priv, "go") > 0.5  # held through the cue and the delay
     top = layout.get(priv, "target_pos")
     if memoryless:
         top = layout.get(priv, "cups")[..., :3]
-    return torch.where(cue, hold(layout, priv, OPEN), touch(layout, priv, top))
+    return torch.where(go, touch(layout, priv, top), hold(layout, priv, OPEN))
 
 
 def remember_color(layout: Layout, priv: Tensor, memoryless: bool) -> Tensor:

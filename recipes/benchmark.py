@@ -26,7 +26,8 @@ execution, and ``final/``): of several pairs, the one that validates best. A kep
 tested otherwise is evaluated again from its run, without training. ``jobs`` rows train
 at once (the preset's; the CPU preset's 2), each in a worker process, the cores dealt
 out among the running ones (``mvla_rl.training.jobs``); the SB3 rows train after them,
-alone.
+alone. A ``kind: counterfactual`` row trains nothing: it tests row ``of``'s checkpoint and
+execution again with ``overrides`` on top (e.g. a bank of one entry).
 """
 
 from __future__ import annotations
@@ -111,7 +112,7 @@ def sb3_row(
 def recipe_of(spec: dict, base: dict, adapted: Path) -> dict:
     """A method's recipe: the SB3 spec as is, or the training settings (the preset's, with
     the method's own on top; MemoryVLA++ without a world model gets ``adapted``'s)."""
-    if spec.get("kind") == "sb3_ppo":
+    if spec.get("kind") in ("sb3_ppo", "counterfactual"):
         return spec
     run = {**base, **{k: v for k, v in spec.items() if k != "overrides"}}
     run["overrides"] = merge(base.get("overrides", {}), spec.get("overrides", {}))
@@ -185,7 +186,12 @@ def markdown(
         for n, m in results["methods"].items()
         if m.get("recipe", {}).get("kind") != "sb3_ppo"
     }
-    unchosen = {n for n in tested if chosen_with(results["methods"][n]) != selection}
+    unchosen = {  # (a counterfactual row is tested with its own overrides, on purpose)
+        n
+        for n in tested
+        if chosen_with(results["methods"][n]) != selection
+        and results["methods"][n]["recipe"].get("kind") != "counterfactual"
+    }
     chosen = selection["candidates"] != [{}] or selection["checkpoints"] is not None or bool(unchosen)
     head = "| method | " + " | ".join(tasks) + " | average | train min |" + (" tested |" if chosen else "")
     lines = [head, "|" + "---|" * (len(tasks) + 3 + chosen)]
@@ -371,6 +377,33 @@ def evaluate_run(
     return row
 
 
+def counterfactual_row(
+    name: str, spec: dict, rows: dict, table_runs: Path, tasks: list[str], preset: DictConfig, demo_seeds: set
+) -> dict | None:
+    """Row ``spec["of"]``'s tested checkpoint and execution, tested again with
+    ``spec["overrides"]`` on top (config changes that keep the weights: e.g. a bank of one
+    entry, to see how much a task still gives away to a policy that remembers one frame).
+    Kept while its row is the one it was tested from; None (said) when that row is absent."""
+    of = rows.get(spec["of"])
+    if of is None or "execution" not in of:
+        print(f"{name}: row {spec['of']!r} is not in the table (trained): not tested", flush=True)
+        return None
+    source = {k: of.get(k) for k in ("recipe", "steps", "train_minutes", "execution")}
+    kept = rows.get(name)
+    if kept and kept.get("recipe") == spec and kept.get("source") == source:
+        print(f"{name}: kept from row {spec['of']}, as it was tested from")
+        return kept
+    run = table_runs.parent / of.get("from_table", table_runs.name) / spec["of"]
+    execution = of["execution"]
+    selection = {
+        "candidates": [merge(execution["chosen"], spec.get("overrides", {}))],
+        "checkpoints": [execution["checkpoint"]],
+        "episodes": 0,
+    }
+    row = evaluate_run(name, run, tasks, selection, preset, demo_seeds)
+    return row | {"recipe": spec, "source": source, "train_minutes": 0.0}
+
+
 def world_model_for(data: Path, out: Path, preset: DictConfig, progress: bool) -> float:
     """Adapt (or resume) the world model on the table's demos into ``out``; return its
     training minutes (all of them, across resumes), part of the method's budget."""
@@ -471,9 +504,12 @@ def main(cfg: DictConfig) -> None:
         results["methods"] = shared | own
     selection = execution_choice(p)
     jobs = int(cfg.jobs or p.get("jobs") or 1)
-    rows, adapting, solo = {}, set(), []  # the rows to train or test, in the preset's order
+    rows, adapting, solo, counterfactual = {}, set(), [], []  # to train or test, the preset's order
     for name, spec in specs.items():
         if name not in only:
+            continue
+        if spec.get("kind") == "counterfactual":  # tested after the rows, from its row's run
+            counterfactual.append(name)
             continue
         run = recipes[name]
         kept = results["methods"].get(name)
@@ -519,6 +555,12 @@ def main(cfg: DictConfig) -> None:
         spec = specs[name]
         row = sb3_row(spec, tasks, root / cfg.table / name, p.eval_episodes, demo_seeds, p.image_size)
         record(name, row | {"recipe": recipes[name]})
+    for name in counterfactual:
+        row = counterfactual_row(
+            name, specs[name], results["methods"], root / cfg.table, tasks, p, demo_seeds
+        )
+        if row is not None:
+            record(name, row)
     order = [n for n in table.methods if n in results["methods"]]  # the preset's order, then any others
     results["methods"] = {
         n: results["methods"][n] for n in order + sorted(set(results["methods"]) - set(order))

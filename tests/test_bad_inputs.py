@@ -531,7 +531,7 @@ def test_a_carried_episode_seed_pins_one_episode_not_the_next():
 def test_the_state_observation_keeps_its_declared_bounds_under_full_turns():
     import gymnasium as gym
 
-    env = gym.make("mvla/ShellGameTouch-v0", image_size=32)
+    env = gym.make("mvla/ShellGameTouch-v1", image_size=32)
     env.reset(seed=0)
     action = np.zeros(7, np.float32)
     action[5] = 1.0  # full yaw rate, every step: 7.5 rad in 30 steps

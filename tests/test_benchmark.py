@@ -24,7 +24,17 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     assert results["demo_episodes"] == 3  # the table's, not the preset's 5
     card = json.loads((tmp_path / "runs/smoke/demos_main_32px/card.json").read_text())
     assert len(card["episodes"]) == 3
-    assert set(results["methods"]) == {"reactive", "memoryvla_pp", "sb3_ppo"}
+    assert set(results["methods"]) == {"reactive", "memoryvla_pp", "memoryvla_pp_one_entry", "sb3_ppo"}
+    # the counterfactual: memoryvla_pp's tested checkpoint and execution with a one-entry FIFO bank
+    one = results["methods"].pop("memoryvla_pp_one_entry")
+    pp_execution = results["methods"]["memoryvla_pp"]["execution"]
+    assert one["train_minutes"] == 0.0 and one["source"]["execution"] == pp_execution
+    assert one["execution"]["checkpoints"] == [pp_execution["checkpoint"]]
+    assert one["execution"]["chosen"] == pp_execution["chosen"] | {
+        "memory": {"length": 1, "consolidation": "fifo"}
+    }
+    assert one["tasks"]["ShellGameTouch"]["episodes"] == 2
+    assert re.search(r"^memoryvla_pp_one_entry\s+ShellGameTouch\s+success", first, re.M)
     for name, row in results["methods"].items():
         assert row["train_minutes"] > 0, name
         r = row["tasks"]["ShellGameTouch"]
@@ -62,7 +72,7 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     assert re.search(r"^\| reactive \|.* \| \d+\.\d ×2 \|", table, re.M)
     assert (tmp_path / "results/benchmark_main.png").stat().st_size > 0
     again = run_recipe("benchmark.py", args)
-    assert all(f"{name}: kept from" in again for name in results["methods"])
+    assert all(f"{name}: kept from" in again for name in [*results["methods"], "memoryvla_pp_one_entry"])
     # a table on the main table's demos: its row of the same recipe is that run, not retrained
     shared = run_recipe("benchmark.py", args + ["table=ablations"])
     assert "reactive: kept from table main's run" in shared and "fusion_add: kept" not in shared

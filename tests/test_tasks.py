@@ -41,7 +41,7 @@ def test_suite_lists_every_task_and_registers_gym_ids():
     assert len(envs.TASKS) == 12
     for name in envs.TASKS:
         assert envs.task_class(name).gym_id() in gym.registry
-    assert "mvla/RememberColor3-v1" in gym.registry and "mvla/ShellGameTouch-v0" in gym.registry
+    assert "mvla/RememberColor3-v1" in gym.registry and "mvla/PickPlace-v0" in gym.registry
     with pytest.raises(gym.error.Error, match="RememberColor3-v1"):  # the old version names the new
         gym.make("mvla/RememberColor3-v0")
 
@@ -157,6 +157,34 @@ def test_remember_color_is_mikasas(task):
     assert min(widths) >= 4, widths
 
 
+def test_shell_game_holds_through_its_delay_and_a_touch_before_the_light_fails():
+    from envs.experts import touch
+
+    cls = envs.task_class("ShellGameTouch")
+    layout = cls.layout()
+    sim, expert = TaskSim(cls), ExpertPolicy(cls)
+    sim.reset(3)
+    decision = sim.task.cue_len + cls.DELAY  # the first frame with the light on
+    tools = []
+    for t in range(decision + 1):
+        priv = torch.from_numpy(sim.privileged())
+        assert bool(layout.get(priv, "go") > 0.5) == (t >= decision)
+        tools.append(sim.tool())
+        sim.step(expert(priv).numpy())
+    assert decision - (sim.task.cue_len - 1) >= 9  # the cue is >= 9 frames old at the decision
+    np.testing.assert_allclose(tools[sim.task.cue_len + 1], tools[decision], atol=2e-3)  # held still
+    sim.reset(3)  # straight for the right cup, not waiting for the light: a failure
+    for _ in range(40):
+        priv = torch.from_numpy(sim.privileged())
+        if not sim.task.covered:
+            sim.step(expert(priv).numpy())
+            continue
+        sim.step(touch(layout, priv, layout.get(priv, "target_pos")).clamp(-1, 1).numpy())
+        if sim.outcome.failed or sim.outcome.success:
+            break
+    assert sim.outcome.failed and not sim.outcome.success and not sim.task.go
+
+
 def test_pressed_buttons_look_as_before():
     seed = 3
     actions = _expert_actions("PushButtonsInOrder", seed, 30)
@@ -232,7 +260,7 @@ def test_gym_env_observation_and_bytes_instruction():
 
 
 def test_state_gives_the_commanded_position_that_leads_the_moving_hand():
-    env = gym.make("mvla/ShellGameTouch-v0", image_size=32)
+    env = gym.make("mvla/ShellGameTouch-v1", image_size=32)
     obs, _ = env.reset(seed=0)
     np.testing.assert_allclose(obs["state"][7:], obs["state"][:3], atol=1e-3)  # at rest: hand = command
     action = np.zeros(7, np.float32)
@@ -267,7 +295,7 @@ def test_gripper_holds_objects_by_contact():
     ],
 )
 def test_bad_actions_are_clear_errors(action, match):
-    env = gym.make("mvla/ShellGameTouch-v0")
+    env = gym.make("mvla/ShellGameTouch-v1")
     env.reset(seed=0)
     with pytest.raises(ValueError, match=match):
         env.unwrapped.step(action)
@@ -279,14 +307,14 @@ def test_unknown_task_and_bad_image_size_are_clear_errors():
     with pytest.raises(ValueError, match="image_size=300 cannot be rendered"):
         envs.make("ShellGameTouch", image_size=300)
     with pytest.raises(ValueError, match="image_size=8"):
-        gym.make("mvla/ShellGameTouch-v0", image_size=8)
+        gym.make("mvla/ShellGameTouch-v1", image_size=8)
 
 
 def test_sb3_multi_input_policy_sees_only_image_state_and_instruction():
     """A learner built from the gymnasium observation space cannot read the hidden answer."""
     from stable_baselines3 import PPO
 
-    env = gym.make("mvla/ShellGameTouch-v0", instruction_format="bytes")
+    env = gym.make("mvla/ShellGameTouch-v1", instruction_format="bytes")
     model = PPO("MultiInputPolicy", env, n_steps=8, batch_size=8, device="cpu")
     assert set(model.policy.features_extractor.extractors) == {"image", "state", "instruction"}
     obs, info = env.reset(seed=0)

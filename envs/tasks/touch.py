@@ -27,17 +27,25 @@ def touched(tool: np.ndarray, centres: np.ndarray, tops: np.ndarray) -> int:
 
 
 class ShellGameTouch(Task):
-    """A ball under one of three cups, visible for 1-5 steps, then covered."""
+    """A ball under one of three cups, visible for 1-5 steps, then covered; ``DELAY`` steps
+    later a green light at the table's front comes on: touch the ball's cup.
+
+    The robot holds through the delay (a touch before the light fails), so at the first
+    frame that asks for the answer the cue is ``DELAY + 1`` frames old, beyond an 8-frame
+    stack, and neither the scene nor the arm shows it."""
 
     name = "ShellGameTouch"
+    version = 1
     max_steps = 90
     kind = "memory"
     n_choices = 3  # cups
     chance = 1 / 3
-    fields: ClassVar[dict[str, int]] = {"cue_on": 1, "target": 1, "target_pos": 3, "cups": 9}
+    fields: ClassVar[dict[str, int]] = {"cue_on": 1, "go": 1, "target": 1, "target_pos": 3, "cups": 9}
     CUP_R, CUP_H = 0.04, 0.035  # radius, half height
     BALL_R = 0.02
     LIFT = 0.1
+    DELAY = 8  # steps between the cover and the light
+    LIGHT_AT, LIGHT_HALF = (0.0, 0.2, 0.005), (0.05, 0.025, 0.005)  # centre, half sizes
     INSTRUCTIONS = (
         "touch the cup that hides the ball",
         "find the ball and touch its cup",
@@ -56,11 +64,17 @@ class ShellGameTouch(Task):
             f'<body name="ball" mocap="true" pos="0 0 -1"><geom type="sphere" size="{cls.BALL_R}" '
             f'rgba="{rgba("blue")}" contype="0" conaffinity="0"/></body>'
         )
-        return cups + ball
+        size = " ".join(map(str, cls.LIGHT_HALF))
+        light = (
+            f'<body name="light" mocap="true" pos="0 0 -1"><geom type="box" size="{size}" '
+            f'rgba="0.1 1 0.1 1" contype="0" conaffinity="0"/></body>'
+        )
+        return cups + ball + light
 
     def bind(self, model: mujoco.MjModel) -> None:
         self.cups = [mocap_id(model, f"cup{i}") for i in range(3)]
         self.ball = mocap_id(model, "ball")
+        self.light = mocap_id(model, "light")
 
     def reset(self, model, data, rng) -> str:
         shift = rng.uniform(-0.05, 0.05)
@@ -70,9 +84,11 @@ class ShellGameTouch(Task):
         self.target = int(rng.integers(3))
         self.cue_len = int(rng.integers(1, 6))
         self.covered = False
+        self.go = False
         for i, c in enumerate(self.cups):
             data.mocap_pos[c] = self.centres[i] + [0, 0, self.LIFT]
         data.mocap_pos[self.ball] = [xs[self.target], y, self.BALL_R]
+        hide(data, self.light)
         return str(rng.choice(self.INSTRUCTIONS))
 
     def set_hidden(self, model, data, value: int) -> None:
@@ -91,6 +107,9 @@ class ShellGameTouch(Task):
                 data.mocap_pos[c] = self.centres[i]
             hide(data, self.ball)
             self.covered = True
+        elif t == self.cue_len + self.DELAY - 1:
+            data.mocap_pos[self.light] = self.LIGHT_AT
+            self.go = True
 
     def evaluate(self, model, data, t, tool) -> Outcome:
         if not self.covered:
@@ -98,13 +117,15 @@ class ShellGameTouch(Task):
         hit = touched(tool, self.centres, self.centres[:, 2] + self.CUP_H)
         if hit < 0:
             return Outcome()
-        ok = hit == self.target
+        ok = self.go and hit == self.target  # a touch before the light fails
         return Outcome(success=ok, failed=not ok, score=100.0 * ok)
 
     def privileged(self, model, data) -> np.ndarray:
         top = self.centres.copy()
         top[:, 2] += self.CUP_H
-        return np.concatenate([[float(not self.covered)], [self.target], top[self.target], top.ravel()])
+        return np.concatenate(
+            [[float(not self.covered)], [float(self.go)], [self.target], top[self.target], top.ravel()]
+        )
 
 
 # Mikasa-Robo's palette: RememberColorN uses the first N (only which one is the cue varies)

@@ -34,15 +34,14 @@ presets:
     select_episodes: 50      # validation seeds per task that choose the (checkpoint, execution) pair
     train:
       steps: 2500
-      batch: 8               # 64 frames a step: on ShellGameTouch alone memory use emerged after ~80k frames (diagnose_fit's
-                             # probe); the joint main table gives each task about that and did not learn it (README)
-      window: 8
+      batch: 4               # 64 frames a step
+      window: 16             # a window holds a memory task's cue and its decision, 9-13 frames later
       lr: 5e-4
       warmup: 100
       checkpoint_every: 250
       eval_every: 625        # validation seeds (not the test seeds); the best checkpoint is tested
       eval_episodes: 20
-      overrides: {action: {chunk: 8}}   # the memory tasks' episodes are 6-16 steps long
+      overrides: {action: {chunk: 8}}   # the memory tasks' episodes are 15-30 steps long
       augment: {enabled: false}   # with the paper's augmentation the memory is not learned (table shell)
     world_model: {steps: 1500}  # fields of WorldModelTrainConfig, for the MemoryVLA++ methods
     tables:
@@ -105,8 +104,12 @@ presets:
           memoryvla_seed3: {policy: memoryvla, seed: 3}   # the gate from it, for the pair
       shell:                 # one memory task alone (twice the main table's frames of it), and augmentation
         tasks: [ShellGameTouch]
+        train: &probed {probe_every: 250}   # the memory probe (out_dir/probes.json): when the decision error falls
         methods:
           memoryvla: {policy: memoryvla}
+          # memoryvla tested with a bank of one entry (the previous frame): a task that tests
+          # memory over its delay gives such a policy chance
+          memoryvla_one_entry: {kind: counterfactual, of: memoryvla, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive: {policy: reactive}
           memoryvla_clip_aug: {policy: memoryvla, augment: {per: clip}}     # one draw per training row
           reactive_frame_aug: {policy: reactive, augment: {per: frame}}     # the paper's per-frame draws
@@ -149,8 +152,10 @@ presets:
           length64: {policy: memoryvla, overrides: {memory: {length: 64}}}   # windows (8) fill only a bank of 4
       remember:              # the other memory task alone (as table shell)
         tasks: [RememberColor3]
+        train: *probed
         methods:
           memoryvla: {policy: memoryvla}
+          memoryvla_one_entry: {kind: counterfactual, of: memoryvla, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive: {policy: reactive}
           memoryvla_bptt: {policy: memoryvla, overrides: {memory: {backprop_writes: true}}}   # writes keep their gradient
           memoryvla_shared_qk: {policy: memoryvla, overrides: {memory: {shared_qk: true}}}   # retrieval by content from the start
@@ -168,12 +173,14 @@ presets:
           memoryvla_conv_stem_6250: {policy: memoryvla, steps: 6250, eval_every: 1250, overrides: {vision: {stem: conv}}}
       imagination:           # MemoryVLA++ vs MemoryVLA on the moving-object tasks
         tasks: [InterceptMedium, ConveyorPickMid]
+        train: &dynamic_train {batch: 8, window: 8}   # no cue to hold in a window with its decision
         methods:
           memoryvla: {policy: memoryvla}
           memoryvla_pp: {policy: memoryvla_pp}   # world model adapted first on the same demos
       imagination_5000:      # table imagination's rows on its demos with twice its steps (as main_5000)
         tasks: [InterceptMedium, ConveyorPickMid]
         demos_of: imagination
+        train: *dynamic_train
         methods:
           memoryvla_5000: {policy: memoryvla, steps: 5000, eval_every: 1250}
           memoryvla_pp_5000: {policy: memoryvla_pp, steps: 5000, eval_every: 1250}
@@ -207,6 +214,7 @@ presets:
         methods:
           reactive: {policy: reactive}
           memoryvla_pp: {policy: memoryvla_pp}
+          memoryvla_pp_one_entry: {kind: counterfactual, of: memoryvla_pp, overrides: {memory: {length: 1, consolidation: fifo}}}
           sb3_ppo: {kind: sb3_ppo, minutes: 0.02}
       ablations:
         tasks: [ShellGameTouch]
