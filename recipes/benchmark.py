@@ -121,6 +121,12 @@ def recipe_of(spec: dict, base: dict, adapted: Path) -> dict:
     return run
 
 
+def version_tag(tasks: list[str]) -> str:
+    """``_<task>-v<N>`` for each task past its first version: demos of another version of a
+    task go to another directory."""
+    return "".join(f"_{t}-v{v}" for t, v in sorted(task_versions(tasks).items()))
+
+
 def shared_rows(results_dir: Path, other: str, preset: str, recipes: dict, versions: dict) -> dict:
     """The rows of table ``other`` (whose demos this table trains on) with this table's
     recipe for the same method name: the same run, so kept and marked with where it is
@@ -471,7 +477,7 @@ def main(cfg: DictConfig) -> None:
             seed=0,
             workers=2,
             image_size=p.image_size,
-            out_dir=str(root / f"demos_{demos_of}_{p.image_size}px"),
+            out_dir=str(root / f"demos_{demos_of}_{p.image_size}px{version_tag(tasks)}"),
         ),
         progress=False,
     )

@@ -429,7 +429,7 @@ def test_demos_of_another_task_version_are_refused(tmp_path, monkeypatch):
     card = root / "card.json"
     meta = json.loads(card.read_text())
     assert meta["task_versions"] == {"RememberColor3": 1}
-    assert "task_versions" not in DemoConfig(tasks=["ShellGameTouch"]).identity()  # v0: unmarked
+    assert "task_versions" not in DemoConfig(tasks=["PickPlace"]).identity()  # v0: unmarked
     DemoDataset(root)
     card.write_text(json.dumps({k: v for k, v in meta.items() if k != "task_versions"}))
     old = "holds RememberColor3-v0 episodes, but the suite's RememberColor3 is now v1"
@@ -439,7 +439,9 @@ def test_demos_of_another_task_version_are_refused(tmp_path, monkeypatch):
     monkeypatch.setattr(envs.task_class("RememberColor3"), "version", 2)
     with pytest.raises(ValueError, match=r"RememberColor3-v1 episodes, but .* now v2 .*: collect its demos"):
         DemoDataset(root)
-    with pytest.raises(ValueError, match="made with other settings"):
+    with pytest.raises(
+        ValueError, match=r"holds demos of other task versions .*: collect into another out_dir"
+    ):
         collect_demos(cfg, progress=False)
 
 

@@ -22,7 +22,7 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     results = json.loads((tmp_path / "results/benchmark_main.json").read_text())
     assert results["preset"] == "smoke" and len(results["commit"]) >= 7
     assert results["demo_episodes"] == 3  # the table's, not the preset's 5
-    card = json.loads((tmp_path / "runs/smoke/demos_main_32px/card.json").read_text())
+    card = json.loads((tmp_path / "runs/smoke/demos_main_32px_ShellGameTouch-v1/card.json").read_text())
     assert len(card["episodes"]) == 3
     assert set(results["methods"]) == {"reactive", "memoryvla_pp", "memoryvla_pp_one_entry", "sb3_ppo"}
     # the counterfactual: memoryvla_pp's tested checkpoint and execution with a one-entry FIFO bank
@@ -79,7 +79,7 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     ablations = json.loads((tmp_path / "results/benchmark_ablations.json").read_text())["methods"]
     assert ablations["reactive"] == results["methods"]["reactive"] | {"from_table": "main"}
     assert ablations["fusion_add"]["recipe"]["overrides"]["memory"] == {"fusion": "add"}
-    assert not (tmp_path / "runs/smoke/demos_ablations_32px").exists()
+    assert not (tmp_path / "runs/smoke/demos_ablations_32px_ShellGameTouch-v1").exists()
     assert "| reactive (table main's run) |" in (tmp_path / "results/benchmark_ablations.md").read_text()
     # that table's row tested again there: the copy follows it
     main_json = tmp_path / "results/benchmark_main.json"
@@ -129,7 +129,7 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     path.write_text(json.dumps(json.loads(path.read_text()) | {"task_versions": {"ShellGameTouch": 7}}))
     reversion = run_recipe("benchmark.py", kept)
     assert "its rows are of other task versions ({'ShellGameTouch': 7}): not kept" in reversion
-    assert "task_versions" not in json.loads(path.read_text())  # ShellGameTouch is at v0
+    assert json.loads(path.read_text())["task_versions"] == {"ShellGameTouch": 1}  # the suite's
     # another execution choice (more validation episodes) evaluates the trained run again, untrained
     before = json.loads(path.read_text())["methods"]["reactive"]
     chosen = run_recipe("benchmark.py", kept + ["presets.smoke.select_episodes=4"])

@@ -212,6 +212,11 @@ def collect_demos(cfg: DemoConfig, progress: bool = True, limit: int | None = No
     config_path = root / "config.json"
     if config_path.exists():
         old = json.loads(config_path.read_text())
+        if old.get("task_versions", {}) != cfg.identity().get("task_versions", {}):
+            raise ValueError(
+                f"{root} holds demos of other task versions ({old.get('task_versions', {})}; the suite's: "
+                f"{cfg.identity().get('task_versions', {})}, unmarked: v0): collect into another out_dir"
+            )
         if old != cfg.identity():
             raise ValueError(
                 f"{root} holds a dataset made with other settings ({old}); "
