@@ -13,13 +13,13 @@ jobs: 2                   # the two policies trained side by side, one core each
 out_dir: outputs/demo
 train:                    # TrainConfig fields (both methods)
   steps: 600               # what fits ten minutes on 2 cores with both policies training
-  batch: 8
-  window: 8
+  batch: 4
+  window: 16               # a window holds the cue and the decision, 9-13 frames later
   lr: 5e-4
   warmup: 100
   checkpoint_every: 250
   augment: {enabled: false}
-  overrides: {action: {chunk: 8}}   # the memory task's episodes are 6-16 steps long
+  overrides: {action: {chunk: 8}}   # the memory task's episodes are 15-30 steps long
 
 hydra:
   run:
