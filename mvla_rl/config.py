@@ -162,7 +162,7 @@ class ActionConfig:
     train_steps: int = 100  # diffusion steps in training (squaredcos_cap_v2)
     # what the DiT predicts: the clean chunk, or the noise (the paper's "epsilon"). Trained
     # from scratch for a few thousand steps, epsilon prediction does not fit the demos and
-    # sample prediction does (recipes/diagnose_fit.py), so sample is the default
+    # sample prediction does (tools/diagnose_fit.py), so sample is the default
     prediction: Literal["sample", "epsilon"] = "sample"
     inference_steps: int = 10  # DDIM steps at inference
     cfg_scale: float = 1.5  # classifier-free guidance scale (<= 1: no guidance)

@@ -10,10 +10,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def run_recipe(script: str, args: list[str], check: bool = True) -> str:
-    """``python recipes/<script> <args>`` from the repository root; its stdout, or a failed
-    assertion with the end of its stderr. ``check=False``: the script must fail; its stderr."""
+    """``python recipes/<script> <args>`` (or ``python <script>`` for a path such as
+    ``tools/x.py``) from the repository root; its stdout, or a failed assertion with the
+    end of its stderr. ``check=False``: the script must fail; its stderr."""
+    path = script if "/" in script else f"recipes/{script}"
     out = subprocess.run(
-        [sys.executable, f"recipes/{script}", *args],
+        [sys.executable, path, *args],
         cwd=ROOT,
         capture_output=True,
         text=True,

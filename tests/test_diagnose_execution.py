@@ -1,4 +1,4 @@
-"""recipes/diagnose_execution.py: per-task validation success of a run under each
+"""tools/diagnose_execution.py: per-task validation success of a run under each
 execution candidate, in the documented report; a run without a checkpoint is named."""
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ def test_diagnose_execution_reports_each_candidate_per_task(tmp_path):
         "num_envs=2",
         f"out={out}",
     ]
-    printed = run_recipe("diagnose_execution.py", args)
+    printed = run_recipe("tools/diagnose_execution.py", args)
     report = json.loads(out.read_text())
     assert report["episodes"] == 2 and report["tasks"] == ["ShellGameTouch"]
     assert report["candidates"][2] == {"execution": {"ensemble_chunks": 1}}
@@ -32,7 +32,7 @@ def test_diagnose_execution_reports_each_candidate_per_task(tmp_path):
     assert printed.count("ShellGameTouch") == 3
     # the checkpoint directory itself: the same checkpoint, the same episodes
     direct = tmp_path / "direct.json"
-    run_recipe("diagnose_execution.py", [f"runs=[{tmp_path}/run/final]", *args[1:-1], f"out={direct}"])
+    run_recipe("tools/diagnose_execution.py", [f"runs=[{tmp_path}/run/final]", *args[1:-1], f"out={direct}"])
     assert json.loads(direct.read_text())["runs"][str(tmp_path / "run/final")] == rows
-    missing = run_recipe("diagnose_execution.py", [f"runs=[{tmp_path}/none]", *args[1:]], check=False)
+    missing = run_recipe("tools/diagnose_execution.py", [f"runs=[{tmp_path}/none]", *args[1:]], check=False)
     assert "no best/ or final/ checkpoint" in missing

@@ -1,4 +1,4 @@
-"""recipes/diagnose_fit.py end to end: the fit probe's curve and baseline, the outcome counts,
+"""tools/diagnose_fit.py end to end: the fit probe's curve and baseline, the outcome counts,
 the counterfactual layouts, the cue read-outs."""
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def test_diagnose_fit_reports_the_fit_curve_and_the_training_layout_outcomes(tmp
         "cue.train_fraction=0.67",
         f"out={out}",
     ]
-    run_recipe("diagnose_fit.py", args)
+    run_recipe("tools/diagnose_fit.py", args)
     report = json.loads(out.read_text())
     assert "policy" not in report  # the checkpoint's probes run the checkpoint's own policy
     fit = report["fit"]
@@ -81,7 +81,7 @@ def test_the_memory_probe_scores_held_out_decision_frames(tmp_path):
     out = tmp_path / "memory.json"
     args = [f"dataset={demos}", "policy=memoryvla", "steps=0", "memory.steps=2", "memory.held_out=1"]
     args += ["memory.rows=2", "memory.window=4", "memory.keyframe_weight=1", "eval_every=1", f"out={out}"]
-    run_recipe("diagnose_fit.py", args)
+    run_recipe("tools/diagnose_fit.py", args)
     probe = json.loads(out.read_text())["memory"]
     assert probe["policy"] == "memoryvla" and probe["train_episodes"] == 2 and probe["held_out_episodes"] == 1
     assert probe["lr"] == 5e-4 and probe["seed"] == 0  # the settings that decide when the memory emerges

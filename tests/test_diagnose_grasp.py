@@ -1,4 +1,4 @@
-"""Where grasps fail (mvla_rl/evaluation/grasp.py, recipes/diagnose_grasp.py): the scripted
+"""Where grasps fail (mvla_rl/evaluation/grasp.py, tools/diagnose_grasp.py): the scripted
 expert's own episodes read as grasps in reach with its actions; the same states with the
 gripper never shut read as no grasp, and a non-pick task is refused."""
 
@@ -57,7 +57,7 @@ def test_diagnose_grasp_recipe_reports_a_checkpoint(tmp_path):
     tiny_policy(with_memory=False).save_pretrained(tmp_path / "final")
     out = tmp_path / "grasp.json"
     args = [f"checkpoint={tmp_path}/final", "task=PickPlace", "episodes=2", "num_envs=2", f"out={out}"]
-    printed = run_recipe("diagnose_grasp.py", args)
+    printed = run_recipe("tools/diagnose_grasp.py", args)
     report = json.loads(out.read_text())
     assert report["task"] == "PickPlace" and report["summary"]["episodes"] == 2 == len(report["episodes"])
     assert 0.0 <= report["summary"]["grip_agreement"] <= 1.0 and report["summary"]["closest_xy_cm"] > 0

@@ -1,4 +1,4 @@
-"""recipes/diagnose_matching.py: its pairs show the cue and then the choices, and its
+"""tools/diagnose_matching.py: its pairs show the cue and then the choices, and its
 classifier learns a comparison it can learn; end to end, the documented report."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from envs.registry import task_class
 from mvla_rl.encoders.vit import ConvStem
 from tests.recipe_runner import ROOT, run_recipe
 
-spec = importlib.util.spec_from_file_location("diagnose_matching", ROOT / "recipes/diagnose_matching.py")
+spec = importlib.util.spec_from_file_location("diagnose_matching", ROOT / "tools/diagnose_matching.py")
 dm = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(dm)
 
@@ -58,7 +58,7 @@ def test_the_vit_matchers_differ_only_in_their_stem_and_a_bad_net_is_refused():
 def test_diagnose_matching_writes_its_report(tmp_path):
     out = tmp_path / "m.json"
     args = ["sizes=[4,8]", "test_episodes=6", "updates=[1,2]", "batch=4", f"out={out}"]
-    printed = run_recipe("diagnose_matching.py", args)
+    printed = run_recipe("tools/diagnose_matching.py", args)
     report = json.loads(out.read_text())
     assert [(f["layouts"], f["updates"]) for f in report["fits"]] == [(4, 1), (4, 2), (8, 1), (8, 2)]
     assert report["net"] == "cnn" and report["test_episodes"] == 6 and report["without_cue"]["layouts"] == 8
@@ -70,5 +70,7 @@ def test_diagnose_matching_writes_its_report(tmp_path):
 
 
 def test_diagnose_matching_refuses_a_task_without_a_colour_cue(tmp_path):
-    err = run_recipe("diagnose_matching.py", ["task=ShellGameTouch", f"out={tmp_path}/m.json"], check=False)
+    err = run_recipe(
+        "tools/diagnose_matching.py", ["task=ShellGameTouch", f"out={tmp_path}/m.json"], check=False
+    )
     assert "ShellGameTouch is not a RememberColor task" in err

@@ -19,7 +19,7 @@ class ConvStem(nn.Module):
     unrelated tokens until training aligns them. Pooling local features makes the token
     say *what* is in the patch wherever it sits: a from-scratch classifier on this ViT
     learns RememberColor3's colour match from fewer layouts with it than with the linear
-    embedding (``recipes/diagnose_matching.py net=vit_conv`` / ``net=vit_patch``;
+    embedding (``tools/diagnose_matching.py net=vit_conv`` / ``net=vit_patch``;
     docs/findings.md).
     """
 

@@ -26,7 +26,7 @@ presets:
     # tests with the one that validates best): each step's own chunk, no action ensemble, the
     # paper's Mikasa-Robo and Libero protocol. CogACT's ensemble (the policy's own, K = 2, alpha
     # 0.1) averages in the chunk planned a step before, a memory outside the network that lifts
-    # the reactive policy and costs MemoryVLA (recipes/diagnose_execution.py, README)
+    # the reactive policy and costs MemoryVLA (tools/diagnose_execution.py, README)
     executions: [{execution: {ensemble_chunks: 1}}]
     # the run's checkpoint to test with it: best/ is kept during training by validating with the
     # policy's own execution (the ensemble), so tested without it final/ may validate better
@@ -164,7 +164,7 @@ presets:
           reactive_conv_stem: {policy: reactive, overrides: {vision: {stem: conv}}}
           framestack8_conv_stem: {policy: framestack8, overrides: {vision: {stem: conv}}}   # the cue in view: is the match learned?
       remember2k:            # table remember with 4x the demos: below ~2,000 the colour match itself is not
-        tasks: [RememberColor3]   # learned, even with the cue frame given (recipes/diagnose_matching.py)
+        tasks: [RememberColor3]   # learned, even with the cue frame given (tools/diagnose_matching.py)
         demo_episodes: 2000
         methods:
           memoryvla: {policy: memoryvla}
@@ -223,7 +223,7 @@ presets:
           reactive: {policy: reactive}
           fusion_add: {policy: memoryvla, overrides: {memory: {fusion: add}}}
   gpu:                       # one GPU: the whole suite, longer training
-    demo_episodes: 2000      # per task: RememberColor3's colour match needs ~2,000 (diagnose_matching.py)
+    demo_episodes: 2000      # per task: RememberColor3's colour match needs ~2,000 (tools/diagnose_matching.py)
     image_size: 64
     eval_episodes: 100
     eval_envs: 20

@@ -1,4 +1,4 @@
-# How many layouts the colour match takes, with the cue frame given: python recipes/diagnose_matching.py
+# How many layouts the colour match takes, with the cue frame given: python tools/diagnose_matching.py
 defaults:
   - _self_
   - override hydra/job_logging: disabled
@@ -15,7 +15,7 @@ weight_decay: 0.05
 without_cue: true          # the largest size and updates again with the cue frame blanked
 net: cnn                   # cnn | vit_patch | vit_conv (the policy's ViT with that vision.stem)
 seed: 0
-out: results/diagnose_matching.json
+out: outputs/diagnose_matching.json
 
 hydra:
   run:

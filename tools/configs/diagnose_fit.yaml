@@ -1,4 +1,4 @@
-# Does a policy fit its demos? python recipes/diagnose_fit.py dataset=... [checkpoint=...]
+# Does a policy fit its demos? python tools/diagnose_fit.py dataset=... [checkpoint=...]
 defaults:
   - _self_
   - override hydra/job_logging: disabled
@@ -30,7 +30,7 @@ cue:                       # with checkpoint: linear read-outs of the cue from t
   train_fraction: 0.8      # of the task's demo episodes, fitted on; the rest scored
   weight_decay: 1e-3
 seed: 0
-out: results/diagnose_fit.json
+out: outputs/diagnose_fit.json
 
 hydra:
   run:

@@ -1,4 +1,4 @@
-# What the action ensemble does to trained policies, on validation seeds: python recipes/diagnose_execution.py
+# What the action ensemble does to trained policies, on validation seeds: python tools/diagnose_execution.py
 defaults:
   - _self_
   - override hydra/job_logging: disabled
@@ -16,7 +16,7 @@ candidates:                # config overrides that keep the weights; {}: the che
   - {execution: {ensemble_chunks: 1}}      # each step's own chunk
 episodes: 50               # validation episodes per task and candidate
 num_envs: 10
-out: results/diagnose_execution.json
+out: outputs/diagnose_execution.json
 
 hydra:
   run:

@@ -1,7 +1,7 @@
 """How many episodes does RememberColor's colour match take to learn, memory aside?
 
-    python recipes/diagnose_matching.py                      # RememberColor3, 32 px
-    python recipes/diagnose_matching.py task=RememberColor5 image_size=64
+    python tools/diagnose_matching.py                      # RememberColor3, 32 px
+    python tools/diagnose_matching.py task=RememberColor5 image_size=64
 
 For each layout seed: the frame with the cue on view (the episode's first) and the frame
 where the choices appear (the first of phase 2), the arm held still. A small CNN reads
@@ -16,8 +16,8 @@ the policy's own ViT reading each frame, with its linear patch embedding
 (``vit_patch``) or its pooled-convolution stem (``vit_conv``; ``vision.stem``), and a
 transformer layer over both frames' tokens to compare them. Writes ``out`` (JSON).
 
-    python recipes/diagnose_matching.py net=vit_conv "sizes=[250,500,1000,2000]" \
-      "updates=[200,400,1000]" without_cue=false out=results/diagnose_matching_vit_conv.json
+    python tools/diagnose_matching.py net=vit_conv "sizes=[250,500,1000,2000]" \
+      "updates=[200,400,1000]" without_cue=false out=outputs/diagnose_matching_vit_conv.json
 """
 
 from __future__ import annotations

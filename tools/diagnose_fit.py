@@ -1,8 +1,8 @@
 """Does a policy fit its demonstrations? Its probes, for when held-out success is low.
 
-    python recipes/diagnose_fit.py dataset=runs/benchmark/cpu/demos_main_32px policy=reactive
-    python recipes/diagnose_fit.py ... checkpoint=runs/benchmark/cpu/main/reactive/best
-    python recipes/diagnose_fit.py ... steps=0 policy=memoryvla memory.steps=1200   # the memory probe
+    python tools/diagnose_fit.py dataset=runs/benchmark/cpu/demos_main_32px policy=reactive
+    python tools/diagnose_fit.py ... checkpoint=runs/benchmark/cpu/main/reactive/best
+    python tools/diagnose_fit.py ... steps=0 policy=memoryvla memory.steps=1200   # the memory probe
 
 ``fit``: a fresh policy of the preset trained on ``frames`` fixed dataset frames; every
 ``eval_every`` steps, the mean absolute error of its first predicted action (position

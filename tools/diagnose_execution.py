@@ -1,9 +1,9 @@
 """What the action ensemble does to trained policies: success per task on validation seeds
 for each run and each execution candidate (config overrides that keep the weights).
 
-    python recipes/diagnose_execution.py                  # the main_5000 MemoryVLA and reactive runs
-    python recipes/diagnose_execution.py "runs=[runs/benchmark/cpu/main/memoryvla]" episodes=20
-    python recipes/diagnose_execution.py "runs=[RUN/final]" "candidates=[{execution:{ensemble_chunks:1}}]"
+    python tools/diagnose_execution.py                  # the main_5000 MemoryVLA and reactive runs
+    python tools/diagnose_execution.py "runs=[runs/benchmark/cpu/main/memoryvla]" episodes=20
+    python tools/diagnose_execution.py "runs=[RUN/final]" "candidates=[{execution:{ensemble_chunks:1}}]"
 
 CogACT's adaptive ensemble averages each step's entry of the last K chunks with weights
 exp(alpha * cos(entry, newest entry)). At alpha = 0.1 those weights lie within e^±0.1 of

@@ -1,4 +1,4 @@
-# Where grasps fail on a pick task, on validation seeds: python recipes/diagnose_grasp.py checkpoint=RUN/best
+# Where grasps fail on a pick task, on validation seeds: python tools/diagnose_grasp.py checkpoint=RUN/best
 defaults:
   - _self_
   - override hydra/job_logging: disabled
@@ -11,7 +11,7 @@ episodes: 10               # validation episodes (neither demo nor test seeds)
 num_envs: 5
 image_size: 32             # the expert's renders (a checkpoint uses its own)
 overrides: {execution: {ensemble_chunks: 1}}   # the benchmark's protocol: each step's own chunk
-out: results/diagnose_grasp.json
+out: outputs/diagnose_grasp.json
 
 hydra:
   run:

@@ -1,8 +1,8 @@
 """Where a policy's grasps fail on a pick task, on validation seeds.
 
-    python recipes/diagnose_grasp.py                                   # the scripted expert (the reference)
-    python recipes/diagnose_grasp.py checkpoint=runs/benchmark/cpu/imagination/memoryvla/best \\
-      demos=runs/benchmark/cpu/demos_imagination_32px out=results/diagnose_grasp_memoryvla.json
+    python tools/diagnose_grasp.py                                   # the scripted expert (the reference)
+    python tools/diagnose_grasp.py checkpoint=runs/benchmark/cpu/imagination/memoryvla/best \\
+      demos=runs/benchmark/cpu/demos_imagination_32px out=outputs/diagnose_grasp_memoryvla.json
 
 A ConveyorPick episode scores only once a cube is lifted in the closed gripper; a policy
 at score 0 may never come near the cube or come near and never close. Per episode (and
