@@ -21,7 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data import DemoConfig, collect_demos
 from mvla_rl.data.atomic import write_json
-from mvla_rl.evaluation.attention import save_attention_figure
+from mvla_rl.evaluation.attention import cue_steps, save_attention_figure
 from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
 from mvla_rl.evaluation.video import write_video
 from mvla_rl.training.imitation import TrainConfig, train
@@ -75,10 +75,17 @@ def main(cfg: DictConfig) -> None:
             "train_minutes": trained[m]["train_minutes"]
         }
         for ep in (e for e in r["results"] if e.frames is not None):
-            write_video(ep.frames, out / f"{m}_{cfg.task}_{'success' if ep.success else 'fail'}.mp4")
+            outcome = "success" if ep.success else "fail"
+            write_video(
+                ep.video if ep.video is not None else ep.frames, out / f"{m}_{cfg.task}_{outcome}.mp4"
+            )
             if ep.extra.get("attention"):
                 save_attention_figure(
-                    ep.extra["attention"], out / f"{m}_{cfg.task}_memory_attention.png", policy.memory.streams
+                    ep.extra["attention"],
+                    out / f"{m}_{cfg.task}_memory_attention.png",
+                    policy.memory.streams,
+                    title=f"{m} on {cfg.task}, layout seed {ep.seed}: {outcome}",
+                    cue=cue_steps(cfg.task, ep.seed),
                 )
     write_json(out / "demo.json", report)
 

@@ -21,7 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 import envs
 from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data.atomic import write_json
-from mvla_rl.evaluation.attention import save_attention_figure
+from mvla_rl.evaluation.attention import cue_steps, save_attention_figure
 from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
 from mvla_rl.evaluation.video import write_video
 
@@ -69,10 +69,15 @@ def main(cfg: DictConfig) -> None:
         r = evaluate_policy(policy, task, ecfg, exclude)
         report["tasks"][task] = {k: r[k] for k in ("success", "ci95", "episodes", "score", "seconds")}
         for i, ep in enumerate(e for e in r["results"] if e.frames is not None):
-            write_video(ep.frames, out / f"{task}_ep{i}_{'success' if ep.success else 'fail'}.mp4")
+            outcome = "success" if ep.success else "fail"
+            write_video(ep.video if ep.video is not None else ep.frames, out / f"{task}_ep{i}_{outcome}.mp4")
             if ep.extra.get("attention"):
                 save_attention_figure(
-                    ep.extra["attention"], out / f"{task}_memory_attention.png", policy.memory.streams
+                    ep.extra["attention"],
+                    out / f"{task}_memory_attention.png",
+                    policy.memory.streams,
+                    title=f"{task}, layout seed {ep.seed}: {outcome}",
+                    cue=cue_steps(task, ep.seed),
                 )
         lo, hi = r["ci95"]
         print(

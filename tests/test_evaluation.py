@@ -4,14 +4,16 @@ from __future__ import annotations
 
 import shutil
 
+import numpy as np
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
 
 import envs
+from envs.base import TaskSim
 from envs.robot import ACTION_DIM, STATE_DIM
 from mvla_rl.data import episode_seed
-from mvla_rl.evaluation.attention import attention_maps
+from mvla_rl.evaluation.attention import attention_maps, cue_steps, save_attention_figure
 from mvla_rl.evaluation.rollout import (
     EvalConfig,
     evaluate_policy,
@@ -19,6 +21,7 @@ from mvla_rl.evaluation.rollout import (
     make_collector,
     wilson_interval,
 )
+from mvla_rl.evaluation.video import replay_frames
 from mvla_rl.policy import MemoryVLAPolicy
 from tests.policy_utils import tiny_policy
 
@@ -40,7 +43,12 @@ def test_expert_scores_full_marks_on_the_held_out_seeds_and_memoryless_does_not(
     assert sorted(e.seed for e in r["results"]) == sorted(held_out_seeds("RememberColor3", 12))
     video = [e for e in r["results"] if e.frames is not None]
     assert len(video) == 1 and video[0].frames.shape[1:] == (32, 32, 3)
-    assert len(video[0].frames) == video[0].length
+    assert len(video[0].frames) == len(video[0].actions) == video[0].length
+    # the viewing video: the episode replayed from its seed and actions at 224 px; at the
+    # policy's size the replay is the episode itself, pixel for pixel
+    assert video[0].video.shape == (video[0].length, 224, 224, 3)
+    again = replay_frames("RememberColor3", video[0].seed, video[0].actions, 32)
+    np.testing.assert_array_equal(again, video[0].frames)
     forgetful = evaluate_policy(
         envs.make_expert("RememberColor3", memoryless=True), "RememberColor3", cfg, image_size=32
     )
@@ -101,7 +109,7 @@ def test_demo_seeds_are_refused_as_test_seeds():
         )
 
 
-def test_memory_attention_is_recorded_in_the_tensordict_and_mapped_to_episode_steps():
+def test_memory_attention_is_recorded_in_the_tensordict_and_mapped_to_episode_steps(tmp_path):
     policy = tiny_policy(True, vision={"image_size": 32}).record_memory_attention()
     r = evaluate_policy(policy, "ShellGameTouch", EvalConfig(episodes=2, num_envs=2, video_episodes=1))
     records = next(e for e in r["results"] if e.frames is not None).extra["attention"]
@@ -114,6 +122,15 @@ def test_memory_attention_is_recorded_in_the_tensordict_and_mapped_to_episode_st
     assert slots[1, 0] == 0 and (slots[4, :4] == [0, 1, 2, 3]).all()  # L = 4 entries, steps 0-3
     kept = slots[5, :4].tolist()  # then consolidation merges two neighbours: 4 of the steps 0-4, in order
     assert kept[0] == 0 and kept == sorted(set(kept)) and set(kept) < {0, 1, 2, 3, 4}
+    # the figure, headed by the episode and with the cue's steps marked
+    ep = next(e for e in r["results"] if e.frames is not None)
+    sim = TaskSim(envs.task_class("ShellGameTouch"))
+    sim.reset(ep.seed)
+    assert cue_steps("ShellGameTouch", ep.seed) == sim.task.cue_len and cue_steps("PickPlace", 1) is None
+    path = save_attention_figure(
+        records, tmp_path / "a.png", ("perceptual",), title="t", cue=sim.task.cue_len
+    )
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not list(tmp_path.glob(".*tmp*"))
 
 
 def test_execution_is_chosen_on_validation_seeds_and_a_tie_keeps_the_first(tmp_path, monkeypatch):

@@ -23,6 +23,7 @@ from torchrl.envs import Compose, SerialEnv, TransformedEnv
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from mvla_rl.data.demos import episode_seed
+from mvla_rl.evaluation.video import replay_frames
 from mvla_rl.policy import ATTENTION_KEY, MemoryVLAPolicy
 from mvla_rl.schema import check_types
 
@@ -39,6 +40,8 @@ class EvalConfig:
     ray_address: str | None = None  # a Ray cluster to join ("auto", "ray://host:10001"); None: a local one
     seed: int = HELD_OUT_SEED
     video_episodes: int = 1  # episodes of scene 0 whose frames are kept for videos
+    # px of those episodes replayed for viewing (EpisodeResult.video); 0: none (suite tasks only)
+    video_size: int = 224
     frames_per_batch: int = 0  # 0: num_envs * 16
 
     def __post_init__(self) -> None:
@@ -48,6 +51,10 @@ class EvalConfig:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= {low}")
         if self.episodes % self.num_envs:
             raise ValueError(f"episodes={self.episodes} must be a multiple of num_envs={self.num_envs}")
+        if self.video_size:
+            from envs.scene import check_image_size
+
+            check_image_size(self.video_size)
         if self.backend not in ("processes", "ray"):
             raise ValueError(f"unknown backend {self.backend!r}: use 'processes' or 'ray'")
 
@@ -58,7 +65,9 @@ class EpisodeResult:
     success: bool
     score: float
     length: int
-    frames: np.ndarray | None = None  # uint8 [T, H, W, 3] for the video episodes
+    frames: np.ndarray | None = None  # uint8 [T, H, W, 3] for the video episodes: what the policy saw
+    actions: np.ndarray | None = None  # float32 [T, ..., 7] for the video episodes: what it did
+    video: np.ndarray | None = None  # uint8 [T, S, S, 3]: the episode replayed at EvalConfig.video_size
     extra: dict = field(default_factory=dict)
 
 
@@ -270,6 +279,7 @@ def evaluate_policy(
     results: list[list[EpisodeResult]] = [[] for _ in range(cfg.num_envs)]
     lengths = np.zeros(cfg.num_envs, int)
     video: list[np.ndarray] = []
+    acted: list[np.ndarray] = []
     attention: list[dict] = []
     with torch.no_grad():
         for batch in collector:
@@ -280,15 +290,16 @@ def evaluate_policy(
             for t in range(done.shape[1]):
                 if len(results[0]) < cfg.video_episodes:
                     video.append(batch["observation", "image"][0, t, -3:].permute(1, 2, 0).numpy())
+                    acted.append(batch["action"][0, t].numpy())
                     if ATTENTION_KEY in batch.keys(True):
                         attention.append(batch[0, t][ATTENTION_KEY].to_dict())
                 lengths += 1
                 for i in np.flatnonzero(done[:, t]):
                     if len(results[i]) < per_scene:
                         k = len(results[i])
-                        frames = None
+                        frames = actions = None
                         if i == 0 and k < cfg.video_episodes:
-                            frames, video = np.stack(video), []
+                            frames, actions, video, acted = np.stack(video), np.stack(acted), [], []
                         results[i].append(
                             EpisodeResult(
                                 seeds[i + k * cfg.num_envs],
@@ -296,7 +307,8 @@ def evaluate_policy(
                                 float(score[i, t]),
                                 int(lengths[i]),
                                 frames,
-                                {"attention": attention} if i == 0 and k < cfg.video_episodes else {},
+                                actions,
+                                extra={"attention": attention} if i == 0 and k < cfg.video_episodes else {},
                             )
                         )
                         if i == 0:
@@ -306,6 +318,10 @@ def evaluate_policy(
                 break
     collector.shutdown()
     flat = [r for scene in results for r in scene]
+    if cfg.video_size and not envs.is_dmc(task):
+        for r in flat:
+            if r.actions is not None:
+                r.video = replay_frames(task, r.seed, r.actions, cfg.video_size)
     wins = sum(r.success for r in flat)
     lo, hi = wilson_interval(wins, len(flat))
     return {

@@ -1,5 +1,5 @@
 """Frames [T, H, W, 3] (uint8 RGB) to and from H.264 mp4 (PyAV, playable in a browser),
-GIF, or a PNG strip."""
+GIF, or a PNG strip; an evaluated episode replayed at a viewing resolution."""
 
 from __future__ import annotations
 
@@ -70,3 +70,31 @@ def write_png(image: np.ndarray, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(image).save(path)
     return path
+
+
+def replay_frames(task: str, seed: int, actions: np.ndarray, image_size: int) -> np.ndarray:
+    """The frames [T, S, S, 3] a policy saw in an episode of suite task ``task`` (layout
+    ``seed``) that took ``actions`` [T, ..., 7] (a macro action's steps in order), rendered
+    again at ``image_size``: the simulation is deterministic, so the replay is the episode
+    (equal, pixel for pixel, at the policy's own size), at a size a person can watch."""
+    import torch
+    from tensordict import TensorDict
+    from torchrl.envs.utils import step_mdp
+
+    import envs
+
+    env = envs.make(task, image_size=image_size)
+    td = env.reset(TensorDict({envs.SEED_KEY: torch.tensor(seed)}, []))
+    frames = []
+    try:
+        for action in np.asarray(actions, dtype=np.float32):
+            frames.append(td["observation", "image"].permute(1, 2, 0).numpy())
+            for step in action.reshape(-1, action.shape[-1]):
+                td = env.step(td.set("action", torch.from_numpy(step)))
+                done = bool(td["next", "done"])
+                td = step_mdp(td)
+                if done:
+                    break
+    finally:
+        env.close()
+    return np.stack(frames)
