@@ -39,12 +39,16 @@ from mvla_rl.config import PolicyConfig
 from mvla_rl.data.atomic import remove_stale, tmp_path
 from mvla_rl.encoders import VisionLanguageCognition
 from mvla_rl.encoders.tokenizer import BPETokenizer, PromptTokenizer
-from mvla_rl.imagination.cache import FEATURES_KEY, FRAMES_KEY
 from mvla_rl.imagination.module import LatentImagination
+from mvla_rl.keys import (
+    ATTENTION_KEY,
+    CHUNK_KEY,
+    IMAGINATION_FEATURES_KEY,
+    IMAGINATION_FRAMES_KEY,
+    MEMORY_KEY,
+)
 from mvla_rl.memory import PerceptualCognitiveMemory
 
-CHUNK_KEY = ("vla_action", "chunk")
-ATTENTION_KEY = ("vla_features", "memory_attention")  # {stream: [*B, L], stream_time, stream_valid}
 CONFIG_FILE, WEIGHTS_FILE, STATS_FILE = "config.json", "model.safetensors", "action_stats.json"
 TOKENIZER_FILE = "tokenizer.json"  # the built-in LM's BPE tokeniser (tokenizers' JSON)
 FORMAT = "mvla-policy/2"
@@ -237,7 +241,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         images, texts = self.inputs(tensordict)
         p, c = self._encode(images, texts)
         if self.memory is not None:
-            memory = self._state(tensordict, "memory", lambda: self.memory.empty(batch, p.device))
+            memory = self._state(tensordict, MEMORY_KEY, lambda: self.memory.empty(batch, p.device))
             self.memory._check(memory)
             memory = memory.reshape(flat)
             p_mem, c_mem, new_memory, attention = self.memory.step(
@@ -246,7 +250,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             if write:
                 if not need.all():
                     new_memory = torch.where(need, new_memory, memory)
-                tensordict.set(("next", "memory"), new_memory.reshape(batch))
+                tensordict.set(("next", MEMORY_KEY), new_memory.reshape(batch))
                 if attention is not None:
                     tensordict.set(ATTENTION_KEY, attention.reshape(batch))
             p, c = p_mem, c_mem
@@ -395,9 +399,9 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         final = {}
         is_init = batch.get("is_init", torch.zeros(b, t, 1, dtype=torch.bool)).reshape(b, t)
         if self.memory is not None:
-            start = self.memory.empty((b,), p.device) if state is None else state["memory"]
+            start = self.memory.empty((b,), p.device) if state is None else state[MEMORY_KEY]
             self.memory._check(start)
-            p, c, final["memory"] = self.memory.sequence(
+            p, c, final[MEMORY_KEY] = self.memory.sequence(
                 p.view(b, t, *p.shape[1:]), c.view(b, t, -1), is_init, start, batch.get("step", None)
             )
             p, c = p.flatten(0, 1), c.flatten(0, 1)
@@ -415,7 +419,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             c = c_seq.flatten(0, 1)
             final["lstm"] = nxt[:, -1].detach()
         if self.imagination is not None:  # every frame imagines (refresh 1) in training
-            cached = batch.get(FEATURES_KEY, None)
+            cached = batch.get(IMAGINATION_FEATURES_KEY, None)
             if cached is not None and self.config.imagination.trainable_world_model:
                 raise ValueError("cached imagination features need a frozen world model")
             feats = (
@@ -423,15 +427,15 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             )
             frames = None
             if feats is None:  # the world model runs: it reads each frame's last P+1 frames
-                frames = batch.get(FRAMES_KEY, None)
+                frames = batch.get(IMAGINATION_FRAMES_KEY, None)
                 if frames is not None:
                     frames = frames.flatten(0, 1)
                 elif self.config.imagination.past_frames == 0:
                     frames = self._newest(images[0])[:, None]
                 else:
                     raise KeyError(
-                        f"MemoryVLA++ without cached features needs {FRAMES_KEY!r} [B, T, P+1, 3, H, W] "
-                        "(each frame's last P+1 frames; BatchBuilder adds it)"
+                        f"MemoryVLA++ without cached features needs {IMAGINATION_FRAMES_KEY!r} "
+                        "[B, T, P+1, 3, H, W] (each frame's last P+1 frames; BatchBuilder adds it)"
                     )
             z = self.imagination.imagine(frames, texts, feats)
             p = self.imagination.integration(p, z)

@@ -42,7 +42,7 @@ from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data.atomic import write_json
-from mvla_rl.imagination.cache import FEATURES_KEY
+from mvla_rl.keys import IMAGINATION_FEATURES_KEY
 from mvla_rl.memory import retrieval
 from mvla_rl.training.imitation import policy_config
 from recipes.bench_policy_speed import call, inputs
@@ -142,7 +142,7 @@ def with_features(policy: MemoryVLAPolicy, batch: TensorDict) -> TensorDict:
     with torch.no_grad():
         feats = policy.imagination.features(frames[:, None].expand(-1, past + 1, -1, -1, -1), [""] * (b * t))
     batch = batch.clone()
-    batch[FEATURES_KEY] = TensorDict(
+    batch[IMAGINATION_FEATURES_KEY] = TensorDict(
         {f"f{i}": f.reshape(b, t, *f.shape[1:]) for i, f in enumerate(feats)}, batch_size=[b, t]
     )
     return batch

@@ -27,13 +27,16 @@ tested otherwise is evaluated again from its run, without training. ``jobs`` row
 at once (the preset's; the CPU preset's 2), each in a worker process, the cores dealt
 out among the running ones (``mvla_rl.training.jobs``); the SB3 rows train after them,
 alone. A ``kind: counterfactual`` row trains nothing: it tests row ``of``'s checkpoint and
-execution again with ``overrides`` on top (e.g. a bank of one entry).
+execution again with ``overrides`` on top (e.g. a bank of one entry). A table with
+``by_seed: NAME`` also writes ``benchmark_NAME.json`` / ``.md``: its rows grouped by method
+over their seeds (``<method>_seed<k>`` rows are seed k of ``<method>``).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -263,6 +266,47 @@ def markdown(
     return "\n".join(lines) + "\n"
 
 
+def by_seed(results: dict, tasks: list[str]) -> dict:
+    """The table's rows grouped by method over their seeds: a row ``<method>`` or
+    ``<method>_seed<k>`` is seed ``recipe.seed`` (0 by default) of ``<method>``.
+    ``{"commit", "tasks", "methods": {METHOD: {"seeds": {SEED: {"train_minutes", "tasks":
+    {TASK: {"success", "ci95", "episodes"}}}}}}}``."""
+    methods: dict[str, dict] = {}
+    for name, row in results["methods"].items():
+        if row["recipe"].get("kind") == "counterfactual":
+            continue
+        method = re.sub(r"_seed\d+$", "", name)
+        seed = str(row["recipe"].get("seed", 0))
+        methods.setdefault(method, {"seeds": {}})["seeds"][seed] = {
+            "train_minutes": row["train_minutes"],
+            "tasks": {t: {k: row["tasks"][t][k] for k in ("success", "ci95", "episodes")} for t in tasks},
+        }
+    return {"commit": results["commit"], "tasks": tasks, "methods": methods}
+
+
+def seed_markdown(view: dict) -> str:
+    """Per method and task: each seed's success, then their mean."""
+    tasks = view["tasks"]
+    seeds = sorted({s for m in view["methods"].values() for s in m["seeds"]}, key=int)
+    lines = [
+        "| method | " + " | ".join(f"{t} (seeds {', '.join(seeds)})" for t in tasks) + " | mean |",
+        "|---|" + "---|" * (len(tasks) + 1),
+    ]
+    for name, m in view["methods"].items():
+        cells, means = [], []
+        for t in tasks:
+            rates = [100 * m["seeds"][s]["tasks"][t]["success"] if s in m["seeds"] else None for s in seeds]
+            got = [r for r in rates if r is not None]
+            means.append(sum(got) / len(got))
+            cells.append(
+                " / ".join("—" if r is None else f"{r:.0f}" for r in rates) + f" (mean {means[-1]:.1f})"
+            )
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {sum(means) / len(means):.1f} |")
+    return (
+        "\n".join(lines) + "\n\nSuccess % on held-out test episodes per task, per seed (— : not trained).\n"
+    )
+
+
 def bar_chart(results: dict, tasks: list[str], path: Path) -> None:
     import matplotlib
 
@@ -445,6 +489,8 @@ def train_and_test(
     else:
         summary = train(kept_or_cfg)
         row = {"train_minutes": summary["train_minutes"], "steps": summary["steps"], "recipe": recipe}
+        if kept_or_cfg.probe_every:  # the memory probe's "emerged at step S" (None: not within the run)
+            row["memory_emerged_step"] = summary["memory_emerged_step"]
         row["jobs"] = jobs
         if world_model_minutes is not None:
             row["world_model_minutes"] = world_model_minutes
@@ -578,6 +624,12 @@ def main(cfg: DictConfig) -> None:
     bar_chart(results, tasks, out_json.with_suffix(".png"))
     print(table_md)
     written = [out_json.with_suffix(s) for s in (".json", ".md", ".png")]
+    if table.get("by_seed"):  # the rows again, grouped by method over their seeds
+        view_json = Path(cfg.results_dir) / f"benchmark_{table.by_seed}.json"
+        view = by_seed(results, tasks)
+        write_json(view_json, view)
+        view_json.with_suffix(".md").write_text(seed_markdown(view))
+        written += [view_json, view_json.with_suffix(".md")]
     print(f"wrote {', '.join(map(str, written))}")
     if cfg.publish:
         print(f"published {', '.join(map(str, publish(written, RECORD)))}")

@@ -42,7 +42,7 @@ from mvla_rl.evaluation.rollout import (
     evaluate_policy,
     make_collector,
 )
-from mvla_rl.rl import REWARDS, TOKENS_KEY, DPPOActor, DPPOConfig, DPPOLoss, ValueHead, rl_reward
+from mvla_rl.rl import DPPO_TOKENS_KEY, REWARDS, DPPOActor, DPPOConfig, DPPOLoss, ValueHead, rl_reward
 from mvla_rl.training.checkpoint import load_checkpoint, make_logger, save_checkpoint
 from mvla_rl.training.imitation import BatchBuilder, FrameTable
 from mvla_rl.training.optim import adamw
@@ -132,7 +132,7 @@ def main(cfg: DictConfig) -> None:
             next_value = loss_fn.value(nxt).view(*batch.shape, 1)
             if cfg.train_expert_only:  # frozen encoder and memory: the tokens are fixed this iteration
                 tokens = TensorDict({"p": p, "c": c}, batch_size=[flat.numel()])
-                batch.set(TOKENS_KEY, tokens.reshape(batch.shape))
+                batch.set(DPPO_TOKENS_KEY, tokens.reshape(batch.shape))
             adv, target = generalized_advantage_estimate(
                 dppo.gamma,
                 dppo.lmbda,

@@ -81,6 +81,19 @@ def test_benchmark_smoke_preset_writes_the_documented_results_and_resumes(tmp_pa
     assert ablations["fusion_add"]["recipe"]["overrides"]["memory"] == {"fusion": "add"}
     assert not (tmp_path / "runs/smoke/demos_ablations_32px_ShellGameTouch-v1").exists()
     assert "| reactive (table main's run) |" in (tmp_path / "results/benchmark_ablations.md").read_text()
+    # a table grouped by seed: its seed-0 row is table main's run, its seed-1 row trained here
+    seeded = run_recipe("benchmark.py", args + ["table=joint"])
+    assert "reactive: kept from table main's run" in seeded
+    view = json.loads((tmp_path / "results/benchmark_seeds.json").read_text())
+    assert view["tasks"] == ["ShellGameTouch"] and list(view["methods"]) == ["reactive"]
+    seeds = view["methods"]["reactive"]["seeds"]
+    assert sorted(seeds) == ["0", "1"]
+    assert seeds["0"]["tasks"]["ShellGameTouch"] == {
+        k: results["methods"]["reactive"]["tasks"]["ShellGameTouch"][k]
+        for k in ("success", "ci95", "episodes")
+    }
+    assert seeds["1"]["train_minutes"] > 0 and seeds["1"]["tasks"]["ShellGameTouch"]["episodes"] == 2
+    assert "| reactive | " in (tmp_path / "results/benchmark_seeds.md").read_text()
     # that table's row tested again there: the copy follows it
     main_json = tmp_path / "results/benchmark_main.json"
     original = main_json.read_text()

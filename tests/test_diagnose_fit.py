@@ -8,7 +8,7 @@ import json
 import torch
 
 from mvla_rl.data import DemoConfig, collect_demos
-from mvla_rl.policy import CHUNK_KEY
+from mvla_rl.keys import CHUNK_KEY
 from mvla_rl.training.imitation import BatchBuilder, FrameTable, policy_for
 from tests.policy_utils import tiny_policy
 from tests.recipe_runner import run_recipe

@@ -12,8 +12,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import envs
 from mvla_rl.rl import (
-    CHAIN_KEY,
-    TOKENS_KEY,
+    DPPO_CHAIN_KEY,
+    DPPO_TOKENS_KEY,
     DPPOActor,
     DPPOConfig,
     DPPOLoss,
@@ -40,7 +40,7 @@ def _sampled(policy, b: int):
     with torch.no_grad():
         p, c = policy.temporal_tokens(td)
         _, chain = sample_chain(policy.expert, p, c, CFG, torch.Generator().manual_seed(2))
-    td.set(CHAIN_KEY, chain)
+    td.set(DPPO_CHAIN_KEY, chain)
     return td, p, c, chain
 
 
@@ -72,7 +72,7 @@ def test_ppo_step_raises_the_log_prob_of_advantaged_chains():
     td.set("value_target", torch.ones(4, 1))
     out = loss_fn(td)
     assert out["clip_fraction"] == 0 and abs(float(out["approx_kl"])) < 1e-5
-    cached = loss_fn(td.clone().set(TOKENS_KEY, TensorDict({"p": p, "c": c}, [4])))
+    cached = loss_fn(td.clone().set(DPPO_TOKENS_KEY, TensorDict({"p": p, "c": c}, [4])))
     torch.testing.assert_close(cached["loss_objective"], out["loss_objective"])  # stored tokens, same loss
     torch.testing.assert_close(cached["loss_critic"], out["loss_critic"])
     # a small step (first order): the clean-chunk DiT moves the last DDIM mean one for one
@@ -99,14 +99,14 @@ def test_exploring_rollout_stores_the_chain_and_the_memory_it_was_taken_with():
     )
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         traj = env.rollout(4, actor)
-    assert traj[CHAIN_KEY, "log_prob"].shape == (2, 4, 2)
+    assert traj[DPPO_CHAIN_KEY, "log_prob"].shape == (2, 4, 2)
     flat = traj[:, 2].clone()  # step 2: its stored bank holds steps 0 and 1
     assert flat["memory", "perceptual_valid"].sum(-1).tolist() == [2, 2]
     with torch.no_grad():
         p, c = policy.temporal_tokens(flat)
-        again = chain_log_prob(policy.expert, p, c, flat[CHAIN_KEY], CFG)
-    torch.testing.assert_close(again, flat[CHAIN_KEY, "log_prob"], rtol=1e-4, atol=1e-3)
-    assert CHAIN_KEY not in policy.out_keys and CHAIN_KEY in actor.out_keys  # the wrapper adds it
+        again = chain_log_prob(policy.expert, p, c, flat[DPPO_CHAIN_KEY], CFG)
+    torch.testing.assert_close(again, flat[DPPO_CHAIN_KEY, "log_prob"], rtol=1e-4, atol=1e-3)
+    assert DPPO_CHAIN_KEY not in policy.out_keys and DPPO_CHAIN_KEY in actor.out_keys  # the wrapper adds it
 
 
 def test_the_actor_is_the_deterministic_policy_under_a_deterministic_exploration_type():
@@ -121,7 +121,7 @@ def test_the_actor_is_the_deterministic_policy_under_a_deterministic_exploration
             quiet = actor(td.clone())
         loud = actor(td.clone())  # no exploration type set: it explores, as in a collector
         plain = policy(td.clone())
-    assert CHAIN_KEY not in quiet.keys() and CHAIN_KEY in loud.keys()
+    assert DPPO_CHAIN_KEY not in quiet.keys() and DPPO_CHAIN_KEY in loud.keys()
     torch.testing.assert_close(quiet["action"], plain["action"])
     assert not torch.allclose(loud["vla_action", "chunk"], plain["vla_action", "chunk"])
 
@@ -134,7 +134,7 @@ def test_the_ppo_ratio_is_dppos_per_entry_mean_and_the_joint_one_on_request():
     td, p, c, chain = _sampled(policy, 2)
     with torch.no_grad():
         exact = chain_log_prob(policy.expert, p, c, chain, CFG)
-    td.set((CHAIN_KEY, "log_prob"), exact - 0.02)
+    td.set((DPPO_CHAIN_KEY, "log_prob"), exact - 0.02)
     td.set("advantage", torch.tensor([[1.0], [-2.0]]))
     td.set("value_target", torch.zeros(2, 1))
     kl = math.exp(0.02) - 1 - 0.02

@@ -46,10 +46,10 @@ from mvla_rl.data.atomic import (
     write_json,
     write_memmap,
 )
+from mvla_rl.keys import NEXT_KEYS
 from mvla_rl.schema import check_types
 
 FORMAT = "mvla-demos/1"
-NEXT_KEYS = ("reward", "done", "terminated", "truncated", "success", "score")
 
 
 @dataclass

@@ -24,7 +24,8 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from mvla_rl.data.demos import episode_seed
 from mvla_rl.evaluation.video import replay_frames
-from mvla_rl.policy import ATTENTION_KEY, MemoryVLAPolicy
+from mvla_rl.keys import ATTENTION_KEY
+from mvla_rl.policy import MemoryVLAPolicy
 from mvla_rl.schema import check_types
 
 HELD_OUT_SEED = 1_000_003  # evaluation seeds: episode_seed(HELD_OUT_SEED, task, i), never a demo seed

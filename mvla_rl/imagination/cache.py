@@ -25,9 +25,7 @@ from mvla_rl.data.atomic import DamagedDataError, verify_directory, write_json, 
 from mvla_rl.data.demos import DemoDataset
 from mvla_rl.data.sampling import history_indices
 from mvla_rl.imagination.module import LatentImagination
-
-FEATURES_KEY = "imagination_features"
-FRAMES_KEY = "imagination_frames"  # a frame's last P+1 frames, what the world model reads
+from mvla_rl.keys import IMAGINATION_FEATURES_KEY
 
 
 def cache_key(imagination: LatentImagination) -> str:
@@ -41,7 +39,7 @@ def cache_key(imagination: LatentImagination) -> str:
 
 
 def cache_path(dataset: str | Path, imagination: LatentImagination) -> Path:
-    return Path(dataset) / FEATURES_KEY / cache_key(imagination)
+    return Path(dataset) / IMAGINATION_FEATURES_KEY / cache_key(imagination)
 
 
 @torch.no_grad()

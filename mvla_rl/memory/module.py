@@ -20,10 +20,10 @@ from torchrl.modules.tensordict_module.rnn import recurrent_mode
 
 from mvla_rl.compiled import Backend
 from mvla_rl.config import MemoryConfig
+from mvla_rl.keys import FEATURES, MEMORY_KEY
 from mvla_rl.memory import bank
 from mvla_rl.memory.retrieval import MemoryStream
 
-FEATURES = "vla_features"
 P, C = (FEATURES, "perceptual"), (FEATURES, "cognitive")
 P_MEM, C_MEM = (FEATURES, "perceptual_mem"), (FEATURES, "cognitive_mem")
 STREAMS = {"perceptual": ("perceptual",), "cognitive": ("cognitive",), "both": ("perceptual", "cognitive")}
@@ -64,8 +64,8 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
                 for s in self.streams
             }
         )
-        self.state_keys = [("memory", "step")] + [
-            ("memory", f"{s}{suffix}") for s in self.streams for suffix in ("", "_time", "_valid")
+        self.state_keys = [(MEMORY_KEY, "step")] + [
+            (MEMORY_KEY, f"{s}{suffix}") for s in self.streams for suffix in ("", "_time", "_valid")
         ]
         self.in_keys = [P, C, "is_init", *self.state_keys]
         self.out_keys = [P_MEM, C_MEM, *[("next", *k) for k in self.state_keys]]
@@ -91,10 +91,10 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
         return Composite(memory=Composite(spec))
 
     def empty(self, batch: tuple[int, ...], device: torch.device | str = "cpu") -> TensorDict:
-        return self.primer()["memory"].zero().expand(*batch).clone().to(device)
+        return self.primer()[MEMORY_KEY].zero().expand(*batch).clone().to(device)
 
     def _check(self, memory: TensorDictBase) -> None:
-        expected = self._spec["memory"]
+        expected = self._spec[MEMORY_KEY]
         batch = memory.batch_size
         for key, spec in expected.items():
             value = memory.get(key, None)
@@ -186,7 +186,7 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
         is_init = tensordict.get("is_init", None)
         if is_init is None:
             is_init = torch.zeros((*batch, 1), dtype=torch.bool, device=p.device)
-        memory = tensordict.get("memory", None)
+        memory = tensordict.get(MEMORY_KEY, None)
         if recurrent_mode():
             if len(batch) != 2:
                 raise ValueError(f"sequence mode expects a [B, T] TensorDict, got batch {tuple(batch)}")
@@ -207,5 +207,5 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
         )
         tensordict.set(P_MEM, pm.reshape(p.shape))
         tensordict.set(C_MEM, cm.reshape(c.shape))
-        tensordict.set(("next", "memory"), new.reshape(batch))
+        tensordict.set(("next", MEMORY_KEY), new.reshape(batch))
         return tensordict

@@ -1,8 +1,8 @@
 """RL fine-tuning of the diffusion action expert (DPPO-style PPO)."""
 
 from mvla_rl.rl.dppo import (
-    CHAIN_KEY,
-    TOKENS_KEY,
+    DPPO_CHAIN_KEY,
+    DPPO_TOKENS_KEY,
     DPPOActor,
     DPPOConfig,
     DPPOLoss,
@@ -13,9 +13,9 @@ from mvla_rl.rl.dppo import (
 from mvla_rl.rl.rewards import REWARDS, rl_reward
 
 __all__ = [
-    "CHAIN_KEY",
+    "DPPO_CHAIN_KEY",
     "REWARDS",
-    "TOKENS_KEY",
+    "DPPO_TOKENS_KEY",
     "DPPOActor",
     "DPPOConfig",
     "DPPOLoss",

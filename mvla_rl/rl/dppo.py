@@ -37,10 +37,9 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.objectives import LossModule
 
 from mvla_rl.action.dit import KeysValues
+from mvla_rl.keys import DPPO_CHAIN_KEY, DPPO_TOKENS_KEY
 from mvla_rl.schema import check_types
 
-CHAIN_KEY = "dppo"
-TOKENS_KEY = "dppo_tokens"
 LOG_RATIOS = ("mean", "sum")
 _LOG_2PI = float(torch.log(torch.tensor(2 * torch.pi)))
 
@@ -141,7 +140,7 @@ class DPPOActor(TensorDictModuleBase):
         super().__init__()
         self.policy, self.cfg = policy, cfg
         self.in_keys = list(policy.in_keys)
-        self.out_keys = [*policy.out_keys, CHAIN_KEY]
+        self.out_keys = [*policy.out_keys, DPPO_CHAIN_KEY]
 
     @property
     def config(self):
@@ -159,7 +158,7 @@ class DPPOActor(TensorDictModuleBase):
 
         def explore(p: Tensor, c: Tensor, generator: torch.Generator | None) -> tuple[Tensor, dict]:
             chunk, chain = sample_chain(self.policy.expert, p, c, self.cfg, generator)
-            return chunk, {CHAIN_KEY: chain}
+            return chunk, {DPPO_CHAIN_KEY: chain}
 
         return self.policy.act(tensordict, explore)
 
@@ -202,7 +201,7 @@ class DPPOLoss(LossModule):
         the tokens stored under ``"dppo_tokens"`` (``p``, ``c``): with the encoder and the
         memory frozen they cannot change within an iteration, so a recipe computes them once
         instead of once per minibatch and epoch."""
-        cached = td.get(TOKENS_KEY, None)
+        cached = td.get(DPPO_TOKENS_KEY, None)
         if cached is not None:
             return cached["p"], cached["c"]
         return self.policy.temporal_tokens(td)
@@ -213,7 +212,7 @@ class DPPOLoss(LossModule):
 
     def forward(self, batch: TensorDictBase) -> TensorDict:
         p, c = self.tokens(batch)
-        chain = batch.get(CHAIN_KEY)
+        chain = batch.get(DPPO_CHAIN_KEY)
         new = chain_log_prob(self.policy.expert, p, c, chain, self.cfg)
         joint = new - chain["log_prob"]
         x = chain["x"]

@@ -41,8 +41,8 @@ from mvla_rl.data.sampling import (
     keyframe_weights,
 )
 from mvla_rl.evaluation.selection import validation_success
-from mvla_rl.imagination.cache import FEATURES_KEY, FRAMES_KEY
-from mvla_rl.policy import CHUNK_KEY, MemoryVLAPolicy
+from mvla_rl.keys import CHUNK_KEY, IMAGINATION_FEATURES_KEY, IMAGINATION_FRAMES_KEY
+from mvla_rl.policy import MemoryVLAPolicy
 from mvla_rl.schema import check_types
 from mvla_rl.training import distributed
 from mvla_rl.training.augment import AugmentConfig, FrameAugmentation
@@ -279,9 +279,12 @@ class BatchBuilder:
         if self.noise_bias != "none":
             td.set(("vla_action", "tau"), self.timesteps(idx))
         if t_.features is not None:
-            td.set(FEATURES_KEY, TensorDict({f"f{i}": f[idx] for i, f in enumerate(t_.features)}, [b, t]))
+            td.set(
+                IMAGINATION_FEATURES_KEY,
+                TensorDict({f"f{i}": f[idx] for i, f in enumerate(t_.features)}, [b, t]),
+            )
         elif self.world_model_history is not None:  # un-augmented, as the feature cache
-            td.set(FRAMES_KEY, t_.image[self.world_model_history[idx]])
+            td.set(IMAGINATION_FRAMES_KEY, t_.image[self.world_model_history[idx]])
         texts = [[t_.text[j] for j in row] for row in idx.tolist()]
         td.set("language_instruction", NonTensorStack.from_list(texts))
         return td

@@ -26,7 +26,8 @@ import torch
 from torch import Tensor
 
 from mvla_rl.data.sampling import decision_frames, episode_bounds
-from mvla_rl.policy import ATTENTION_KEY, CHUNK_KEY, MemoryVLAPolicy
+from mvla_rl.keys import ATTENTION_KEY, CHUNK_KEY
+from mvla_rl.policy import MemoryVLAPolicy
 
 
 def held_out_episodes(action: Tensor, episode: Tensor, count: int) -> Tensor:

@@ -70,6 +70,25 @@ presets:
           memoryvla: {policy: memoryvla, seed: 1}
           framestack4: {policy: framestack4, seed: 1}
           reactive: {policy: reactive, seed: 1}
+      joint:                 # the main table's memory and history rows from 3 seeds (seed 0: table main's
+        tasks: [ShellGameTouch, RememberColor3]   # runs), grouped by seed in results/benchmark_seeds.json
+        demos_of: main
+        train: *main_train
+        checkpoints: [best]
+        by_seed: seeds
+        methods:
+          memoryvla: {policy: memoryvla}
+          memoryvla_seed1: {policy: memoryvla, seed: 1}
+          memoryvla_seed2: {policy: memoryvla, seed: 2}
+          reactive: {policy: reactive}
+          reactive_seed1: {policy: reactive, seed: 1}
+          reactive_seed2: {policy: reactive, seed: 2}
+          framestack8: {policy: framestack8}
+          framestack8_seed1: {policy: framestack8, seed: 1}
+          framestack8_seed2: {policy: framestack8, seed: 2}
+          lstm: {policy: lstm, sampler: stream}
+          lstm_seed1: {policy: lstm, sampler: stream, seed: 1}
+          lstm_seed2: {policy: lstm, sampler: stream, seed: 2}
       main_5000:             # main-table rows on its demos with twice its steps (not the table's budget):
         tasks: [ShellGameTouch, RememberColor3]   # is the joint table's unused memory a matter of frames per task?
         demos_of: main
@@ -110,6 +129,10 @@ presets:
           # memoryvla tested with a bank of one entry (the previous frame): a task that tests
           # memory over its delay gives such a policy chance
           memoryvla_one_entry: {kind: counterfactual, of: memoryvla, overrides: {memory: {length: 1, consolidation: fifo}}}
+          # the memory signal made dense (windows with a decision hold the cue, decision frames
+          # weighted 4x and drawn at high noise) and retrieval keys that start as the queries
+          memoryvla_dense: &dense {policy: memoryvla, decision_windows: true, decision_weight: 4.0, noise_bias: decisions, overrides: {memory: {key_init: query}}}
+          memoryvla_dense_one_entry: {kind: counterfactual, of: memoryvla_dense, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive: {policy: reactive}
           memoryvla_clip_aug: {policy: memoryvla, augment: {per: clip}}     # one draw per training row
           reactive_frame_aug: {policy: reactive, augment: {per: frame}}     # the paper's per-frame draws
@@ -156,6 +179,8 @@ presets:
         methods:
           memoryvla: {policy: memoryvla}
           memoryvla_one_entry: {kind: counterfactual, of: memoryvla, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense: *dense
+          memoryvla_dense_one_entry: {kind: counterfactual, of: memoryvla_dense, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive: {policy: reactive}
           memoryvla_bptt: {policy: memoryvla, overrides: {memory: {backprop_writes: true}}}   # writes keep their gradient
           memoryvla_shared_qk: {policy: memoryvla, overrides: {memory: {shared_qk: true}}}   # retrieval by content from the start
@@ -222,6 +247,13 @@ presets:
         methods:
           reactive: {policy: reactive}
           fusion_add: {policy: memoryvla, overrides: {memory: {fusion: add}}}
+      joint:
+        tasks: [ShellGameTouch]
+        demos_of: main
+        by_seed: seeds
+        methods:
+          reactive: {policy: reactive}
+          reactive_seed1: {policy: reactive, seed: 1}
   gpu:                       # one GPU: the whole suite, longer training
     demo_episodes: 2000      # per task: RememberColor3's colour match needs ~2,000 (tools/diagnose_matching.py)
     image_size: 64
