@@ -93,7 +93,7 @@ def sb3_row(
 ) -> dict:
     """The SB3 PPO reference: one pixel policy per task, ``spec["minutes"]`` of training each."""
     from mvla_rl.baselines.sb3_ppo import evaluate_ppo, train_ppo
-    from mvla_rl.evaluation.rollout import held_out_seeds
+    from mvla_rl.seeds import held_out_seeds
 
     row = {"train_minutes": 0.0, "timesteps": {}, "tasks": {}}
     for task in tasks:

@@ -11,7 +11,8 @@ import pytest
 
 import envs
 from mvla_rl.evaluation.grasp import REACH_CM, grasp_report, summarise
-from mvla_rl.evaluation.rollout import VALIDATION_SEED, episode_traces, held_out_seeds
+from mvla_rl.evaluation.rollout import episode_traces
+from mvla_rl.seeds import VALIDATION_SEED, held_out_seeds
 from tests.policy_utils import tiny_policy
 from tests.recipe_runner import run_recipe
 

@@ -14,15 +14,11 @@ from envs.base import TaskSim
 from envs.robot import ACTION_DIM, STATE_DIM
 from mvla_rl.data import episode_seed
 from mvla_rl.evaluation.attention import attention_maps, cue_steps, save_attention_figure
-from mvla_rl.evaluation.rollout import (
-    EvalConfig,
-    evaluate_policy,
-    held_out_seeds,
-    make_collector,
-    wilson_interval,
-)
+from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy, make_collector
+from mvla_rl.evaluation.stats import wilson_interval
 from mvla_rl.evaluation.video import replay_frames
 from mvla_rl.policy import MemoryVLAPolicy
+from mvla_rl.seeds import held_out_seeds
 from tests.policy_utils import tiny_policy
 
 
@@ -135,7 +131,7 @@ def test_memory_attention_is_recorded_in_the_tensordict_and_mapped_to_episode_st
 
 def test_execution_is_chosen_on_validation_seeds_and_a_tie_keeps_the_first(tmp_path, monkeypatch):
     from mvla_rl.evaluation import selection
-    from mvla_rl.evaluation.rollout import HELD_OUT_SEED, VALIDATION_SEED
+    from mvla_rl.seeds import HELD_OUT_SEED, VALIDATION_SEED
 
     path = tiny_policy(with_memory=False).save_pretrained(tmp_path / "policy")
     seen = []

@@ -54,8 +54,9 @@ from mvla_rl.data import DemoDataset
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.sampling import GroupSampler, decision_frames, episode_bounds
 from mvla_rl.evaluation.probes import cue_on_view, decision_tokens, layout_labels, linear_probe
-from mvla_rl.evaluation.rollout import held_out_seeds, make_eval_env
+from mvla_rl.evaluation.rollout import make_eval_env
 from mvla_rl.keys import CHUNK_KEY
+from mvla_rl.seeds import held_out_seeds
 from mvla_rl.training.imitation import BatchBuilder, FrameTable, policy_for, policy_inputs
 
 

@@ -28,7 +28,8 @@ from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.demos import DemoDataset
 from mvla_rl.evaluation.grasp import grasp_report, summarise
-from mvla_rl.evaluation.rollout import VALIDATION_SEED, episode_traces, held_out_seeds
+from mvla_rl.evaluation.rollout import episode_traces
+from mvla_rl.seeds import VALIDATION_SEED, held_out_seeds
 
 
 @hydra.main(config_path="configs", config_name="diagnose_grasp", version_base="1.3")

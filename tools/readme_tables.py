@@ -21,14 +21,16 @@ sys.path.insert(0, str(ROOT))
 
 from mvla_rl.data.demos import task_label  # noqa: E402
 
-# name: (results file, rows to show (None: all), the command that reproduces it)
+# name: (results file, rows to show (None: all), the command that reproduces it; None: a
+# record of earlier task versions, results/v0/, made by the code of the commit each row records)
 TABLES = {
-    "main": ("benchmark_main.json", None, "python recipes/benchmark.py table=main"),
-    "main_5000": ("benchmark_main_5000.json", None, "python recipes/benchmark.py table=main_5000"),
-    "shell": (
-        "benchmark_shell.json",
+    "shell": ("benchmark_shell.json", None, "python recipes/benchmark.py table=shell"),
+    "remember": ("benchmark_remember.json", None, "python recipes/benchmark.py table=remember"),
+    "main_v0": ("v0/benchmark_main.json", None, None),
+    "shell_v0": (
+        "v0/benchmark_shell.json",
         ["memoryvla", "memoryvla_seed1", "reactive", "memoryvla_frame_aug", "reactive_frame_aug"],
-        "python recipes/benchmark.py table=shell",
+        None,
     ),
     "imagination": ("benchmark_imagination.json", None, "python recipes/benchmark.py table=imagination"),
 }
@@ -75,8 +77,9 @@ def benchmark_table(name: str) -> str:
         lines.append(f"| {method} | " + " | ".join(cells) + f" | {100 * mean:.1f} |")
     episodes = next(iter(methods.values()))["tasks"][tasks[0]]["episodes"]
     lines.append("")
+    source = f"`{command}`" if command else "the v0 tasks, no longer the suite's"
     lines.append(
-        f"Success % [95% CI] on {episodes} held-out test episodes per task; `{command}` "
+        f"Success % [95% CI] on {episodes} held-out test episodes per task; {source} "
         f"(results/{file}, with each row's recipe and its code's commit)."
     )
     return "\n".join(lines)
@@ -100,7 +103,8 @@ def speed_table() -> str:
         "",
         f"Training: 8 windows x 8 frames at 32 px; MemoryVLA with the paper's visual-first LM "
         f"{paper['gflop']:.1f} GFLOP, {paper['seconds']:.2f} s; with `policy.action.repeat=1` "
-        f"{once['gflop']:.1f} GFLOP, {once['seconds']:.2f} s. Calls: 64 px, a full memory bank. "
+        f"{once['gflop']:.1f} GFLOP, {once['seconds']:.2f} s (it does not learn the memory in as many "
+        f"steps: docs/findings.md). Calls: 64 px, a full memory bank. "
         f"Batch 1: memory {tr['memory']:.2f}x the reactive call's time ({fr['memory']:.2f}x its FLOPs), "
         f"imagination {tr['imagination']:.2f}x MemoryVLA's ({fr['imagination']:.2f}x); at paper scale "
         f"(a 7B-sized LM, 256 perceptual tokens) the FLOPs are {pr['memory']:.3f}x and "

@@ -14,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from mvla_rl.evaluation.rollout import wilson_interval
+from mvla_rl.evaluation.stats import wilson_interval
 
 try:
     from stable_baselines3 import PPO

@@ -27,7 +27,6 @@ import hashlib
 import json
 import multiprocessing as mp
 import shutil
-import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -48,6 +47,7 @@ from mvla_rl.data.atomic import (
 )
 from mvla_rl.keys import NEXT_KEYS
 from mvla_rl.schema import check_types
+from mvla_rl.seeds import episode_seed
 
 FORMAT = "mvla-demos/1"
 
@@ -132,11 +132,6 @@ def check_task_versions(path: Path, card: dict) -> None:
                 f"{path} holds {task}-v{then} episodes, but the suite's {task} is now v{now} "
                 f"(what an episode shows or scores changed): collect its demos again, into a new out_dir"
             )
-
-
-def episode_seed(seed: int, task: str, index: int) -> int:
-    """The layout seed of episode ``index`` of ``task`` in a dataset made with ``seed``."""
-    return int(np.random.SeedSequence([seed, zlib.crc32(task.encode()), index]).generate_state(1)[0])
 
 
 def record_episode(env, expert, seed: int, max_steps: int) -> TensorDict:

@@ -12,7 +12,6 @@ or with ``backend="ray"`` over Ray actors with TorchRL's ``RayCollector`` (local
 from __future__ import annotations
 
 import functools
-import math
 import time
 from dataclasses import dataclass, field
 
@@ -22,14 +21,12 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import Compose, SerialEnv, TransformedEnv
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
-from mvla_rl.data.demos import episode_seed
+from mvla_rl.evaluation.stats import wilson_interval
 from mvla_rl.evaluation.video import replay_frames
 from mvla_rl.keys import ATTENTION_KEY
 from mvla_rl.policy import MemoryVLAPolicy
 from mvla_rl.schema import check_types
-
-HELD_OUT_SEED = 1_000_003  # evaluation seeds: episode_seed(HELD_OUT_SEED, task, i), never a demo seed
-VALIDATION_SEED = 2_000_003  # validation (the best checkpoint, the execution): neither demo nor test seeds
+from mvla_rl.seeds import HELD_OUT_SEED, held_out_seeds
 
 
 @dataclass
@@ -70,24 +67,6 @@ class EpisodeResult:
     actions: np.ndarray | None = None  # float32 [T, ..., 7] for the video episodes: what it did
     video: np.ndarray | None = None  # uint8 [T, S, S, 3]: the episode replayed at EvalConfig.video_size
     extra: dict = field(default_factory=dict)
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate (sound at 0% and 100%, unlike the normal one)."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
-def held_out_seeds(task: str, episodes: int, seed: int = HELD_OUT_SEED, exclude: set[int] | None = None):
-    seeds = [episode_seed(seed, task, i) for i in range(episodes)]
-    clash = set(seeds) & (exclude or set())
-    if clash:
-        raise ValueError(f"evaluation seeds {sorted(clash)[:3]} are demo seeds: choose another eval seed")
-    return seeds
 
 
 def policy_transforms(policy_config) -> list:

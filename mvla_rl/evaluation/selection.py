@@ -14,8 +14,9 @@ from __future__ import annotations
 import filecmp
 from pathlib import Path
 
-from mvla_rl.evaluation.rollout import VALIDATION_SEED, EvalConfig, evaluate_policy
+from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
 from mvla_rl.policy import WEIGHTS_FILE, MemoryVLAPolicy
+from mvla_rl.seeds import VALIDATION_SEED
 
 
 def validation_success(
