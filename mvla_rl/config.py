@@ -171,6 +171,11 @@ class ActionConfig:
     # token: the condition is only the prepended token (the paper); adaln: it also scales
     # and shifts every block's LayerNorms (DiT's adaLN), a stronger path for the condition
     conditioning: Literal["token", "adaln"] = "token"
+    # an auxiliary loss (a departure from the paper, 0: none): an MLP on the tokens the DiT
+    # reads (the mean perceptual token and the cognitive token, memory and state included)
+    # regresses the clean chunk, weighted by this against the diffusion loss. It is a short,
+    # noise-free path from the action to the retrieval; the head is used in training only
+    aux_weight: float = 0.0
 
 
 @dataclass

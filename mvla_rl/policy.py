@@ -145,6 +145,15 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         )
         self.state_normalizer = ActionNormalizer(pc.dim) if pc.enabled else None
         self.expert = DiffusionActionExpert(config.action, cw, pw, config.execution.compiled)
+        ac = config.action
+        if ac.aux_weight < 0:
+            raise ValueError(f"action.aux_weight={ac.aux_weight} must be >= 0 (0: no auxiliary head)")
+        # training only: [mean perceptual token; cognitive token] -> the clean chunk
+        self.aux_head = (
+            nn.Sequential(nn.Linear(pw + cw, cw), nn.GELU(), nn.Linear(cw, ac.chunk * ac.action_dim))
+            if ac.aux_weight > 0
+            else None
+        )
         self.normalizer = ActionNormalizer(config.action.action_dim)
         self.executor = ChunkExecutor(config.execution, config.action.chunk, config.action.action_dim)
         self.image_keys = [("observation", cam) for cam in config.vision.cameras]
@@ -376,7 +385,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
     def loss(
         self, batch: TensorDictBase, state: TensorDictBase | None = None
     ) -> tuple[Tensor, TensorDict | None]:
-        """Diffusion BC loss on a [B, T] batch in time order (memory in sequence mode).
+        """Diffusion BC loss on a [B, T] batch in time order (memory in sequence mode), plus
+        ``action.aux_weight`` times the auxiliary head's (``aux_loss``) where it has one.
 
         Reads images, instructions, ``is_init``, ``("vla_action", "chunk")`` [B, T, chunk, A]
         (raw actions) and optionally ``action_is_pad`` [B, T, chunk], ``step`` [B, T] (the
@@ -449,7 +459,23 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         weight = batch.get("loss_weight", None)
         weight = weight.flatten(0, 1) if weight is not None else None
         carry = TensorDict(final, batch_size=[b]) if final else None
-        return self.expert.loss(p, c, target, pad, noise, tau, weight), carry
+        loss = self.expert.loss(p, c, target, pad, noise, tau, weight)
+        if self.aux_head is not None:
+            loss = loss + self.config.action.aux_weight * self.aux_loss(p, c, target, pad, weight)
+        return loss, carry
+
+    def aux_loss(
+        self, p: Tensor, c: Tensor, target: Tensor, pad: Tensor | None, weight: Tensor | None
+    ) -> Tensor:
+        """The auxiliary head's masked MSE: ``[mean p; c]`` [B*, d_p + d_c] regresses the
+        normalised clean chunk ``target`` [B*, chunk, A]; ``pad`` [B*, chunk] and ``weight``
+        [B*] as in the diffusion loss."""
+        pred = self.aux_head(torch.cat([p.mean(1), c], -1)).view_as(target)
+        err = (pred - target).pow(2).mean(-1)
+        keep = torch.ones_like(err) if pad is None else (~pad).to(err.dtype)
+        if weight is not None:
+            keep = keep * weight.to(err.dtype)[:, None]
+        return (err * keep).sum() / keep.sum().clamp(min=1e-8)
 
     # ---- TorchRL plumbing --------------------------------------------------------------
     def state_spec(self) -> Composite:
@@ -584,6 +610,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             parts["memory (retrieval + gates)"] = self.memory
         if self.proprio is not None:
             parts["robot-state MLP"] = self.proprio
+        if self.aux_head is not None:
+            parts["auxiliary head (training only)"] = self.aux_head
         if self.lstm is not None:
             parts["LSTM baseline"] = nn.ModuleList([self.lstm, self.lstm_proj])
         if self.imagination is not None:

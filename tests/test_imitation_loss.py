@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from torchrl.objectives import LossModule
 
 from mvla_rl.training.loss import DiffusionImitationLoss
+from tests.policy_utils import tiny_policy
 from tests.test_distributed import _batch, _policy
 
 
@@ -37,3 +39,44 @@ def test_a_few_steps_of_a_plain_torch_loop_lower_the_loss():
         sum(v for k, v in out.items() if k.startswith("loss_")).backward()
         opt.step()
     assert float(loss_fn(batch)["loss_diffusion"]) < 0.7 * first
+
+
+def _aux_policy(weight: float):
+    policy = tiny_policy(True, action={"cfg_dropout": 0.0, "aux_weight": weight}).train()
+    policy.normalizer.low.fill_(-1.0)
+    policy.normalizer.high.fill_(1.0)
+    return policy
+
+
+def test_the_auxiliary_head_adds_its_weighted_regression_and_reaches_the_retrieval_not_the_dit():
+    policy, batch = _aux_policy(0.5), _batch()
+    with_aux = policy.loss(batch)[0]
+    head, policy.aux_head = policy.aux_head, None
+    diffusion = policy.loss(batch)[0]
+    policy.aux_head = head
+    aux = with_aux - diffusion
+    assert float(aux) > 0
+    policy.config.action.aux_weight = 1.0  # the term is linear in its weight
+    torch.testing.assert_close(policy.loss(batch)[0] - diffusion, 2 * aux)
+    policy.zero_grad()
+    aux.backward()  # the auxiliary term alone
+    grads = {n: p.grad for n, p in policy.named_parameters()}
+    assert all(g is None or float(g.abs().sum()) == 0 for n, g in grads.items() if n.startswith("expert."))
+    retrieval = [g for n, g in grads.items() if n.startswith("memory.") and g is not None]
+    assert retrieval and sum(float(g.abs().sum()) for g in retrieval) > 0
+    with pytest.raises(ValueError, match="aux_weight=-1.0 must be >= 0"):
+        _aux_policy(-1.0)
+
+
+def test_the_auxiliary_head_is_not_used_at_inference_and_round_trips(tmp_path):
+    policy = _aux_policy(1.0).eval()
+    plain = tiny_policy(True, action={"cfg_dropout": 0.0}).eval()
+    missing, unexpected = plain.load_state_dict(policy.state_dict(), strict=False)
+    assert not missing and unexpected and all(k.startswith("aux_head.") for k in unexpected)
+    obs = _batch()[:, 0].exclude("vla_action")
+    with policy.stateless(), plain.stateless():
+        torch.testing.assert_close(policy(obs.clone())["action"], plain(obs.clone())["action"])
+    policy.save_pretrained(tmp_path / "p")
+    loaded = type(policy).from_pretrained(tmp_path / "p")
+    assert loaded.aux_head is not None and loaded.config.action.aux_weight == 1.0
+    torch.testing.assert_close(loaded.aux_head[0].weight, policy.aux_head[0].weight)

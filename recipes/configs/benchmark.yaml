@@ -133,6 +133,12 @@ presets:
           # weighted 4x and drawn at high noise) and retrieval keys that start as the queries
           memoryvla_dense: &dense {policy: memoryvla, decision_windows: true, decision_weight: 4.0, noise_bias: decisions, overrides: {memory: {key_init: query}}}
           memoryvla_dense_one_entry: {kind: counterfactual, of: memoryvla_dense, overrides: {memory: {length: 1, consolidation: fifo}}}
+          # an auxiliary head regresses the chunk from the tokens the DiT reads: a noise-free
+          # path from the action to the retrieval (training only); alone and with the dense signal
+          memoryvla_aux: &aux {policy: memoryvla, overrides: {action: {aux_weight: 1.0}}}
+          memoryvla_aux_one_entry: {kind: counterfactual, of: memoryvla_aux, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense_aux: &dense_aux {policy: memoryvla, decision_windows: true, decision_weight: 4.0, noise_bias: decisions, overrides: {memory: {key_init: query}, action: {aux_weight: 1.0}}}
+          memoryvla_dense_aux_one_entry: {kind: counterfactual, of: memoryvla_dense_aux, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive: {policy: reactive}
           memoryvla_clip_aug: {policy: memoryvla, augment: {per: clip}}     # one draw per training row
           reactive_frame_aug: {policy: reactive, augment: {per: frame}}     # the paper's per-frame draws
@@ -181,6 +187,10 @@ presets:
           memoryvla_one_entry: {kind: counterfactual, of: memoryvla, overrides: {memory: {length: 1, consolidation: fifo}}}
           memoryvla_dense: *dense
           memoryvla_dense_one_entry: {kind: counterfactual, of: memoryvla_dense, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_aux: *aux
+          memoryvla_aux_one_entry: {kind: counterfactual, of: memoryvla_aux, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense_aux: *dense_aux
+          memoryvla_dense_aux_one_entry: {kind: counterfactual, of: memoryvla_dense_aux, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive: {policy: reactive}
           memoryvla_bptt: {policy: memoryvla, overrides: {memory: {backprop_writes: true}}}   # writes keep their gradient
           memoryvla_shared_qk: {policy: memoryvla, overrides: {memory: {shared_qk: true}}}   # retrieval by content from the start
