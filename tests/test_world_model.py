@@ -1,4 +1,5 @@
-"""The latent video world model (SVD UNet class), partial-denoising features and the FPN."""
+"""The latent video world model (SVD UNet class), its pipeline (imagined frames, partial-denoising
+features) and the FPN."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import pytest
 import torch
 from diffusers import AutoencoderKLTemporalDecoder, UNetSpatioTemporalConditionModel
 
-from mvla_rl.imagination.world_model import FeaturePyramid, LatentVideoWorldModel, WorldModelConfig
+from mvla_rl.imagination import FeaturePyramid, LatentVideoWorldModel, WorldModelConfig, WorldModelPipeline
 
 
 def test_the_policy_imports_without_diffusers_models_until_a_world_model_is_built():
@@ -37,6 +38,7 @@ def _frames(b: int, k: int | None = None, seed: int = 0) -> torch.Tensor:
 
 def test_losses_train_and_imagination_has_the_right_shape():
     wm = _model()
+    pipe = WorldModelPipeline(wm)
     current, future = _frames(2, 2), _frames(2, 3, seed=1)  # [previous, current], then 3 future frames
     opt = torch.optim.Adam(wm.parameters(), lr=3e-3)
     first = None
@@ -47,17 +49,18 @@ def test_losses_train_and_imagination_has_the_right_shape():
         opt.step()
         first = loss.item() if first is None else first
     assert loss.item() < first
-    frames = wm.imagine(current, ["move", "push"], steps=2, generator=torch.Generator().manual_seed(0))
+    frames = pipe.imagine(current, ["move", "push"], steps=2, generator=torch.Generator().manual_seed(0))
     assert frames.shape == (2, 3, 3, 32, 32) and 0 <= frames.min() and frames.max() <= 1
 
 
 def test_imagination_composites_the_current_frame_with_the_decoded_future():
     wm = _model().eval()
+    pipe = WorldModelPipeline(wm)
     frames = _frames(2, 2)
     with torch.no_grad():
         torch.nn.init.zeros_(wm.unet.conv_out.weight)
         torch.nn.init.zeros_(wm.unet.conv_out.bias)
-        still = wm.imagine(frames, ["a", "b"], steps=1)  # predicts no change: the current frame, exactly
+        still = pipe.imagine(frames, ["a", "b"], steps=1)  # predicts no change: the current frame, exactly
         current = frames[:, -1].float() / 255
         torch.testing.assert_close(still, current[:, None].expand_as(still))
         torch.nn.init.constant_(wm.unet.conv_out.bias, 0.5)
@@ -67,22 +70,24 @@ def test_imagination_composites_the_current_frame_with_the_decoded_future():
         mask = ((future - decoded_now).abs().amax(2, keepdim=True) / 0.2).clamp(max=1)
         expected = current[:, None] + mask * (future - current[:, None])
         assert 0 < mask.mean() and (mask < 1).any() and (mask == 1).any()  # blended and switched pixels
-        torch.testing.assert_close(wm.imagine(frames, ["a", "b"], steps=1), expected)
+        torch.testing.assert_close(pipe.imagine(frames, ["a", "b"], steps=1), expected)
     with pytest.raises(ValueError, match="change_threshold must be > 0"):
         WorldModelConfig(change_threshold=0.0)
 
 
 def test_the_autoencoder_limit_is_the_true_future_decoded_as_a_change():
     wm = _model().eval()
+    pipe = WorldModelPipeline(wm)
     frames, future = _frames(2, 2), _frames(2, 3, seed=1)
     current = frames[:, -1].float() / 255
     with torch.no_grad():
-        still = wm.reconstruct_future(frames, frames[:, -1:].expand(-1, 3, -1, -1, -1))
+        still = pipe.reconstruct_future(frames, frames[:, -1:].expand(-1, 3, -1, -1, -1))
         torch.testing.assert_close(still, current[:, None].expand_as(still))  # no change: the frame itself
         zc = wm.condition(frames)
         change = wm.encode(future) - wm.encode(frames[:, -1])[:, None]
-        torch.testing.assert_close(wm.reconstruct_future(frames, future), wm.apply_change(frames, zc, change))
-        assert not torch.allclose(wm.reconstruct_future(frames, future), still)
+        limit = pipe.reconstruct_future(frames, future)
+        torch.testing.assert_close(limit, pipe.apply_change(frames, zc, change))
+        assert not torch.allclose(limit, still)
         torch.manual_seed(3)
         online = wm.loss(frames, future, ["a", "b"])
         torch.manual_seed(3)
@@ -92,16 +97,17 @@ def test_the_autoencoder_limit_is_the_true_future_decoded_as_a_change():
 
 def test_features_are_multiscale_and_fixed_by_the_noise_seed():
     wm = _model().eval()
+    pipe = WorldModelPipeline(wm)
     current = _frames(2, 2)
     moved = current.clone()
     moved[:, 0] = _frames(2, seed=9)  # the same current frame after another previous one
     with torch.no_grad():
-        a = wm.features(current, ["a", "b"], steps=1, generator=torch.Generator().manual_seed(5))
-        b = wm.features(current, ["a", "b"], steps=1, generator=torch.Generator().manual_seed(5))
-        c = wm.features(current, ["a", "b"], steps=3, generator=torch.Generator().manual_seed(5))
-        m = wm.features(moved, ["a", "b"], steps=1, generator=torch.Generator().manual_seed(5))
+        a = pipe.features(current, ["a", "b"], steps=1, generator=torch.Generator().manual_seed(5))
+        b = pipe.features(current, ["a", "b"], steps=1, generator=torch.Generator().manual_seed(5))
+        c = pipe.features(current, ["a", "b"], steps=3, generator=torch.Generator().manual_seed(5))
+        m = pipe.features(moved, ["a", "b"], steps=1, generator=torch.Generator().manual_seed(5))
         with pytest.raises(ValueError, match=r"last 2 frames as \[B, 2, 3, 32, 32\]"):
-            wm.features(current[:, 1], ["a", "b"])
+            pipe.features(current[:, 1], ["a", "b"])
     assert [f.shape[2] for f in a] == wm.feature_channels
     assert wm.latent_size == 8 and [f.shape[-1] for f in a] == [4, 8, 8]  # mid block, then up blocks
     assert all(f.shape[:2] == (2, 3) for f in a)
@@ -150,6 +156,7 @@ def test_svd_weights_load_from_a_local_directory(tmp_path):
     unet, vae = _tiny_svd(tmp_path / "svd")
     cfg = WorldModelConfig(horizon=3, image_size=32, past_frames=1, pretrained=str(tmp_path / "svd"))
     wm = LatentVideoWorldModel(cfg).eval()
+    pipe = WorldModelPipeline(wm)
     assert isinstance(wm.vae, AutoencoderKLTemporalDecoder)
     assert wm.cfg.text_width == 24 and wm.feature_channels == [32, 32, 32] and wm.latent_size == 8
     saved = unet.state_dict()
@@ -172,7 +179,7 @@ def test_svd_weights_load_from_a_local_directory(tmp_path):
     torch.testing.assert_close(ours, theirs)
     frames = _frames(2, 2)
     with torch.no_grad():
-        assert wm.imagine(frames, ["a", "b"], steps=1).shape == (2, 3, 3, 32, 32)
+        assert pipe.imagine(frames, ["a", "b"], steps=1).shape == (2, 3, 3, 32, 32)
         torch.testing.assert_close(
             wm.encode(frames[:, 1]),
             vae.encode(frames[:, 1].float() / 127.5 - 1).latent_dist.mean * vae.config.scaling_factor,

@@ -1,10 +1,13 @@
-"""Latent imagination (MemoryVLA++, paper Sec. III-D): the world model and its partial-
-denoising features, the FPN, the imagination former and memory-guided integration.
-Wiring into the policy (recurrent state, feature cache, presets) comes with issue 4."""
+"""Latent imagination (MemoryVLA++, paper Sec. III-D): the world model (``world_model``),
+its denoising pipeline and partial-denoising features (``pipeline``), the FPN
+(``features``), the imagination former and memory-guided integration; ``module`` wires
+them into the policy's step."""
 
+from mvla_rl.imagination.features import FeaturePyramid
 from mvla_rl.imagination.former import ImaginationFormer
 from mvla_rl.imagination.integration import MemoryGuidedIntegration
-from mvla_rl.imagination.world_model import FeaturePyramid, LatentVideoWorldModel, WorldModelConfig
+from mvla_rl.imagination.pipeline import WorldModelPipeline
+from mvla_rl.imagination.world_model import LatentVideoWorldModel, WorldModelConfig
 
 __all__ = [
     "FeaturePyramid",
@@ -12,4 +15,5 @@ __all__ = [
     "LatentVideoWorldModel",
     "MemoryGuidedIntegration",
     "WorldModelConfig",
+    "WorldModelPipeline",
 ]

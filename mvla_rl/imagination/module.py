@@ -26,9 +26,11 @@ from torchrl.envs import TensorDictPrimer
 
 from mvla_rl.compiled import Backend, CompiledCall
 from mvla_rl.config import ImaginationConfig
+from mvla_rl.imagination.features import FeaturePyramid
 from mvla_rl.imagination.former import ImaginationFormer
 from mvla_rl.imagination.integration import MemoryGuidedIntegration
-from mvla_rl.imagination.world_model import FeaturePyramid, LatentVideoWorldModel, WorldModelConfig
+from mvla_rl.imagination.pipeline import WorldModelPipeline
+from mvla_rl.imagination.world_model import LatentVideoWorldModel, WorldModelConfig
 
 
 class _Head(nn.Module):
@@ -61,6 +63,7 @@ class LatentImagination(nn.Module):
             compiled,
         )
         self.world_model.requires_grad_(cfg.trainable_world_model)
+        self.pipeline = WorldModelPipeline(self.world_model)
         self.fpn = FeaturePyramid(self.world_model.feature_channels, width, cfg.tokens)
         self.former = ImaginationFormer(cfg.horizon, cfg.queries, width, cfg.heads)
         self.integration = MemoryGuidedIntegration(width, cfg.heads, cfg.integration)
@@ -103,7 +106,7 @@ class LatentImagination(nn.Module):
         """``features`` from the frames' latents zc [B, (P+1) C, h, w] (see ``condition``)."""
         generator = torch.Generator(device=zc.device).manual_seed(self.cfg.noise_seed)
         with self._grad():
-            return self.world_model.latent_features(zc, instructions, self.cfg.denoise_steps, generator)
+            return self.pipeline.latent_features(zc, instructions, self.cfg.denoise_steps, generator)
 
     def _grad(self) -> AbstractContextManager:
         """Gradients through the world model only when it trains (the paper freezes it)."""

@@ -1,29 +1,19 @@
-"""The world model: recent frames + instruction -> K future frames, by video diffusion.
+"""The world model: recent frames + instruction -> the latent change of K future frames,
+by video diffusion.
 
-Stable-Video-Diffusion style, in the latent space of a small KL autoencoder (measured
-on this CPU: the same 1.3M-parameter spatio-temporal UNet takes ~22 ms per forward on
-8x8x4 latents vs ~146 ms on 32x32 pixels, 8 frames, batch 1). The UNet is diffusers'
+Stable-Video-Diffusion style, in the latent space of a small KL autoencoder (the UNet
+runs on 8x8 latents, not 32x32 pixels). The UNet is diffusers'
 ``UNetSpatioTemporalConditionModel``, the class real SVD weights load into. The latents
 of the current frame and of the ``past_frames`` before it are concatenated on channels
 to every noisy future latent (SVD's image conditioning, widened: one frame does not show
-which way or how fast things move, two do);
-the instruction, embedded byte by byte and averaged, is the cross-attention context.
-It predicts x0 (the paper adapts the world model with an x0-reconstruction loss) of the
-*change* of the latents from the current frame's, so what the UNet learns is motion. An
-imagined frame composites the current frame with the decoded future: each pixel is the
-decoded future's where the decoded change there, |decode(z + dz) - decode(z)|, reaches
-``change_threshold``, the current frame's where it is nil, and blended in between (the
-previous frame composited with generated pixels through a change mask, as in Finn et
-al.'s CDNA video prediction, here with the mask read from the decoded change). Predicting
-no change reproduces the current frame exactly, and the autoencoder's blur stays out of
-the static scene. Decoding the future latents directly lost 0.3 dB PSNR to the
-copy-the-frame baseline on the moving-object tasks, mostly in the static scene; adding
-the decoded change to the current frame, ``current + decode(z + dz) - decode(z)``, left a
-colour-inverted ghost of the autoencoder's blur where things moved.
+which way or how fast things move, two do); the instruction, embedded byte by byte and
+averaged, is the cross-attention context. It predicts x0 (the paper adapts the world
+model with an x0-reconstruction loss) of the *change* of the latents from the current
+frame's, so what the UNet learns is motion.
 
-``features()`` runs partial denoising (1, 3 or 5 steps from seeded noise) and returns
-the multi-scale intermediate UNet features (mid block and every up block, read with
-forward hooks) of the last step: the input of the imagination FPN.
+This file is the model and its training losses; as in diffusers, sampling lives apart:
+``pipeline.WorldModelPipeline`` denoises (imagined frames, or the UNet features
+imagination reads), and ``features`` holds the head that reads them.
 """
 
 from __future__ import annotations
@@ -37,11 +27,12 @@ from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
-from diffusers import DDIMScheduler, DDPMScheduler
+from diffusers import DDPMScheduler
 from torch import Tensor, nn
 
 from mvla_rl.compiled import Backend, CompiledCall
 from mvla_rl.encoders.tokenizer import ByteTokenizer
+from mvla_rl.imagination.features import UNetFeatures
 from mvla_rl.schema import check_types
 
 if TYPE_CHECKING:  # diffusers' model packages import every model they hold (seconds): loaded when built
@@ -136,8 +127,8 @@ class LatentVideoWorldModel(nn.Module):
             "beta_schedule": "squaredcos_cap_v2",
             "prediction_type": "sample",
         }
-        self.scheduler = DDPMScheduler(**schedule)
-        self.sampler = DDIMScheduler(**schedule, clip_sample=False)
+        self.schedule = schedule  # the pipeline's DDIM sampler shares it
+        self.scheduler = DDPMScheduler(**schedule)  # training's noise
         self.feature_channels = [cfg.unet_channels[-1], *reversed(cfg.unet_channels)]  # mid, then up blocks
 
     @staticmethod
@@ -214,15 +205,17 @@ class LatentVideoWorldModel(nn.Module):
             )
         return self.encode(frames).flatten(1, 2)
 
-    def _current(self, zc: Tensor) -> Tensor:
+    def current_latents(self, zc: Tensor) -> Tensor:
         """The current frame's latents [B, C, h, w] from the stacked conditioning."""
         return zc[:, -self.cfg.latent_channels :]
 
-    def _unet(
+    def predict(
         self, noisy: Tensor, tau: Tensor, zc: Tensor, context: Tensor, features: bool = False
     ) -> Tensor | tuple[Tensor, ...]:
-        """The UNet's predicted latents; with ``features``, also its mid and up blocks'
-        outputs (``latent_features``), through the compiled call in inference."""
+        """The UNet's predicted latent change of the future [B, K, C, h, w] from noisy ones at
+        timesteps ``tau`` [B], conditioning latents zc (see ``condition``) and the instruction
+        ``context``; with ``features``, also its mid and up blocks' outputs (through the
+        compiled call in inference: ``UNetFeatures``)."""
         cond = zc[:, None].expand(-1, noisy.shape[1], -1, -1, -1)
         ids = torch.zeros(noisy.shape[0], 3, device=noisy.device)
         x = torch.cat([noisy, cond], 2)
@@ -248,154 +241,8 @@ class LatentVideoWorldModel(nn.Module):
     def latent_loss(self, zc: Tensor, future: Tensor, instructions: list[str]) -> Tensor:
         """``loss`` on latents already encoded (the autoencoder frozen): zc [B, (P+1) C, h, w]
         (see ``condition``), future [B, K, C, h, w]."""
-        z0 = future - self._current(zc)[:, None]
+        z0 = future - self.current_latents(zc)[:, None]
         noise = torch.randn_like(z0)
         tau = torch.randint(0, self.cfg.train_steps, (z0.shape[0],), device=z0.device)
         noisy = self.scheduler.add_noise(z0, noise, tau)
-        return F.mse_loss(self._unet(noisy, tau, zc, self.context(instructions)), z0)
-
-    # ---- imagination ----------------------------------------------------------------------
-    def _denoise(
-        self,
-        zc: Tensor,
-        instructions: list[str],
-        steps: int,
-        generator: torch.Generator | None,
-        shared_noise: bool = False,
-    ) -> Tensor:
-        """The predicted latent change of the K future frames [B, K, C, h, w] from the
-        conditioning latents zc (see ``condition``). ``shared_noise``: one noise sample for
-        every row, so that a frame's result does not depend on the batch it is in (what
-        makes imagination features cacheable)."""
-        return self._denoise_chain(zc, instructions, steps, generator, shared_noise)[0]
-
-    def _denoise_chain(
-        self,
-        zc: Tensor,
-        instructions: list[str],
-        steps: int,
-        generator: torch.Generator | None,
-        shared_noise: bool,
-        features: bool = False,
-    ) -> tuple[Tensor, tuple[Tensor, ...]]:
-        """``_denoise``'s latents and, with ``features``, the last step's block outputs."""
-        ctx = self.context(instructions)
-        b = zc.shape[0]
-        shape = (1 if shared_noise else b, self.cfg.horizon, self.cfg.latent_channels, *zc.shape[-2:])
-        x = torch.randn(shape, generator=generator, device=zc.device).expand(b, *shape[1:])
-        self.sampler.set_timesteps(steps)
-        x0, blocks = x, ()
-        for tau in self.sampler.timesteps:
-            out = self._unet(x, torch.full((b,), int(tau), device=x.device), zc, ctx, features)
-            x0, blocks = (out[0], out[1:]) if features else (out, ())
-            x = self.sampler.step(x0, tau, x, eta=0.0).prev_sample
-        return x0, blocks
-
-    @torch.no_grad()
-    def imagine(
-        self,
-        frames: Tensor,
-        instructions: list[str],
-        steps: int = 10,
-        generator: torch.Generator | None = None,
-    ) -> Tensor:
-        """Imagined future frames float [B, K, 3, H, W] in [0, 1] after ``steps`` denoising
-        steps, from the last frames uint8 [B, P+1, 3, H, W]: the current frame composited
-        with the decoded future (see ``apply_change``)."""
-        zc = self.condition(frames)
-        return self.apply_change(frames, zc, self._denoise(zc, instructions, steps, generator))
-
-    def apply_change(self, frames: Tensor, zc: Tensor, change: Tensor) -> Tensor:
-        """The current frame where a latent change [B, K, C, h, w] decodes to nothing, the
-        decoded future where it decodes to at least ``change_threshold`` (in any colour
-        channel), linearly blended in between: float [B, K, 3, H, W] in [0, 1] (frames uint8
-        [B, P+1, 3, H, W], zc their ``condition``)."""
-        z = self._current(zc)[:, None]
-        future, still = self.decode(z + change), self.decode(z)
-        mask = ((future - still).abs().amax(-3, keepdim=True) / self.cfg.change_threshold).clamp(max=1)
-        current = frames[:, -1:].float() / 255
-        return current + mask * (future - current)
-
-    @torch.no_grad()
-    def reconstruct_future(self, frames: Tensor, future: Tensor) -> Tensor:
-        """What a perfect UNet would imagine: ``imagine``'s output from the true future's
-        latents (future uint8 [B, K, 3, H, W]); the autoencoder's limit on the prediction."""
-        zc = self.condition(frames)
-        return self.apply_change(frames, zc, self.encode(future) - self._current(zc)[:, None])
-
-    def features(
-        self,
-        frames: Tensor,
-        instructions: list[str],
-        steps: int = 1,
-        generator: torch.Generator | None = None,
-    ) -> list[Tensor]:
-        """Multi-scale UNet features of the last of ``steps`` denoising steps, coarse to fine,
-        each [B, K, C_s, H_s, W_s], from the last frames uint8 [B, P+1, 3, H, W]. The noise
-        sample is shared by the rows (see ``_denoise``)."""
-        return self.latent_features(self.condition(frames), instructions, steps, generator)
-
-    def latent_features(
-        self,
-        zc: Tensor,
-        instructions: list[str],
-        steps: int = 1,
-        generator: torch.Generator | None = None,
-    ) -> list[Tensor]:
-        """``features`` from conditioning latents already encoded (zc [B, (P+1) C, h, w],
-        see ``condition``): a policy carries its past frames' latents, so that each frame
-        is encoded once, not P+1 times."""
-        _, last = self._denoise_chain(zc, instructions, steps, generator, shared_noise=True, features=True)
-        b, k = zc.shape[0], self.cfg.horizon
-        return [f.reshape(b, k, *f.shape[1:]) for f in last]
-
-
-class UNetFeatures(nn.Module):
-    """The UNet's predicted latents and its mid and up blocks' outputs (what imagination
-    reads), as one function of tensors: forward hooks are Python, so a traced graph would
-    not run them, but it returns what they capture while tracing."""
-
-    def __init__(self, unet: nn.Module):
-        super().__init__()
-        self.unet = unet
-
-    def forward(self, x: Tensor, tau: Tensor, context: Tensor, ids: Tensor) -> tuple[Tensor, ...]:
-        captured: list[Tensor] = []
-
-        def grab(module, args, out):
-            captured.append(out if torch.is_tensor(out) else out[0])
-
-        hooks = [blk.register_forward_hook(grab) for blk in (self.unet.mid_block, *self.unet.up_blocks)]
-        try:
-            sample = self.unet(x, tau, context, ids, return_dict=False)[0]
-        finally:
-            for h in hooks:
-                h.remove()
-        return (sample, *captured)
-
-
-class FeaturePyramid(nn.Module):
-    """FPN over coarse-to-fine features [B, K, C_s, H_s, W_s] -> tokens [B, K, N_z, d].
-
-    1x1 lateral convs to ``width``, top-down (upsample the coarser map and add), then the
-    finest map is average-pooled to a sqrt(N_z) x sqrt(N_z) grid of tokens.
-    """
-
-    def __init__(self, in_channels: list[int], width: int, tokens: int):
-        super().__init__()
-        side = int(tokens**0.5)
-        if side * side != tokens:
-            raise ValueError(f"tokens={tokens} must be a square number")
-        self.side = side
-        self.lateral = nn.ModuleList(nn.Conv2d(c, width, 1) for c in in_channels)
-        self.smooth = nn.Conv2d(width, width, 3, padding=1)
-        self.norm = nn.LayerNorm(width)
-
-    def forward(self, features: list[Tensor]) -> Tensor:
-        b, k = features[0].shape[:2]
-        x = None
-        for lateral, f in zip(self.lateral, features, strict=True):
-            y = lateral(f.flatten(0, 1))
-            x = y if x is None else y + F.interpolate(x, size=y.shape[-2:], mode="nearest")
-        x = F.adaptive_avg_pool2d(self.smooth(x), self.side)
-        return self.norm(x.flatten(2).transpose(1, 2)).reshape(b, k, self.side * self.side, -1)
+        return F.mse_loss(self.predict(noisy, tau, zc, self.context(instructions)), z0)

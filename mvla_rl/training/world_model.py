@@ -34,6 +34,7 @@ from mvla_rl.data.demos import DemoDataset
 from mvla_rl.data.sampling import history_indices
 from mvla_rl.evaluation.video import write_png
 from mvla_rl.imagination.metrics import flow_epe, future_clips, mse, psnr_of_mse, ssim
+from mvla_rl.imagination.pipeline import WorldModelPipeline
 from mvla_rl.imagination.world_model import LatentVideoWorldModel, WorldModelConfig
 from mvla_rl.schema import check_types
 from mvla_rl.training import distributed
@@ -134,11 +135,12 @@ def evaluate_world_model(
     gen = torch.Generator().manual_seed(seed)
     rows = []
     wm.eval()
+    pipe = WorldModelPipeline(wm)
     for i, f in zip(current, future, strict=True):
         frames = images[history[i]][None]
-        one = _hwc(wm.imagine(frames, [texts[i]], steps=1, generator=gen)[0])
-        many = _hwc(wm.imagine(frames, [texts[i]], steps=full_steps, generator=gen)[0])
-        limit = _hwc(wm.reconstruct_future(frames, images[torch.as_tensor(f)][None])[0])
+        one = _hwc(pipe.imagine(frames, [texts[i]], steps=1, generator=gen)[0])
+        many = _hwc(pipe.imagine(frames, [texts[i]], steps=full_steps, generator=gen)[0])
+        limit = _hwc(pipe.reconstruct_future(frames, images[torch.as_tensor(f)][None])[0])
         true, cur = _hwc(images[torch.as_tensor(f)]), _hwc(images[i])
         for name, pred in zip(buckets, (one, many, np.repeat(cur[None], len(true), 0), limit), strict=True):
             buckets[name]["mse"].append(mse(true, pred))
