@@ -114,11 +114,55 @@ class RecurrentConfig:
 
 
 @dataclass
+class WorldModelConfig:
+    """The latent video world model (``mvla_rl.imagination.world_model``): trained alone by
+    ``recipes/train_world_model.py`` and read, frozen, by MemoryVLA++'s imagination."""
+
+    horizon: int = 4  # K imagined future frames
+    image_size: int | None = None  # frames' side in pixels (None: the policy's or the dataset's)
+    latent_channels: int = 4  # the VAE's latent channels
+    vae_channels: tuple[int, ...] = (16, 32, 32, 32)  # the VAE's widths: three downsamplings, 64 -> 8
+    unet_channels: tuple[int, ...] = (32, 64)  # the UNet's widths, multiples of 32 (its GroupNorm)
+    text_width: int = 64  # the instruction embedding's width (the UNet's cross-attention)
+    max_prompt_bytes: int = 96  # instruction bytes read
+    train_steps: int = 100  # diffusion steps of the training schedule
+    past_frames: int = 1  # frames before the current one in the conditioning (motion; 0: the current alone)
+    change_threshold: float = 0.2  # decoded change (0-1 colour) from which a pixel is the decoded future
+    pretrained: str | None = None  # a local SVD directory (unet/, vae/): its weights and sizes
+
+    def __post_init__(self) -> None:
+        for key in ("vae_channels", "unet_channels"):  # from YAML / JSON
+            if isinstance(getattr(self, key), list):
+                setattr(self, key, tuple(getattr(self, key)))
+        check_types(self)
+        if self.change_threshold <= 0:
+            raise ValueError(f"change_threshold must be > 0, got {self.change_threshold}")
+        for key in ("horizon", "latent_channels", "text_width", "train_steps"):
+            if getattr(self, key) < 1:
+                raise ValueError(f"world model {key}={getattr(self, key)} must be >= 1")
+        if self.past_frames < 0:
+            raise ValueError(f"world model past_frames={self.past_frames} must be >= 0")
+
+
+# ImaginationConfig's keys before the world model's config was embedded (old checkpoints)
+_LEGACY_IMAGINATION = {
+    "horizon": "horizon",
+    "past_frames": "past_frames",
+    "latent_channels": "latent_channels",
+    "vae_channels": "vae_channels",
+    "unet_channels": "unet_channels",
+    "text_width": "text_width",
+    "world_model_path": "pretrained",
+}
+
+
+@dataclass
 class ImaginationConfig:
     """MemoryVLA++ latent imagination (paper Sec. III-D) and its Table VIII switches."""
 
     enabled: bool = False  # latent imagination (MemoryVLA++)
-    horizon: int = 4  # K imagined steps
+    # the world model it reads (its horizon is the K imagined steps; image_size: the policy's)
+    world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
     denoise_steps: int = 1  # partial denoising: 1, 3 or 5
     tokens: int = 16  # N_z latent tokens per imagined step (FPN output)
     queries: int = 8  # N_q former queries per step
@@ -127,12 +171,10 @@ class ImaginationConfig:
     integration: Literal["mem_guided", "add"] = "mem_guided"  # memory-guided gate (the paper) or a plain sum
     trainable_world_model: bool = False  # the paper freezes it
     noise_seed: int = 0  # fixed noise: a frame's features never change (cacheable)
-    past_frames: int = 1  # frames before the current one the world model reads (motion), carried in the state
-    latent_channels: int = 4  # the world model's VAE latent channels
-    vae_channels: tuple[int, ...] = (16, 32, 32, 32)  # the world model's VAE widths
-    unet_channels: tuple[int, ...] = (32, 64)  # multiples of 32 (the SVD UNet's GroupNorm)
-    text_width: int = 64  # the world model's instruction embedding width
-    world_model_path: str | None = None  # a local SVD directory (unet/, vae/): replaces the sizes above
+
+    def __post_init__(self) -> None:
+        if isinstance(self.world_model, dict):
+            self.world_model = WorldModelConfig(**self.world_model)
 
 
 @dataclass
@@ -254,13 +296,14 @@ class PolicyConfig:
         for f in dataclasses.fields(cls):
             sub_cls = f.default_factory  # type: ignore[misc]
             given = dict(data.get(f.name, {}))
+            if f.name == "imagination":
+                given = _migrate_imagination(given)
             names = {g.name for g in dataclasses.fields(sub_cls)}
             unknown = set(given) - names
             if unknown:
                 raise ValueError(f"unknown {f.name} config keys: {sorted(unknown)}")
-            for key in ("cameras", "vae_channels", "unet_channels"):
-                if isinstance(given.get(key), list):
-                    given[key] = tuple(given[key])
+            if isinstance(given.get("cameras"), list):
+                given["cameras"] = tuple(given["cameras"])
             kwargs[f.name] = sub_cls(**given)
         unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
@@ -268,3 +311,14 @@ class PolicyConfig:
         config = cls(**kwargs)
         check_types(config)
         return config
+
+
+def _migrate_imagination(section: dict[str, Any]) -> dict[str, Any]:
+    """An imagination section of a checkpoint saved with the world model's sizes at its top
+    level, with them moved into ``world_model`` (an unchanged config otherwise)."""
+    legacy = {k: section.pop(k) for k in list(section) if k in _LEGACY_IMAGINATION}
+    if legacy:
+        wm = dict(section.get("world_model", {}))
+        wm.update({_LEGACY_IMAGINATION[k]: v for k, v in legacy.items()})
+        section["world_model"] = wm
+    return section

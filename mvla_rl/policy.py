@@ -440,7 +440,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
                 frames = batch.get(IMAGINATION_FRAMES_KEY, None)
                 if frames is not None:
                     frames = frames.flatten(0, 1)
-                elif self.config.imagination.past_frames == 0:
+                elif self.config.imagination.world_model.past_frames == 0:
                     frames = self._newest(images[0])[:, None]
                 else:
                     raise KeyError(

@@ -138,7 +138,7 @@ def with_features(policy: MemoryVLAPolicy, batch: TensorDict) -> TensorDict:
     layout), as MemoryVLA++ imitation reads them instead of running the world model."""
     b, t = batch.batch_size
     frames = batch["observation", "image"][:, :, -3:].flatten(0, 1)  # the newest frame of each row
-    past = policy.config.imagination.past_frames
+    past = policy.config.imagination.world_model.past_frames
     with torch.no_grad():
         feats = policy.imagination.features(frames[:, None].expand(-1, past + 1, -1, -1, -1), [""] * (b * t))
     batch = batch.clone()
@@ -197,9 +197,11 @@ PAPER_SCALE = {
     "action": {"width": 768, "depth": 12, "heads": 12},
     "execution": {"compiled": "eager"},
     "imagination": {
-        "vae_channels": (128, 256, 512, 512),
-        "unet_channels": (320, 640, 1280, 1280),
-        "text_width": 1024,
+        "world_model": {
+            "vae_channels": (128, 256, 512, 512),
+            "unet_channels": (320, 640, 1280, 1280),
+            "text_width": 1024,
+        },
         "tokens": 64,
         "queries": 64,
         "heads": 8,

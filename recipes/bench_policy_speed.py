@@ -89,7 +89,7 @@ def world_model_step(policy: MemoryVLAPolicy, frames: torch.Tensor, texts: list[
     """The world model's part of a refresh, as a policy call runs it: encode the current
     frame, then partial denoising from it and the carried latents of the frames before."""
     im = policy.imagination
-    past = frames[:, -1 - im.cfg.past_frames : -1]
+    past = frames[:, -1 - im.cfg.world_model.past_frames : -1]
     carried = im.world_model.encode(past).flatten(1, 2)  # [B, P C, h, w]
 
     def step():

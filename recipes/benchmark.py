@@ -45,11 +45,11 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from mvla_rl.config import WorldModelConfig
 from mvla_rl.data import DemoConfig, DemoDataset, collect_demos
 from mvla_rl.data.atomic import tmp_path, write_json
 from mvla_rl.data.demos import task_versions
 from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
-from mvla_rl.imagination.world_model import WorldModelConfig
 from mvla_rl.training.augment import AugmentConfig
 from mvla_rl.training.checkpoint import with_defaults
 from mvla_rl.training.imitation import TrainConfig, train, training_identity

@@ -16,7 +16,7 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from mvla_rl.imagination.world_model import WorldModelConfig
+from mvla_rl.config import WorldModelConfig
 from mvla_rl.training.world_model import WorldModelTrainConfig, adapt_world_model
 
 

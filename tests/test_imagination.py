@@ -60,9 +60,12 @@ def _pp_policy(refresh: int):
     from tests.policy_utils import tiny_policy
 
     small = {
-        "vae_channels": (8, 16, 16),
-        "unet_channels": (32, 32),
-        "text_width": 16,
+        "world_model": {
+            "horizon": 2,
+            "vae_channels": (8, 16, 16),
+            "unet_channels": (32, 32),
+            "text_width": 16,
+        },
         "heads": 2,
         "queries": 2,
     }
@@ -71,7 +74,6 @@ def _pp_policy(refresh: int):
         imagination={
             "enabled": True,
             "refresh": refresh,
-            "horizon": 2,
             "tokens": 4,
             **small,
         },
@@ -210,3 +212,26 @@ def test_a_rollout_with_the_traced_imagination_equals_the_eager_one():
     for x, y in zip(a, b, strict=True):
         torch.testing.assert_close(x["latents"], y["latents"], rtol=1e-4, atol=1e-5)
     assert im.head._graphs and im.integrate._graphs and im.world_model.unet_features._graphs
+
+
+def test_the_world_model_config_is_embedded_and_old_checkpoints_flat_keys_load():
+    from mvla_rl.config import PolicyConfig, WorldModelConfig
+
+    cfg = PolicyConfig.from_dict({"imagination": {"world_model": {"horizon": 2, "vae_channels": [8, 16]}}})
+    assert isinstance(cfg.imagination.world_model, WorldModelConfig)
+    assert cfg.imagination.world_model.horizon == 2 and cfg.imagination.world_model.vae_channels == (8, 16)
+    legacy = {"enabled": True, "horizon": 3, "past_frames": 2, "world_model_path": "/svd", "tokens": 4}
+    old = PolicyConfig.from_dict({"imagination": legacy})
+    assert old.imagination.world_model == WorldModelConfig(horizon=3, past_frames=2, pretrained="/svd")
+    assert old.imagination.tokens == 4 and old.imagination.enabled
+    with pytest.raises(ValueError, match="unknown imagination config keys"):
+        PolicyConfig.from_dict({"imagination": {"horizonn": 3}})
+    with pytest.raises(ValueError, match="world model past_frames=-1 must be >= 0"):
+        WorldModelConfig(past_frames=-1)
+
+
+def test_a_world_model_image_size_other_than_the_policys_is_an_error():
+    from tests.policy_utils import tiny_policy
+
+    with pytest.raises(ValueError, match=r"world_model.image_size=64 but the policy sees 32 px"):
+        tiny_policy(imagination={"enabled": True, "world_model": {"image_size": 64}})

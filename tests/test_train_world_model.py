@@ -11,8 +11,9 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
+from mvla_rl.config import WorldModelConfig
 from mvla_rl.data import DemoConfig, collect_demos
-from mvla_rl.imagination.world_model import LatentVideoWorldModel, WorldModelConfig
+from mvla_rl.imagination.world_model import LatentVideoWorldModel
 from mvla_rl.training.world_model import WorldModelTrainConfig, adapt_world_model
 from tests.recipe_runner import run_recipe
 from tests.test_distributed import _port

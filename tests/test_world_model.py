@@ -17,7 +17,8 @@ def test_the_policy_imports_without_diffusers_models_until_a_world_model_is_buil
     """diffusers' model packages import every model they hold (about 4 s a process here)."""
     code = (
         "import sys, mvla_rl;"
-        "from mvla_rl.imagination.world_model import LatentVideoWorldModel, WorldModelConfig;"
+        "from mvla_rl.config import WorldModelConfig;"
+        "from mvla_rl.imagination.world_model import LatentVideoWorldModel;"
         "print('diffusers.models.autoencoders' in sys.modules);"
         "LatentVideoWorldModel(WorldModelConfig(horizon=2, image_size=16, vae_channels=(8, 8)));"
         "print('diffusers.models.autoencoders' in sys.modules)"
@@ -192,4 +193,6 @@ def test_svd_weights_load_from_a_local_directory(tmp_path):
     (wm.vae_loss(_frames(2, 3)) + wm.loss(frames, _frames(2, 3, seed=1), ["a", "b"])).backward()
     assert wm.unet.conv_in.weight.grad[:, 4:8].abs().sum() > 0  # adaptation can learn to read it
     with pytest.raises(FileNotFoundError, match="no unet/config.json"):
-        LatentVideoWorldModel(WorldModelConfig(pretrained=str(tmp_path)))
+        LatentVideoWorldModel(WorldModelConfig(image_size=32, pretrained=str(tmp_path)))
+    with pytest.raises(ValueError, match="image_size is None"):
+        LatentVideoWorldModel(WorldModelConfig())

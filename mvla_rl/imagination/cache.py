@@ -31,7 +31,11 @@ from mvla_rl.keys import IMAGINATION_FEATURES_KEY
 def cache_key(imagination: LatentImagination) -> str:
     h = hashlib.sha256()
     cfg = imagination.cfg
-    h.update(json.dumps([cfg.horizon, cfg.denoise_steps, cfg.noise_seed, cfg.past_frames]).encode())
+    h.update(
+        json.dumps(
+            [cfg.world_model.horizon, cfg.denoise_steps, cfg.noise_seed, cfg.world_model.past_frames]
+        ).encode()
+    )
     for name, tensor in sorted(imagination.world_model.state_dict().items()):
         h.update(name.encode())
         h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
@@ -56,7 +60,7 @@ def precompute_features(
             shutil.rmtree(path)
     frames = DemoDataset(dataset, checksum=False).frames
     images = frames["observation", "image"]
-    history = history_indices(frames["episode"], imagination.cfg.past_frames + 1)  # [N, P+1]
+    history = history_indices(frames["episode"], imagination.cfg.world_model.past_frames + 1)  # [N, P+1]
     texts = frames["language_instruction"].tolist()
     device = next(imagination.parameters()).device
     parts: list[list[torch.Tensor]] = []

@@ -16,6 +16,7 @@ on unchanged.
 
 from __future__ import annotations
 
+import dataclasses
 from contextlib import AbstractContextManager
 
 import torch
@@ -30,7 +31,7 @@ from mvla_rl.imagination.features import FeaturePyramid
 from mvla_rl.imagination.former import ImaginationFormer
 from mvla_rl.imagination.integration import MemoryGuidedIntegration
 from mvla_rl.imagination.pipeline import WorldModelPipeline
-from mvla_rl.imagination.world_model import LatentVideoWorldModel, WorldModelConfig
+from mvla_rl.imagination.world_model import LatentVideoWorldModel
 
 
 class _Head(nn.Module):
@@ -49,23 +50,17 @@ class LatentImagination(nn.Module):
         """``compiled``: how inference runs the world model and the head (``mvla_rl.compiled``)."""
         super().__init__()
         self.cfg = cfg
-        self.world_model = LatentVideoWorldModel(
-            WorldModelConfig(
-                horizon=cfg.horizon,
-                image_size=image_size,
-                latent_channels=cfg.latent_channels,
-                vae_channels=cfg.vae_channels,
-                unet_channels=cfg.unet_channels,
-                text_width=cfg.text_width,
-                past_frames=cfg.past_frames,
-                pretrained=cfg.world_model_path,
-            ),
-            compiled,
-        )
+        wcfg = cfg.world_model
+        if wcfg.image_size not in (None, image_size):
+            raise ValueError(
+                f"imagination.world_model.image_size={wcfg.image_size} but the policy sees "
+                f"{image_size} px frames (vision.image_size): leave it unset (None) or make them equal"
+            )
+        self.world_model = LatentVideoWorldModel(dataclasses.replace(wcfg, image_size=image_size), compiled)
         self.world_model.requires_grad_(cfg.trainable_world_model)
         self.pipeline = WorldModelPipeline(self.world_model)
         self.fpn = FeaturePyramid(self.world_model.feature_channels, width, cfg.tokens)
-        self.former = ImaginationFormer(cfg.horizon, cfg.queries, width, cfg.heads)
+        self.former = ImaginationFormer(cfg.world_model.horizon, cfg.queries, width, cfg.heads)
         self.integration = MemoryGuidedIntegration(width, cfg.heads, cfg.integration)
         # a rollout's calls of the two, traced per input shape (mvla_rl.compiled)
         self.head = CompiledCall(
@@ -74,15 +69,15 @@ class LatentImagination(nn.Module):
         self.integrate = CompiledCall(self.integration, compiled, field="execution.compiled")
         self.state_keys = [("imagination", "latents"), ("imagination", "age"), ("imagination", "valid")]
         spec = {
-            "latents": Unbounded((cfg.horizon, cfg.queries, width)),
+            "latents": Unbounded((cfg.world_model.horizon, cfg.queries, width)),
             "age": Unbounded((1,), dtype=torch.int64),
             "valid": Unbounded((1,), dtype=torch.bool),
         }
-        if cfg.past_frames > 0:
+        if cfg.world_model.past_frames > 0:
             self.state_keys.append(("imagination", "past"))
             wm = self.world_model
             latent = (wm.cfg.latent_channels, wm.latent_size, wm.latent_size)
-            spec["past"] = Unbounded((cfg.past_frames, *latent))
+            spec["past"] = Unbounded((cfg.world_model.past_frames, *latent))
         self._spec = Composite(imagination=Composite(spec))
 
     def primer(self) -> Composite:
@@ -126,7 +121,7 @@ class LatentImagination(nn.Module):
     ) -> tuple[Tensor, TensorDict, Tensor]:
         """Flat batch, the current frames uint8 [B, 3, H, W]: (p_bar [B, N, d], new state
         [B], refreshed [B] bool)."""
-        n, pf = self.cfg.refresh, self.cfg.past_frames
+        n, pf = self.cfg.refresh, self.cfg.world_model.past_frames
         age = state["age"].squeeze(-1)
         fresh_state = is_init | ~state["valid"].squeeze(-1)
         refresh = fresh_state | (age >= n)

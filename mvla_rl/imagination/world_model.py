@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import json
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -31,32 +30,12 @@ from diffusers import DDPMScheduler
 from torch import Tensor, nn
 
 from mvla_rl.compiled import Backend, CompiledCall
+from mvla_rl.config import WorldModelConfig
 from mvla_rl.encoders.tokenizer import ByteTokenizer
 from mvla_rl.imagination.features import UNetFeatures
-from mvla_rl.schema import check_types
 
 if TYPE_CHECKING:  # diffusers' model packages import every model they hold (seconds): loaded when built
     from diffusers import AutoencoderKL, UNetSpatioTemporalConditionModel
-
-
-@dataclass
-class WorldModelConfig:
-    horizon: int = 4  # K imagined frames
-    image_size: int = 64
-    latent_channels: int = 4
-    vae_channels: tuple[int, ...] = (16, 32, 32, 32)  # three downsamplings: 64 -> 8
-    unet_channels: tuple[int, ...] = (32, 64)
-    text_width: int = 64
-    max_prompt_bytes: int = 96
-    train_steps: int = 100
-    past_frames: int = 1  # frames before the current one in the conditioning (0: the current alone)
-    change_threshold: float = 0.2  # decoded change (0-1 colour) from which a pixel is the decoded future
-    pretrained: str | None = None  # a local SVD directory (unet/, vae/): its weights and sizes
-
-    def __post_init__(self):
-        check_types(self)
-        if self.change_threshold <= 0:
-            raise ValueError(f"change_threshold must be > 0, got {self.change_threshold}")
 
 
 def _load_svd(root: str, past_frames: int) -> tuple[nn.Module, UNetSpatioTemporalConditionModel]:
@@ -102,6 +81,8 @@ class LatentVideoWorldModel(nn.Module):
     def __init__(self, cfg: WorldModelConfig, compiled: Backend = "eager"):
         """``compiled``: how inference runs the UNet for features (``mvla_rl.compiled``)."""
         super().__init__()
+        if cfg.image_size is None:
+            raise ValueError("WorldModelConfig.image_size is None: set the frames' side in pixels")
         if cfg.pretrained:
             self.vae, self.unet = _load_svd(cfg.pretrained, cfg.past_frames)
             cfg = dataclasses.replace(

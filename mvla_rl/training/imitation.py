@@ -252,7 +252,9 @@ class BatchBuilder:
         k = config.vision.history
         self.history = history_indices(table.episode, k) if k > 1 else None
         im = config.imagination
-        self.world_model_history = history_indices(table.episode, im.past_frames + 1) if im.enabled else None
+        self.world_model_history = (
+            history_indices(table.episode, im.world_model.past_frames + 1) if im.enabled else None
+        )
         self.augment = augment
 
     def __call__(self, idx: torch.Tensor, is_init: torch.Tensor) -> TensorDict:

@@ -29,13 +29,14 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
+from mvla_rl.config import WorldModelConfig
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.demos import DemoDataset
 from mvla_rl.data.sampling import history_indices
 from mvla_rl.evaluation.video import write_png
 from mvla_rl.imagination.metrics import flow_epe, future_clips, mse, psnr_of_mse, ssim
 from mvla_rl.imagination.pipeline import WorldModelPipeline
-from mvla_rl.imagination.world_model import LatentVideoWorldModel, WorldModelConfig
+from mvla_rl.imagination.world_model import LatentVideoWorldModel
 from mvla_rl.schema import check_types
 from mvla_rl.training import distributed
 from mvla_rl.training.checkpoint import load_checkpoint, make_logger, save_checkpoint
@@ -45,7 +46,7 @@ from mvla_rl.training.optim import adamw
 @dataclass
 class WorldModelTrainConfig:
     dataset: str = "data/demo"
-    model: WorldModelConfig = field(default_factory=WorldModelConfig)  # image_size: the dataset's
+    model: WorldModelConfig = field(default_factory=WorldModelConfig)  # image_size None: the dataset's
     stride: int = 1  # steps between imagined frames
     steps: int = 1500
     vae_steps: int = 200  # the autoencoder alone first; then it is frozen and the UNet trains on its latents
@@ -165,6 +166,11 @@ def adapt_world_model(cfg: WorldModelTrainConfig) -> dict[str, Any]:
     images = ds.frames["observation", "image"].contiguous()
     texts = ds.frames["language_instruction"].tolist()
     episode, step = ds.frames["episode"].numpy(), ds.frames["step"].numpy()
+    if cfg.model.image_size not in (None, images.shape[-1]):
+        raise ValueError(
+            f"model.image_size={cfg.model.image_size} but {cfg.dataset} holds {images.shape[-1]} px "
+            "frames: leave it unset (None) or collect demos at that size"
+        )
     mcfg = dataclasses.replace(cfg.model, image_size=images.shape[-1])
     history = history_indices(ds.frames["episode"], mcfg.past_frames + 1)  # [N, P+1], oldest first
     current, future = future_clips(episode, step, mcfg.horizon, cfg.stride)

@@ -6,11 +6,11 @@ defaults:
   - override hydra/hydra_logging: disabled
 
 dataset: data/demo
-model:                  # mvla_rl.imagination.world_model.WorldModelConfig; image_size is the dataset's
+model:                  # mvla_rl.config.WorldModelConfig (a policy's imagination.world_model); image_size: the dataset's
   horizon: 4            # K imagined frames
   past_frames: 1        # frames before the current one it reads (0: the current frame alone)
   change_threshold: 0.2 # decoded change at which an imagined pixel is the decoded future's
-  latent_channels: 4    # the sizes must match the policy's ImaginationConfig to load into MemoryVLA++
+  latent_channels: 4    # the sizes must match the policy's imagination.world_model to load into MemoryVLA++
   vae_channels: [16, 32, 32, 32]
   unet_channels: [32, 64]
   text_width: 64
