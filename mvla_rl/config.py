@@ -16,6 +16,19 @@ from mvla_rl.schema import check_types
 Stem = Literal["patch", "conv"]  # VisionConfig.stem: the from-scratch ViTs' patch embedding
 
 
+def _at_least(cfg: Any, section: str, low: float, *names: str) -> None:
+    """Raise a ``ValueError`` naming ``section.name`` if a field is below ``low``."""
+    for name in names:
+        value = getattr(cfg, name)
+        if value < low:
+            raise ValueError(f"{section}.{name}={value} must be >= {low}")
+
+
+def _square(value: int, what: str) -> None:
+    if round(value**0.5) ** 2 != value:
+        raise ValueError(f"{what}={value} must be a square number")
+
+
 @dataclass
 class VisionConfig:
     """Two parallel ViTs (DINOv2-style and SigLIP-style) whose patch tokens are
@@ -36,6 +49,15 @@ class VisionConfig:
     dino_path: str | None = None  # a local DINOv2 HF checkpoint instead
     siglip_path: str | None = None  # a local SigLIP HF checkpoint instead
 
+    def __post_init__(self) -> None:
+        if isinstance(self.cameras, list):  # from YAML / JSON
+            self.cameras = tuple(self.cameras)
+        check_types(self, "vision.")
+        names = ("image_size", "patch_size", "dino_width", "siglip_width", "depth", "heads")
+        _at_least(self, "vision", 1, *names, "stem_channels", "history")
+        if not self.cameras:
+            raise ValueError("vision.cameras is empty: name at least one image key under 'observation'")
+
 
 @dataclass
 class PerceptionConfig:
@@ -44,6 +66,10 @@ class PerceptionConfig:
     hidden: int = 128  # reference 512
     se_reduction: int = 16  # 512 -> 32 in the reference
     width: int = 64  # d_p, reference 256
+
+    def __post_init__(self) -> None:
+        check_types(self, "perception.")
+        _at_least(self, "perception", 1, "hidden", "se_reduction", "width")
 
 
 @dataclass
@@ -65,10 +91,19 @@ class CognitionConfig:
     # visual_first: [visual; prompt; EOS], the paper's order, the whole sequence for every
     # frame. The built-in LM's; an HF LM reads visual first
     layout: Literal["prompt_first", "visual_first"] = "prompt_first"
-    visual_tokens: int = 16  # visual tokens fed to the LM (patch grid average-pooled to this)
+    visual_tokens: int = 16  # visual tokens fed to the LM (patch grid average-pooled to this; 0: the grid)
     # the prompt template around the instruction
     prompt: str = "What action should the robot take to {instruction}?"
     lm_path: str | None = None  # a local HF causal LM instead
+
+    def __post_init__(self) -> None:
+        check_types(self, "cognition.")
+        _at_least(self, "cognition", 1, "width", "depth", "heads", "vocab_size", "max_prompt_tokens")
+        _at_least(self, "cognition", 0, "visual_tokens")
+        if self.visual_tokens:
+            _square(self.visual_tokens, "cognition.visual_tokens")
+        if "{instruction}" not in self.prompt:
+            raise ValueError(f"cognition.prompt={self.prompt!r} must contain '{{instruction}}'")
 
 
 @dataclass
@@ -102,6 +137,10 @@ class MemoryConfig:
     # (0: half, the paper's; > 0 toward the memory, < 0 toward the current frame)
     gate_bias: float = 0.0
 
+    def __post_init__(self) -> None:
+        check_types(self, "memory.")
+        _at_least(self, "memory", 1, "length", "layers", "heads")
+
 
 @dataclass
 class RecurrentConfig:
@@ -111,6 +150,10 @@ class RecurrentConfig:
     enabled: bool = False  # the LSTM baseline
     hidden: int = 128  # LSTM hidden size
     layers: int = 1  # LSTM layers
+
+    def __post_init__(self) -> None:
+        check_types(self, "recurrent.")
+        _at_least(self, "recurrent", 1, "hidden", "layers")
 
 
 @dataclass
@@ -134,14 +177,11 @@ class WorldModelConfig:
         for key in ("vae_channels", "unet_channels"):  # from YAML / JSON
             if isinstance(getattr(self, key), list):
                 setattr(self, key, tuple(getattr(self, key)))
-        check_types(self)
+        check_types(self, "world_model.")
         if self.change_threshold <= 0:
             raise ValueError(f"change_threshold must be > 0, got {self.change_threshold}")
-        for key in ("horizon", "latent_channels", "text_width", "train_steps"):
-            if getattr(self, key) < 1:
-                raise ValueError(f"world model {key}={getattr(self, key)} must be >= 1")
-        if self.past_frames < 0:
-            raise ValueError(f"world model past_frames={self.past_frames} must be >= 0")
+        _at_least(self, "world_model", 1, "horizon", "latent_channels", "text_width", "train_steps")
+        _at_least(self, "world_model", 0, "past_frames")
 
 
 # ImaginationConfig's keys before the world model's config was embedded (old checkpoints)
@@ -174,7 +214,13 @@ class ImaginationConfig:
 
     def __post_init__(self) -> None:
         if isinstance(self.world_model, dict):
-            self.world_model = WorldModelConfig(**self.world_model)
+            try:
+                self.world_model = WorldModelConfig(**self.world_model)
+            except (TypeError, ValueError) as e:  # named by its place in the policy's config
+                raise type(e)(f"imagination.{e}") from None
+        check_types(self, "imagination.")
+        _at_least(self, "imagination", 1, "denoise_steps", "tokens", "queries", "heads", "refresh")
+        _square(self.tokens, "imagination.tokens")
 
 
 @dataclass
@@ -190,6 +236,10 @@ class ProprioConfig:
     enabled: bool = True  # the robot state as an input
     key: str = "state"  # read at ("observation", key)
     dim: int = 10  # state width (set from the dataset)
+
+    def __post_init__(self) -> None:
+        check_types(self, "proprio.")
+        _at_least(self, "proprio", 1, "dim")
 
 
 @dataclass
@@ -219,6 +269,18 @@ class ActionConfig:
     # noise-free path from the action to the retrieval; the head is used in training only
     aux_weight: float = 0.0
 
+    def __post_init__(self) -> None:
+        check_types(self, "action.")
+        names = ("action_dim", "chunk", "width", "depth", "heads", "train_steps", "inference_steps", "repeat")
+        _at_least(self, "action", 1, *names)
+        _at_least(self, "action", 0, "aux_weight")
+        if self.inference_steps > self.train_steps:
+            raise ValueError(
+                f"action.inference_steps={self.inference_steps} must be <= train_steps={self.train_steps}"
+            )
+        if not 0 <= self.cfg_dropout < 1:
+            raise ValueError(f"action.cfg_dropout={self.cfg_dropout} must be in [0, 1)")
+
 
 @dataclass
 class ExecutionConfig:
@@ -237,6 +299,10 @@ class ExecutionConfig:
     # torchscript (a second to trace) or inductor (tens of seconds); training is always eager
     compiled: Literal["eager", "torchscript", "inductor"] = "torchscript"
 
+    def __post_init__(self) -> None:
+        check_types(self, "execution.")
+        _at_least(self, "execution", 1, "ensemble_chunks", "open_loop_steps")
+
 
 @dataclass
 class PolicyConfig:
@@ -249,6 +315,13 @@ class PolicyConfig:
     proprio: ProprioConfig = field(default_factory=ProprioConfig)
     action: ActionConfig = field(default_factory=ActionConfig)
     execution: ExecutionConfig = field(default_factory=ExecutionConfig)
+
+    def __post_init__(self) -> None:
+        if self.execution.mode != "ensemble" and self.execution.open_loop_steps > self.action.chunk:
+            raise ValueError(
+                f"execution.open_loop_steps={self.execution.open_loop_steps} must be <= "
+                f"action.chunk={self.action.chunk} (the actions a chunk holds)"
+            )
 
     @classmethod
     def memoryvla(cls, **overrides: Any) -> PolicyConfig:

@@ -106,8 +106,6 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         self.config = config
         self.encoder = VisionLanguageCognition(config, tokenizer)
         history = config.vision.history
-        if history < 1:
-            raise ValueError(f"vision.history must be >= 1, got {history}")
         n_tokens = self.encoder.tokens_per_view * len(config.vision.cameras) * history
         pw, cw = self.encoder.perceptual_width, self.encoder.cognitive_width
         # frame stacks: which of the k frames a perceptual token comes from (oldest first)
@@ -146,8 +144,6 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         self.state_normalizer = ActionNormalizer(pc.dim) if pc.enabled else None
         self.expert = DiffusionActionExpert(config.action, cw, pw, config.execution.compiled)
         ac = config.action
-        if ac.aux_weight < 0:
-            raise ValueError(f"action.aux_weight={ac.aux_weight} must be >= 0 (0: no auxiliary head)")
         # training only: [mean perceptual token; cognitive token] -> the clean chunk
         self.aux_head = (
             nn.Sequential(nn.Linear(pw + cw, cw), nn.GELU(), nn.Linear(cw, ac.chunk * ac.action_dim))

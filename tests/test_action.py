@@ -242,5 +242,5 @@ def test_sample_prediction_regresses_the_clean_chunk_and_ddim_returns_it():
     expert.model.denoise = lambda noisy, tau, cognitive, kv: target
     sampled = expert.sample(p, c, torch.Generator().manual_seed(0))
     torch.testing.assert_close(sampled, target)  # ... is sampled
-    with pytest.raises(ValueError, match="unknown prediction"):
+    with pytest.raises(TypeError, match="action.prediction='velocity' must be one of 'sample', 'epsilon'"):
         _expert(prediction="velocity")

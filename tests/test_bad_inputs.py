@@ -56,9 +56,12 @@ TRAIN_FIELDS = [(k, h) for k, h in _fields(TrainConfig) if k not in ("overrides"
 # ---- configs: every field, a value of the wrong type ----------------------------------
 @pytest.mark.parametrize(("key", "hint"), POLICY_FIELDS, ids=[k for k, _ in POLICY_FIELDS])
 def test_a_policy_field_of_the_wrong_type_is_named(key, hint):
-    section, name = key.split(".")
-    with pytest.raises(TypeError, match=rf"^{key}=.* must be "):
-        PolicyConfig.from_dict({section: {name: _wrong_value(hint)}})
+    *path, name = key.split(".")
+    given = {name: _wrong_value(hint)}
+    for part in reversed(path):  # nested sections (imagination.world_model.*)
+        given = {part: given}
+    with pytest.raises(TypeError, match=rf"^{re.escape(key)}=.* must be "):
+        PolicyConfig.from_dict(given)
 
 
 @pytest.mark.parametrize(("key", "hint"), TRAIN_FIELDS, ids=[k for k, _ in TRAIN_FIELDS])

@@ -226,7 +226,7 @@ def test_the_world_model_config_is_embedded_and_old_checkpoints_flat_keys_load()
     assert old.imagination.tokens == 4 and old.imagination.enabled
     with pytest.raises(ValueError, match="unknown imagination config keys"):
         PolicyConfig.from_dict({"imagination": {"horizonn": 3}})
-    with pytest.raises(ValueError, match="world model past_frames=-1 must be >= 0"):
+    with pytest.raises(ValueError, match=r"world_model.past_frames=-1 must be >= 0"):
         WorldModelConfig(past_frames=-1)
 
 

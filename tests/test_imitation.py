@@ -68,9 +68,15 @@ def test_keyframe_weights_reach_the_loss(demos, tmp_path):
     table = FrameTable([demos])
     config = policy_config("reactive", TINY)
     build = BatchBuilder(table, config, None, keyframe_weight=2.0)
-    idx, is_init = torch.arange(6)[None], torch.zeros(1, 6, dtype=torch.bool)
+    weights = keyframe_weights(table.action, table.episode, 2.0)
+    first = int((weights != weights[0]).nonzero()[0])  # six frames with a keyframe among them
+    idx, is_init = (
+        torch.arange(max(first - 3, 0), max(first - 3, 0) + 6)[None],
+        torch.zeros(1, 6, dtype=torch.bool),
+    )
     batch = build(idx, is_init)
-    torch.testing.assert_close(batch["loss_weight"], keyframe_weights(table.action, table.episode, 2.0)[idx])
+    assert batch["loss_weight"].unique().numel() > 1
+    torch.testing.assert_close(batch["loss_weight"], weights[idx])
     assert "loss_weight" not in BatchBuilder(table, config, None)(idx, is_init).keys()
     policy = policy_for(table, "reactive", TINY)
     torch.manual_seed(0)

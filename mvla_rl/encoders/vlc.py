@@ -37,9 +37,7 @@ class VisionLanguageCognition(nn.Module):
         self.grid = self.dino.grid
         raw = self.dino.width + self.siglip.width
         self.perception = SEBottleneck(raw, pc.hidden, pc.se_reduction, pc.width)
-        pool = int(math.isqrt(cc.visual_tokens)) if cc.visual_tokens else self.grid
-        if pool * pool != (cc.visual_tokens or self.grid * self.grid):
-            raise ValueError(f"cognition.visual_tokens={cc.visual_tokens} must be a square number")
+        pool = int(math.isqrt(cc.visual_tokens)) if cc.visual_tokens else self.grid  # square: CognitionConfig
         self.pool = pool
         visual = len(v.cameras) * pool * pool
         if cc.lm_path:
