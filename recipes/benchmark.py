@@ -199,7 +199,7 @@ def markdown(
         n
         for n in tested
         if chosen_with(results["methods"][n]) != selection
-        and results["methods"][n]["recipe"].get("kind") != "counterfactual"
+        and results["methods"][n].get("recipe", {}).get("kind") != "counterfactual"
     }
     chosen = selection["candidates"] != [{}] or selection["checkpoints"] is not None or bool(unchosen)
     head = "| method | " + " | ".join(tasks) + " | average | train min |" + (" tested |" if chosen else "")
