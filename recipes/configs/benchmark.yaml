@@ -139,6 +139,10 @@ presets:
           memoryvla_aux_one_entry: {kind: counterfactual, of: memoryvla_aux, overrides: {memory: {length: 1, consolidation: fifo}}}
           memoryvla_dense_aux: &dense_aux {policy: memoryvla, decision_windows: true, decision_weight: 4.0, noise_bias: decisions, overrides: {memory: {key_init: query}, action: {aux_weight: 1.0}}}
           memoryvla_dense_aux_one_entry: {kind: counterfactual, of: memoryvla_dense_aux, overrides: {memory: {length: 1, consolidation: fifo}}}
+          # a bank of 4 (the paper's L is 16): a window's frames overfill it, so the merge folds
+          # the alike delay frames together and the cue stays an entry of its own
+          memoryvla_length4: &length4 {policy: memoryvla, overrides: {memory: {length: 4}}}
+          memoryvla_length4_one_entry: {kind: counterfactual, of: memoryvla_length4, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive: {policy: reactive}
           memoryvla_clip_aug: {policy: memoryvla, augment: {per: clip}}     # one draw per training row
           reactive_frame_aug: {policy: reactive, augment: {per: frame}}     # the paper's per-frame draws
