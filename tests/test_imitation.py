@@ -293,6 +293,15 @@ def test_the_memory_probe_measures_known_values_on_a_hand_made_policy(demos):
     assert emerged(steps, 0.5) == 20 and emerged(steps, 0.2) is None
     with pytest.raises(ValueError, match="probe_episodes=99, but only"):
         held_out_episodes(table.action, table.episode, 99)
+    assert "aux_decision_error" not in rows
+    # the auxiliary head's read-out: a head that answers the normalised 0 answers the
+    # middle of the demos' action range
+    aux = policy_for(table, "memoryvla", {**TINY, "action": {**TINY["action"], "aux_weight": 1.0}})
+    torch.nn.init.zeros_(aux.aux_head[-1].weight)
+    torch.nn.init.zeros_(aux.aux_head[-1].bias)
+    middle = (aux.normalizer.low[0] + aux.normalizer.high[0]) / 2
+    rows = MemoryProbe(BatchBuilder(table, aux.config, None), ids)(aux)
+    assert abs(rows["aux_decision_error"] - float((true - middle).abs().mean())) < 1e-5
 
 
 def test_training_with_the_probe_holds_its_episodes_out_and_writes_probes_json(demos, tmp_path):

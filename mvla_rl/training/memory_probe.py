@@ -12,7 +12,11 @@ step mode, the policy's state carried as in a rollout, and reports at the decisi
   the episode's first frame (where the suite's memory tasks show their cue),
   ``attention_first``, its entropy over the stored entries divided by the log of their
   number (``attention_entropy``: 1 is uniform), and the fusion gate's mean
-  (``gate``: the retrieved tokens' share).
+  (``gate``: the retrieved tokens' share);
+- for a policy with the auxiliary head (``action.aux_weight``), ``aux_decision_error``:
+  the error of the head's first action, read from the tokens the DiT is given at the
+  decision. It says whether the retrieval brings the cue into those tokens, apart from
+  whether the DiT reads it.
 
 ``emerged(rows, fraction)``: the first probe step whose decision error is below
 ``fraction`` times the guessing error, the criterion "memory emerged at step S".
@@ -94,7 +98,8 @@ class MemoryProbe:
         rows = self.build(idx, is_init)
         device = next(policy.parameters()).device
         state = policy.initial_state((n,)).to(device)
-        pred = torch.empty(n, 3)
+        pred, aux = torch.empty(n, 3), torch.empty(n, 3)
+        has_aux = policy.aux_head is not None
         streams = list(policy.memory.streams) if has_memory else []
         first = {s: torch.zeros(n) for s in streams}
         entropy = {s: torch.zeros(n) for s in streams}
@@ -104,9 +109,11 @@ class MemoryProbe:
         for t in range(span):
             td = policy_inputs(rows[:, t]).to(device)
             td.update(state)
+            at = (self.starts + t == self.decision).cpu()
+            if has_aux and at.any():  # the tokens the call below conditions the DiT on
+                aux[at] = self._aux_action(policy, td[at.to(device)]).cpu()
             out = policy(td)
             state = out["next"].select(*state.keys())
-            at = (self.starts + t == self.decision).cpu()
             if not at.any():
                 continue
             pred[at] = out[CHUNK_KEY][at, 0, :3].float().cpu()
@@ -126,12 +133,23 @@ class MemoryProbe:
             "decision_error_xyz": float(err.mean()),
             "guess_error": self.guess,
         }
+        if has_aux:
+            out["aux_decision_error"] = float((aux - self.true)[:, self.lateral].abs().mean())
         for s in streams:
             out[f"attention_first/{s}"] = float(first[s].mean())
             out[f"attention_entropy/{s}"] = float(entropy[s].mean())
             if s in gate:
                 out[f"gate/{s}"] = float(gate[s].mean())
         return out
+
+
+    @staticmethod
+    def _aux_action(policy: MemoryVLAPolicy, td) -> Tensor:
+        """The auxiliary head's first action (position dims, raw units) [n, 3] from the
+        tokens of ``td`` and its stored state, as the policy call computes them."""
+        p, c = policy.temporal_tokens(td)
+        chunk = policy.aux_head(torch.cat([p.mean(1), c], -1)).view(len(c), policy.config.action.chunk, -1)
+        return policy.normalizer.unnormalize(chunk)[:, 0, :3].float()
 
 
 def emerged(rows: list[dict], fraction: float) -> int | None:
