@@ -142,7 +142,6 @@ class MemoryProbe:
                 out[f"gate/{s}"] = float(gate[s].mean())
         return out
 
-
     @staticmethod
     def _aux_action(policy: MemoryVLAPolicy, td) -> Tensor:
         """The auxiliary head's first action (position dims, raw units) [n, 3] from the
