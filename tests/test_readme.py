@@ -35,7 +35,8 @@ def test_the_readme_tables_are_the_results_json_and_the_readme_stays_short():
     assert render(text) == text, (
         "README's tables differ from results/*.json: run python tools/readme_tables.py"
     )
-    assert "<!-- table:main -->\n| method |" in text  # the blocks are filled
+    blocks = re.findall(r"<!-- table:(\w+) -->\n(.*)", text)
+    assert blocks and all(first.startswith("| ") for _, first in blocks), blocks  # every block is filled
     assert len(text.splitlines()) <= 250
 
 

@@ -25,7 +25,6 @@ from mvla_rl.data.demos import task_label  # noqa: E402
 # record of earlier task versions, results/v0/, made by the code of the commit each row records)
 TABLES = {
     "shell": ("benchmark_shell.json", None, "python recipes/benchmark.py table=shell"),
-    "remember": ("benchmark_remember.json", None, "python recipes/benchmark.py table=remember"),
     "main_v0": ("v0/benchmark_main.json", None, None),
     "shell_v0": (
         "v0/benchmark_shell.json",
@@ -47,9 +46,15 @@ ORDER = ["reactive", "framestack4", "framestack8", "lstm", "memoryvla", "memoryv
 
 
 def _ordered(names: list[str]) -> list[str]:
-    """Baselines first, then the memory methods, each family with its variants."""
-    rank = {n: i for i, n in enumerate(ORDER)}
-    return sorted(names, key=lambda n: (rank.get(n.split("_5000")[0], len(ORDER)), n))
+    """Baselines first, then the memory methods, each family with its variants, a row's
+    ``_one_entry`` retest right after it."""
+
+    def key(name: str) -> tuple[int, str, bool]:
+        base = name.removesuffix("_one_entry")
+        family = max((f for f in ORDER if base == f or base.startswith(f + "_")), key=len, default=None)
+        return (ORDER.index(family) if family else len(ORDER), base, name != base)
+
+    return sorted(names, key=key)
 
 
 def _pct(x: float) -> str:
