@@ -264,10 +264,13 @@ class ActionConfig:
     # and shifts every block's LayerNorms (DiT's adaLN), a stronger path for the condition
     conditioning: Literal["token", "adaln"] = "token"
     # an auxiliary loss (a departure from the paper, 0: none): an MLP on the tokens the DiT
-    # reads (the mean perceptual token and the cognitive token, memory and state included)
+    # reads (the perceptual tokens and the cognitive token, memory and state included)
     # regresses the clean chunk, weighted by this against the diffusion loss. It is a short,
     # noise-free path from the action to the retrieval; the head is used in training only
     aux_weight: float = 0.0
+    # what the auxiliary head reads of the perceptual tokens: their mean, or all of them
+    # flattened (each token's place kept: where in the frame the retrieved cue was)
+    aux_tokens: Literal["mean", "all"] = "mean"
 
     def __post_init__(self) -> None:
         check_types(self, "action.")

@@ -144,9 +144,10 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         self.state_normalizer = ActionNormalizer(pc.dim) if pc.enabled else None
         self.expert = DiffusionActionExpert(config.action, cw, pw, config.execution.compiled)
         ac = config.action
-        # training only: [mean perceptual token; cognitive token] -> the clean chunk
+        # training only: [perceptual tokens (their mean, or all); cognitive token] -> the clean chunk
+        reads = (pw if ac.aux_tokens == "mean" else n_tokens * pw) + cw
         self.aux_head = (
-            nn.Sequential(nn.Linear(pw + cw, cw), nn.GELU(), nn.Linear(cw, ac.chunk * ac.action_dim))
+            nn.Sequential(nn.Linear(reads, cw), nn.GELU(), nn.Linear(cw, ac.chunk * ac.action_dim))
             if ac.aux_weight > 0
             else None
         )
@@ -460,13 +461,20 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             loss = loss + self.config.action.aux_weight * self.aux_loss(p, c, target, pad, weight)
         return loss, carry
 
+    def aux_chunk(self, p: Tensor, c: Tensor) -> Tensor:
+        """The auxiliary head's normalised chunk [B*, chunk, A] from the tokens the DiT reads:
+        p [B*, N, d_p] (their mean, or all flattened: ``action.aux_tokens``), c [B*, d_c]."""
+        ac = self.config.action
+        seen = p.mean(1) if ac.aux_tokens == "mean" else p.flatten(1)
+        return self.aux_head(torch.cat([seen, c], -1)).view(len(c), ac.chunk, ac.action_dim)
+
     def aux_loss(
         self, p: Tensor, c: Tensor, target: Tensor, pad: Tensor | None, weight: Tensor | None
     ) -> Tensor:
-        """The auxiliary head's masked MSE: ``[mean p; c]`` [B*, d_p + d_c] regresses the
-        normalised clean chunk ``target`` [B*, chunk, A]; ``pad`` [B*, chunk] and ``weight``
-        [B*] as in the diffusion loss."""
-        pred = self.aux_head(torch.cat([p.mean(1), c], -1)).view_as(target)
+        """The auxiliary head's masked MSE: ``aux_chunk(p, c)`` regresses the normalised clean
+        chunk ``target`` [B*, chunk, A]; ``pad`` [B*, chunk] and ``weight`` [B*] as in the
+        diffusion loss."""
+        pred = self.aux_chunk(p, c)
         err = (pred - target).pow(2).mean(-1)
         keep = torch.ones_like(err) if pad is None else (~pad).to(err.dtype)
         if weight is not None:

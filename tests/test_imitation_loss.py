@@ -41,15 +41,17 @@ def test_a_few_steps_of_a_plain_torch_loop_lower_the_loss():
     assert float(loss_fn(batch)["loss_diffusion"]) < 0.7 * first
 
 
-def _aux_policy(weight: float):
-    policy = tiny_policy(True, action={"cfg_dropout": 0.0, "aux_weight": weight}).train()
+def _aux_policy(weight: float, tokens: str = "mean"):
+    action = {"cfg_dropout": 0.0, "aux_weight": weight, "aux_tokens": tokens}
+    policy = tiny_policy(True, action=action).train()
     policy.normalizer.low.fill_(-1.0)
     policy.normalizer.high.fill_(1.0)
     return policy
 
 
-def test_the_auxiliary_head_adds_its_weighted_regression_and_reaches_the_retrieval_not_the_dit():
-    policy, batch = _aux_policy(0.5), _batch()
+@pytest.mark.parametrize("tokens", ["mean", "all"])
+def test_the_auxiliary_head_adds_its_weighted_regression_and_reaches_the_retrieval_not_the_dit(tokens):
+    policy, batch = _aux_policy(0.5, tokens), _batch()
     with_aux = policy.loss(batch)[0]
     head, policy.aux_head = policy.aux_head, None
     diffusion = policy.loss(batch)[0]
@@ -64,6 +66,12 @@ def test_the_auxiliary_head_adds_its_weighted_regression_and_reaches_the_retriev
     assert all(g is None or float(g.abs().sum()) == 0 for n, g in grads.items() if n.startswith("expert."))
     retrieval = [g for n, g in grads.items() if n.startswith("memory.") and g is not None]
     assert retrieval and sum(float(g.abs().sum()) for g in retrieval) > 0
+    if tokens == "all":  # every token's place is read: a change to one token alone changes the answer
+        p, c = torch.zeros(1, 16, 16), torch.zeros(1, 32)
+        moved = p.clone()
+        moved[0, 3] += 1.0
+        rolled = torch.roll(moved, 1, dims=1)  # the same tokens, another place: the mean is the same
+        assert not torch.allclose(policy.aux_chunk(moved, c), policy.aux_chunk(rolled, c))
     with pytest.raises(ValueError, match="aux_weight=-1.0 must be >= 0"):
         _aux_policy(-1.0)
 

@@ -147,8 +147,7 @@ class MemoryProbe:
         """The auxiliary head's first action (position dims, raw units) [n, 3] from the
         tokens of ``td`` and its stored state, as the policy call computes them."""
         p, c = policy.temporal_tokens(td)
-        chunk = policy.aux_head(torch.cat([p.mean(1), c], -1)).view(len(c), policy.config.action.chunk, -1)
-        return policy.normalizer.unnormalize(chunk)[:, 0, :3].float()
+        return policy.normalizer.unnormalize(policy.aux_chunk(p, c))[:, 0, :3].float()
 
 
 def emerged(rows: list[dict], fraction: float) -> int | None:

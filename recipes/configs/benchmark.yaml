@@ -143,6 +143,9 @@ presets:
           # the alike delay frames together and the cue stays an entry of its own
           memoryvla_length4: &length4 {policy: memoryvla, overrides: {memory: {length: 4}}}
           memoryvla_length4_one_entry: {kind: counterfactual, of: memoryvla_length4, overrides: {memory: {length: 1, consolidation: fifo}}}
+          # the auxiliary head reading every perceptual token (where the cue was), not their mean
+          memoryvla_aux_all: {policy: memoryvla, overrides: {action: {aux_weight: 1.0, aux_tokens: all}}}
+          memoryvla_aux_all_one_entry: {kind: counterfactual, of: memoryvla_aux_all, overrides: {memory: {length: 1, consolidation: fifo}}}
           # the auxiliary head with twice the steps: is the v1 plateau a matter of steps?
           memoryvla_aux_5000: {policy: memoryvla, steps: 5000, eval_every: 1250, overrides: {action: {aux_weight: 1.0}}}
           memoryvla_aux_5000_one_entry: {kind: counterfactual, of: memoryvla_aux_5000, overrides: {memory: {length: 1, consolidation: fifo}}}
