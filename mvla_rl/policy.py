@@ -412,19 +412,6 @@ class MemoryVLAPolicy(TensorDictModuleBase):
                 p.view(b, t, *p.shape[1:]), c.view(b, t, -1), is_init, start, batch.get("step", None)
             )
             p, c = p.flatten(0, 1), c.flatten(0, 1)
-        if self.lstm is not None:  # BPTT within the window
-            # in sequence mode LSTMModule starts each segment (t = 0 and every is_init) from
-            # the state stored there: the carried state at t = 0 unless the episode starts, else 0
-            start = self._lstm_empty((b, t), p.device)
-            if state is not None:
-                keep = (~is_init[:, 0]).view(b, 1, 1)
-                start[:, 0] = state["lstm"].apply(lambda x: torch.where(keep, x, torch.zeros_like(x)))
-            with set_recurrent_mode(True):
-                c_seq, nxt = self._recurrent(
-                    p.view(b, t, *p.shape[1:]), c.view(b, t, -1), is_init[..., None], start
-                )
-            c = c_seq.flatten(0, 1)
-            final["lstm"] = nxt[:, -1].detach()
         if self.imagination is not None:  # every frame imagines (refresh 1) in training
             cached = batch.get(IMAGINATION_FEATURES_KEY, None)
             if cached is not None and self.config.imagination.trainable_world_model:
@@ -446,6 +433,19 @@ class MemoryVLAPolicy(TensorDictModuleBase):
                     )
             z = self.imagination.imagine(frames, texts, feats)
             p = self.imagination.integration(p, z)
+        if self.lstm is not None:  # BPTT within the window
+            # in sequence mode LSTMModule starts each segment (t = 0 and every is_init) from
+            # the state stored there: the carried state at t = 0 unless the episode starts, else 0
+            start = self._lstm_empty((b, t), p.device)
+            if state is not None:
+                keep = (~is_init[:, 0]).view(b, 1, 1)
+                start[:, 0] = state["lstm"].apply(lambda x: torch.where(keep, x, torch.zeros_like(x)))
+            with set_recurrent_mode(True):
+                c_seq, nxt = self._recurrent(
+                    p.view(b, t, *p.shape[1:]), c.view(b, t, -1), is_init[..., None], start
+                )
+            c = c_seq.flatten(0, 1)
+            final["lstm"] = nxt[:, -1].detach()
         c = self._with_state(batch, c)
         target = self.normalizer.normalize(batch.get(CHUNK_KEY)).flatten(0, 1)
         pad = batch.get("action_is_pad", None)

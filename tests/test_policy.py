@@ -350,3 +350,57 @@ def test_a_frame_stack_encodes_each_distinct_frame_once_with_the_same_tokens_and
     grad_every = torch.autograd.grad((p_every * weights).sum(), policy.encoder.dino.parameters())
     for a, b in zip(grad, grad_every, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_training_conditions_the_dit_on_the_tokens_a_rollout_computes():
+    """The loss (sequence mode over a [B, T] window) and the rollout (step mode, the state
+    carried) give the DiT the same tokens at every frame, with memory, imagination and the
+    LSTM all on: one order of the stages in both."""
+    from tensordict import NonTensorStack, TensorDict
+
+    policy = tiny_policy(
+        True,
+        recurrent={"enabled": True, "hidden": 8},
+        imagination={
+            "enabled": True,
+            "world_model": {"horizon": 2, "vae_channels": (8, 16, 16), "unet_channels": (32, 32)},
+            "tokens": 4,
+            "queries": 2,
+            "heads": 2,
+        },
+        execution={"compiled": "eager", "ensemble_chunks": 1},
+    )
+    policy.config.imagination.world_model.past_frames = 0  # (the loss then reads each frame alone)
+    policy = type(policy)(policy.config, seed=0).eval()
+    torch.manual_seed(0)
+    for p in policy.parameters():
+        p.data += 0.05 * torch.randn_like(p)
+    b, t, texts = 2, 4, ["touch the cup", "find the ball"]
+    images = torch.randint(
+        0, 256, (b, t, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(1)
+    )
+    seen: dict[str, list] = {"step": [], "loss": []}
+    sample, loss = policy.expert.sample, policy.expert.loss
+    policy.expert.sample = lambda p, c, *a, **k: seen["step"].append((p, c)) or sample(p, c, *a, **k)
+    policy.expert.loss = lambda p, c, *a, **k: seen["loss"].append((p, c)) or loss(p, c, *a, **k)
+    with torch.no_grad():
+        state = policy.initial_state((b,))
+        for i in range(t):
+            td = obs(images[:, i], texts, [i == 0] * b)
+            td.update(state)
+            state = policy(td)["next"].select(*state.keys())
+        batch = TensorDict(
+            {
+                "observation": {"image": images},
+                "is_init": (torch.arange(t) == 0).expand(b, t)[..., None].clone(),
+                "vla_action": {"chunk": torch.zeros(b, t, policy.config.action.chunk, 7)},
+            },
+            batch_size=[b, t],
+        )
+        batch.set("language_instruction", NonTensorStack.from_list([[x] * t for x in texts]))
+        policy.loss(batch)
+    ((p_seq, c_seq),) = seen["loss"]
+    p_step = torch.stack([p for p, _ in seen["step"]], 1).flatten(0, 1)  # [B, T] order, as the loss's
+    c_step = torch.stack([c for _, c in seen["step"]], 1).flatten(0, 1)
+    torch.testing.assert_close(p_seq, p_step, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(c_seq, c_step, rtol=1e-4, atol=1e-4)
