@@ -235,46 +235,120 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         return torch.Generator(device=device).manual_seed(self.seed)
 
     def _temporal(
-        self, tensordict: TensorDictBase, is_init: Tensor, need: Tensor, write: bool
-    ) -> tuple[Tensor, Tensor]:
-        """Encoder, memory, imagination, LSTM and robot state on a flat view of
-        ``tensordict``: the tokens that condition the expert (p_bar, c~). ``write``: also set
-        the recurrent states' ``("next", ...)`` entries (the bank only where ``need``: open
-        loop writes per chunk)."""
+        self,
+        tensordict: TensorDictBase,
+        is_init: Tensor,
+        need: Tensor | None = None,
+        write: bool = False,
+        start: TensorDictBase | None = None,
+        sequence: bool = False,
+    ) -> tuple[Tensor, Tensor, dict[str, TensorDictBase]]:
+        """The tokens that condition the expert (p_bar [B*, N, d_p], c~ [B*, d_c]): encoder,
+        memory, imagination, LSTM and robot state, in that order, in one of two modes (as
+        TorchRL's ``LSTMModule`` has one module for both):
+
+        - step mode (rollouts): a flat view of ``tensordict`` with its stored recurrent
+          state; ``write`` also sets the states' ``("next", ...)`` entries (the bank only
+          where ``need``: open loop writes per chunk);
+        - ``sequence`` mode (training): ``tensordict`` [B, T] in time order from ``start``
+          [B] (None: empty), ``is_init`` [B, T]. Returns the final states too (detached).
+        """
         batch = tuple(tensordict.batch_size)
         flat = int(torch.Size(batch).numel())
         device = is_init.device
         images, texts = self.inputs(tensordict)
         p, c = self._encode(images, texts)
+        final: dict[str, TensorDictBase] = {}
         if self.memory is not None:
-            memory = self._state(tensordict, MEMORY_KEY, lambda: self.memory.empty(batch, p.device))
-            self.memory._check(memory)
-            memory = memory.reshape(flat)
-            p_mem, c_mem, new_memory, attention = self.memory.step(
-                p, c, memory, is_init, need_weights=self.record_attention and write
-            )
-            if write:
-                if not need.all():
-                    new_memory = torch.where(need, new_memory, memory)
-                tensordict.set(("next", MEMORY_KEY), new_memory.reshape(batch))
-                if attention is not None:
-                    tensordict.set(ATTENTION_KEY, attention.reshape(batch))
-            p, c = p_mem, c_mem
-        if self.imagination is not None:
-            state = self._state(tensordict, "imagination", lambda: self.imagination.empty(batch, device))
-            if write:
-                p, new_imagination, _ = self.imagination.step(
-                    p, self._newest(images[0]), texts, state.reshape(flat), is_init
+            if sequence:
+                b, t = batch
+                first = self.memory.empty((b,), p.device) if start is None else start[MEMORY_KEY]
+                self.memory._check(first)
+                p, c, final[MEMORY_KEY] = self.memory.sequence(
+                    p.view(b, t, *p.shape[1:]), c.view(b, t, -1), is_init, first, tensordict.get("step", None)
                 )
-                tensordict.set(("next", "imagination"), new_imagination.reshape(batch))
-            else:  # the stored latents the action was computed with
-                p = self.imagination.integration(p, state.reshape(flat)["latents"])
+                p, c = p.flatten(0, 1), c.flatten(0, 1)
+            else:
+                p, c = self._memory_step(tensordict, p, c, is_init, need, write)
+        if self.imagination is not None:
+            if sequence:  # every frame imagines (refresh 1) in training
+                p = self.imagination.integration(p, self._imagine_frames(tensordict, images, texts))
+            else:
+                state = self._state(tensordict, "imagination", lambda: self.imagination.empty(batch, device))
+                if write:
+                    p, new_imagination, _ = self.imagination.step(
+                        p, self._newest(images[0]), texts, state.reshape(flat), is_init
+                    )
+                    tensordict.set(("next", "imagination"), new_imagination.reshape(batch))
+                else:  # the stored latents the action was computed with
+                    p = self.imagination.integration(p, state.reshape(flat)["latents"])
         if self.lstm is not None:
-            state = self._state(tensordict, "lstm", lambda: self._lstm_empty(batch, device))
-            c, new_lstm = self._recurrent(p, c, is_init[:, None], state.reshape(flat))
-            if write:
-                tensordict.set(("next", "lstm"), new_lstm.reshape(batch))
-        return p, self._with_state(tensordict, c)
+            if sequence:  # BPTT within the window
+                b, t = batch
+                # in sequence mode LSTMModule starts each segment (t = 0 and every is_init) from
+                # the state stored there: the carried state at t = 0 unless the episode starts, else 0
+                first = self._lstm_empty((b, t), p.device)
+                if start is not None:
+                    keep = (~is_init[:, 0]).view(b, 1, 1)
+                    first[:, 0] = start["lstm"].apply(lambda x: torch.where(keep, x, torch.zeros_like(x)))
+                with set_recurrent_mode(True):
+                    c_seq, nxt = self._recurrent(
+                        p.view(b, t, *p.shape[1:]), c.view(b, t, -1), is_init[..., None], first
+                    )
+                c = c_seq.flatten(0, 1)
+                final["lstm"] = nxt[:, -1].detach()
+            else:
+                state = self._state(tensordict, "lstm", lambda: self._lstm_empty(batch, device))
+                c, new_lstm = self._recurrent(p, c, is_init[:, None], state.reshape(flat))
+                if write:
+                    tensordict.set(("next", "lstm"), new_lstm.reshape(batch))
+        return p, self._with_state(tensordict, c), final
+
+    def _memory_step(
+        self,
+        tensordict: TensorDictBase,
+        p: Tensor,
+        c: Tensor,
+        is_init: Tensor,
+        need: Tensor | None,
+        write: bool,
+    ) -> tuple[Tensor, Tensor]:
+        """Step mode's retrieval from the stored bank (and, with ``write``, its update)."""
+        batch = tuple(tensordict.batch_size)
+        memory = self._state(tensordict, MEMORY_KEY, lambda: self.memory.empty(batch, p.device))
+        self.memory._check(memory)
+        memory = memory.reshape(int(torch.Size(batch).numel()))
+        p_mem, c_mem, new_memory, attention = self.memory.step(
+            p, c, memory, is_init, need_weights=self.record_attention and write
+        )
+        if write:
+            if need is not None and not need.all():
+                new_memory = torch.where(need, new_memory, memory)
+            tensordict.set(("next", MEMORY_KEY), new_memory.reshape(batch))
+            if attention is not None:
+                tensordict.set(ATTENTION_KEY, attention.reshape(batch))
+        return p_mem, c_mem
+
+    def _imagine_frames(self, batch: TensorDictBase, images: list[Tensor], texts: list[str]) -> Tensor:
+        """Training's imagination latents of every frame of a [B, T] batch: from its cached
+        world-model features, else the world model run on each frame's last P+1 frames."""
+        cached = batch.get(IMAGINATION_FEATURES_KEY, None)
+        if cached is not None and self.config.imagination.trainable_world_model:
+            raise ValueError("cached imagination features need a frozen world model")
+        feats = None if cached is None else [cached[f"f{i}"].flatten(0, 1) for i in range(len(cached.keys()))]
+        frames = None
+        if feats is None:  # the world model runs: it reads each frame's last P+1 frames
+            frames = batch.get(IMAGINATION_FRAMES_KEY, None)
+            if frames is not None:
+                frames = frames.flatten(0, 1)
+            elif self.config.imagination.world_model.past_frames == 0:
+                frames = self._newest(images[0])[:, None]
+            else:
+                raise KeyError(
+                    f"MemoryVLA++ without cached features needs {IMAGINATION_FRAMES_KEY!r} "
+                    "[B, T, P+1, 3, H, W] (each frame's last P+1 frames; BatchBuilder adds it)"
+                )
+        return self.imagination.imagine(frames, texts, feats)
 
     def temporal_tokens(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
         """p_bar [B*, N, d_p], c~ [B*, d_c] (with the robot state, proprio on) of a batch
@@ -287,7 +361,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             torch.zeros(flat, dtype=torch.bool, device=device) if is_init is None else is_init.reshape(flat)
         )
         self._check_state(tensordict, stateless=False)
-        return self._temporal(tensordict, is_init, torch.ones_like(is_init), write=False)
+        return self._temporal(tensordict, is_init)[:2]
 
     def _state(self, td: TensorDictBase, root: str, empty: Callable[[], TensorDictBase]) -> TensorDictBase:
         """The recurrent state ``td[root]``, or a fresh one (only reached under ``stateless()``)."""
@@ -337,7 +411,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         exec_state = self.executor.empty(batch, device) if exec_state is None else exec_state
         exec_state = exec_state.reshape(flat)
         need = self.executor.needs_chunk(exec_state, is_init)
-        p, c = self._temporal(tensordict, is_init, need, write=True)
+        p, c, _ = self._temporal(tensordict, is_init, need, write=True)
         if sampler is None:
             normalised = self.expert.sample(p, c, self._generator(p.device))
         else:
@@ -401,52 +475,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         if batch.ndim != 2:
             raise ValueError(f"loss expects a [B, T] TensorDict, got batch {tuple(batch.batch_size)}")
         b, t = batch.batch_size
-        images, texts = self.inputs(batch)
-        p, c = self._encode(images, texts)
-        final = {}
         is_init = batch.get("is_init", torch.zeros(b, t, 1, dtype=torch.bool)).reshape(b, t)
-        if self.memory is not None:
-            start = self.memory.empty((b,), p.device) if state is None else state[MEMORY_KEY]
-            self.memory._check(start)
-            p, c, final[MEMORY_KEY] = self.memory.sequence(
-                p.view(b, t, *p.shape[1:]), c.view(b, t, -1), is_init, start, batch.get("step", None)
-            )
-            p, c = p.flatten(0, 1), c.flatten(0, 1)
-        if self.imagination is not None:  # every frame imagines (refresh 1) in training
-            cached = batch.get(IMAGINATION_FEATURES_KEY, None)
-            if cached is not None and self.config.imagination.trainable_world_model:
-                raise ValueError("cached imagination features need a frozen world model")
-            feats = (
-                None if cached is None else [cached[f"f{i}"].flatten(0, 1) for i in range(len(cached.keys()))]
-            )
-            frames = None
-            if feats is None:  # the world model runs: it reads each frame's last P+1 frames
-                frames = batch.get(IMAGINATION_FRAMES_KEY, None)
-                if frames is not None:
-                    frames = frames.flatten(0, 1)
-                elif self.config.imagination.world_model.past_frames == 0:
-                    frames = self._newest(images[0])[:, None]
-                else:
-                    raise KeyError(
-                        f"MemoryVLA++ without cached features needs {IMAGINATION_FRAMES_KEY!r} "
-                        "[B, T, P+1, 3, H, W] (each frame's last P+1 frames; BatchBuilder adds it)"
-                    )
-            z = self.imagination.imagine(frames, texts, feats)
-            p = self.imagination.integration(p, z)
-        if self.lstm is not None:  # BPTT within the window
-            # in sequence mode LSTMModule starts each segment (t = 0 and every is_init) from
-            # the state stored there: the carried state at t = 0 unless the episode starts, else 0
-            start = self._lstm_empty((b, t), p.device)
-            if state is not None:
-                keep = (~is_init[:, 0]).view(b, 1, 1)
-                start[:, 0] = state["lstm"].apply(lambda x: torch.where(keep, x, torch.zeros_like(x)))
-            with set_recurrent_mode(True):
-                c_seq, nxt = self._recurrent(
-                    p.view(b, t, *p.shape[1:]), c.view(b, t, -1), is_init[..., None], start
-                )
-            c = c_seq.flatten(0, 1)
-            final["lstm"] = nxt[:, -1].detach()
-        c = self._with_state(batch, c)
+        p, c, final = self._temporal(batch, is_init, start=state, sequence=True)
         target = self.normalizer.normalize(batch.get(CHUNK_KEY)).flatten(0, 1)
         pad = batch.get("action_is_pad", None)
         pad = pad.flatten(0, 1) if pad is not None else None
