@@ -35,14 +35,9 @@ from tqdm import tqdm
 from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.sampling import GroupSampler
-from mvla_rl.evaluation.rollout import (
-    HELD_OUT_SEED,
-    VALIDATION_SEED,
-    EvalConfig,
-    evaluate_policy,
-    make_collector,
-)
+from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy, make_collector
 from mvla_rl.rl import DPPO_TOKENS_KEY, REWARDS, DPPOActor, DPPOConfig, DPPOLoss, ValueHead, rl_reward
+from mvla_rl.seeds import HELD_OUT_SEED, VALIDATION_SEED
 from mvla_rl.training.checkpoint import load_checkpoint, make_logger, save_checkpoint
 from mvla_rl.training.imitation import BatchBuilder, FrameTable
 from mvla_rl.training.optim import adamw
