@@ -31,6 +31,7 @@ def test_pairs_hold_the_cue_then_the_choices_and_the_cued_slot():
     assert ((cue - choices).abs().mean((1, 2, 3)) > 1).all()  # the scene changed: cue gone, cubes shown
 
 
+@pytest.mark.slow  # a learning run of 30 s each
 @pytest.mark.parametrize("net", ["cnn", "vit_conv"])
 def test_matcher_learns_which_third_of_the_frame_matches_the_cue(net):
     g = torch.Generator().manual_seed(0)
