@@ -146,6 +146,11 @@ presets:
           # the auxiliary head reading every perceptual token (where the cue was), not their mean
           memoryvla_aux_all: {policy: memoryvla, overrides: {action: {aux_weight: 1.0, aux_tokens: all}}}
           memoryvla_aux_all_one_entry: {kind: counterfactual, of: memoryvla_aux_all, overrides: {memory: {length: 1, consolidation: fifo}}}
+          # writes keep their gradient within the window: the cue's entries can learn to be found
+          memoryvla_bptt: {policy: memoryvla, overrides: {memory: {backprop_writes: true}}}
+          memoryvla_bptt_one_entry: {kind: counterfactual, of: memoryvla_bptt, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_bptt_aux: {policy: memoryvla, overrides: {memory: {backprop_writes: true}, action: {aux_weight: 1.0}}}
+          memoryvla_bptt_aux_one_entry: {kind: counterfactual, of: memoryvla_bptt_aux, overrides: {memory: {length: 1, consolidation: fifo}}}
           # the auxiliary head with twice the steps: is the v1 plateau a matter of steps?
           memoryvla_aux_5000: {policy: memoryvla, steps: 5000, eval_every: 1250, overrides: {action: {aux_weight: 1.0}}}
           memoryvla_aux_5000_one_entry: {kind: counterfactual, of: memoryvla_aux_5000, overrides: {memory: {length: 1, consolidation: fifo}}}
