@@ -24,7 +24,7 @@ KILLS = 10
 COLLECT = """
 import sys
 from mvla_rl.data import DemoConfig, collect_demos
-cfg = DemoConfig(tasks=["ShellGameTouch"], episodes=12, image_size=32, out_dir=sys.argv[1])
+cfg = DemoConfig(tasks=["ShellGameTouch"], episodes=24, image_size=32, out_dir=sys.argv[1])
 print("ready", flush=True)
 collect_demos(cfg, progress=False)
 print("done", flush=True)
@@ -75,10 +75,11 @@ def _leftovers(root: Path) -> list[Path]:
 @pytest.mark.slow
 def test_collection_killed_at_random_points_resumes_to_the_same_dataset(tmp_path):
     killed = tmp_path / "killed"
-    kills = _run_with_kills(COLLECT, [str(killed)], seed=0, window=1.0)
+    # lives of up to 0.6 s: more work (24 episodes) than ten of them do on an idle machine
+    kills = _run_with_kills(COLLECT, [str(killed)], seed=0, window=0.6)
     assert kills >= KILLS
     whole = collect_demos(
-        DemoConfig(tasks=["ShellGameTouch"], episodes=12, image_size=32, out_dir=str(tmp_path / "whole")),
+        DemoConfig(tasks=["ShellGameTouch"], episodes=24, image_size=32, out_dir=str(tmp_path / "whole")),
         progress=False,
     )
     assert DemoDataset(killed).content_hash() == DemoDataset(whole).content_hash()
