@@ -384,9 +384,7 @@ class PolicyConfig:
         unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
             raise ValueError(f"unknown config sections: {sorted(unknown)}")
-        config = cls(**kwargs)
-        check_types(config)
-        return config
+        return cls(**kwargs)  # each section checks its own types and ranges (__post_init__)
 
 
 def _migrate_imagination(section: dict[str, Any]) -> dict[str, Any]:
