@@ -154,6 +154,14 @@ presets:
           # the auxiliary head with twice the steps: is the v1 plateau a matter of steps?
           memoryvla_aux_5000: {policy: memoryvla, steps: 5000, eval_every: 1250, overrides: {action: {aux_weight: 1.0}}}
           memoryvla_aux_5000_one_entry: {kind: counterfactual, of: memoryvla_aux_5000, overrides: {memory: {length: 1, consolidation: fifo}}}
+          # every switch toward a dense memory signal at once: the paper's chunk of 16 (a chunk
+          # planned in the delay holds the reach), writes that keep their gradient, the auxiliary
+          # head on every token, timesteps toward high noise, windows that hold the cue; and
+          # the same with a bank of 4 (fewer keys to find the cue among)
+          memoryvla_dense16: &dense16 {policy: memoryvla, decision_windows: true, noise_bias: all, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true}}}
+          memoryvla_dense16_one_entry: {kind: counterfactual, of: memoryvla_dense16, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4: {policy: memoryvla, decision_windows: true, noise_bias: all, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true, length: 4}}}
+          memoryvla_dense16_length4_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive: {policy: reactive}
           memoryvla_clip_aug: {policy: memoryvla, augment: {per: clip}}     # one draw per training row
           reactive_frame_aug: {policy: reactive, augment: {per: frame}}     # the paper's per-frame draws
