@@ -24,17 +24,17 @@ from mvla_rl.data.demos import task_label  # noqa: E402
 # name: (results file, rows to show (None: all), the command that reproduces it; None: a
 # record of earlier task versions, results/v0/, made by the code of the commit each row records)
 TABLES = {
-    "shell": (  # each arm's one-entry retest is in the JSON; MemoryVLA's shown
+    "shell": (  # every arm's one-entry retest is in the JSON; the learned arm's shown
         "benchmark_shell.json",
         [
             "reactive",
+            "memoryvla_dense16_length4",
+            "memoryvla_dense16_length4_one_entry",
+            "memoryvla_dense16",
             "memoryvla",
-            "memoryvla_one_entry",
-            "memoryvla_aux",
             "memoryvla_aux_all",
             "memoryvla_length4",
             "memoryvla_bptt",
-            "memoryvla_bptt_aux",
         ],
         "python recipes/benchmark.py table=shell",
     ),

@@ -160,8 +160,12 @@ presets:
           # the same with a bank of 4 (fewer keys to find the cue among)
           memoryvla_dense16: &dense16 {policy: memoryvla, decision_windows: true, noise_bias: all, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true}}}
           memoryvla_dense16_one_entry: {kind: counterfactual, of: memoryvla_dense16, overrides: {memory: {length: 1, consolidation: fifo}}}
-          memoryvla_dense16_length4: {policy: memoryvla, decision_windows: true, noise_bias: all, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true, length: 4}}}
+          memoryvla_dense16_length4: &dense16_length4 {policy: memoryvla, decision_windows: true, noise_bias: all, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true, length: 4}}}
           memoryvla_dense16_length4_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_seed1: {<<: *dense16_length4, seed: 1}
+          memoryvla_dense16_length4_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_seed2: {<<: *dense16_length4, seed: 2}
+          memoryvla_dense16_length4_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive: {policy: reactive}
           memoryvla_clip_aug: {policy: memoryvla, augment: {per: clip}}     # one draw per training row
           reactive_frame_aug: {policy: reactive, augment: {per: frame}}     # the paper's per-frame draws
