@@ -158,7 +158,7 @@ presets:
           # planned in the delay holds the reach), writes that keep their gradient, the auxiliary
           # head on every token, timesteps toward high noise, windows that hold the cue; and
           # the same with a bank of 4 (fewer keys to find the cue among)
-          memoryvla_dense16: &dense16 {policy: memoryvla, decision_windows: true, noise_bias: all, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true}}}
+          memoryvla_dense16: {policy: memoryvla, decision_windows: true, noise_bias: all, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true}}}
           memoryvla_dense16_one_entry: {kind: counterfactual, of: memoryvla_dense16, overrides: {memory: {length: 1, consolidation: fifo}}}
           memoryvla_dense16_length4: &dense16_length4 {policy: memoryvla, decision_windows: true, noise_bias: all, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true, length: 4}}}
           memoryvla_dense16_length4_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4, overrides: {memory: {length: 1, consolidation: fifo}}}
