@@ -5,6 +5,8 @@ multinomial logistic regression on some rows of features and scores it on the ot
 ``layout_labels`` gives what a memory task's layout hides: the cue shown at the start
 and the object to touch at the end (the quantities to read out); ``decision_tokens``
 the tokens a policy's action expert reads when the cue alone decides the move.
+``ridge_probe`` is the regression counterpart (a position read out, its error in metres);
+``episode_tokens`` the tokens of every frame of whole episodes, the imagination's included.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from torch import Tensor
 import envs
 from envs.base import TaskEnv
 from mvla_rl.data.sampling import episode_bounds
+from mvla_rl.keys import IMAGINATION_FRAMES_KEY
 from mvla_rl.policy import MemoryVLAPolicy
 from mvla_rl.training.imitation import BatchBuilder, policy_inputs
 
@@ -113,3 +116,87 @@ def decision_tokens(
             ):
                 out.setdefault(name, torch.zeros_like(x))[at] = x[at]
     return out, attention
+
+
+def ridge_probe(
+    x: Tensor,
+    y: Tensor,
+    n_train: int,
+    penalties: tuple[float, ...] = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0),
+    val_fraction: float = 0.2,
+) -> dict[str, float]:
+    """Held-out error of a linear read-out of a quantity ``y`` [N, Q] from ``x`` [N, ...]:
+    ridge regression (features flattened, standardised by the training rows' statistics)
+    fitted on the first ``n_train`` rows and scored on the rest, as the mean Euclidean
+    distance between read-out and truth. The penalty is chosen from ``penalties`` on the
+    last ``val_fraction`` of the training rows, then refitted on all of them. Rows are
+    taken in order, so a caller that sorts them by episode splits by episode. Solved in
+    the dual (an N x N system) when there are more features than rows."""
+    if not 0 < n_train < len(y):
+        raise ValueError(f"n_train must leave rows on both sides: {n_train} of {len(y)}")
+    n_fit = int(round((1.0 - val_fraction) * n_train))
+    if not 0 < n_fit < n_train:
+        raise ValueError(f"val_fraction={val_fraction} leaves no rows to fit or to choose the penalty on")
+    x, y = x.flatten(1).double(), y.double()
+
+    def fit(rows: int, penalty: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        mean, std = x[:rows].mean(0), x[:rows].std(0) + 1e-6
+        y_mean = y[:rows].mean(0)
+        a = (x[:rows] - mean) / std
+        eye = torch.eye(min(a.shape), dtype=a.dtype)
+        if a.shape[1] > a.shape[0]:  # dual: w = A^T (A A^T + l I)^-1 y
+            w = a.T @ torch.linalg.solve(a @ a.T + penalty * eye, y[:rows] - y_mean)
+        else:
+            w = torch.linalg.solve(a.T @ a + penalty * eye, a.T @ (y[:rows] - y_mean))
+        return mean, std, w, y_mean
+
+    def error(params: tuple[Tensor, Tensor, Tensor, Tensor], rows: slice) -> float:
+        mean, std, w, y_mean = params
+        pred = ((x[rows] - mean) / std) @ w + y_mean
+        return float((pred - y[rows]).norm(dim=-1).mean())
+
+    scores = {p: error(fit(n_fit, p), slice(n_fit, n_train)) for p in penalties}
+    best = min(scores, key=scores.get)
+    return {"error": error(fit(n_train, best), slice(n_train, None)), "penalty": best}
+
+
+def episode_tokens(
+    policy: MemoryVLAPolicy, build: BatchBuilder, starts: Tensor, ends: Tensor
+) -> dict[str, Tensor]:
+    """The tokens of every frame of the episodes whose first and last frames are ``starts``,
+    ``ends`` [E] (indices of ``build.table``), each replayed from its start as in training
+    (sequence mode, the bank carried, every frame imagined): the encoder's perceptual
+    tokens p [F, N, d_p], the memory-augmented p~, the imagination latents z_img
+    [F, K, N_q, d_p] and the integrated p_bar [F, N, d_p], F the episodes' frames in table
+    order (where the policy has each part: p always, p~ with the bank, the other two
+    with imagination)."""
+    policy.eval()
+    lengths = ends - starts + 1
+    span = int(lengths.max())
+    steps = torch.arange(span)
+    idx = torch.minimum(starts[:, None] + steps, ends[:, None])
+    is_init = (steps == 0).expand(len(starts), span).clone()
+    batch = build(idx, is_init)
+    e, t = idx.shape
+    out: dict[str, Tensor] = {}
+    with torch.no_grad():
+        p, c = policy.encode(policy_inputs(batch))
+        out["perceptual"] = p
+        if policy.memory is not None:
+            p, c, _ = policy.memory.sequence(
+                p.view(e, t, *p.shape[1:]),
+                c.view(e, t, -1),
+                is_init,
+                policy.memory.empty((e,)),
+                batch["step"],
+            )
+            p = p.flatten(0, 1)
+            out["perceptual_mem"] = p
+        if policy.imagination is not None:
+            _, texts = policy.inputs(policy_inputs(batch))
+            frames = batch.get(IMAGINATION_FRAMES_KEY).flatten(0, 1)
+            z = policy.imagination.imagine(frames, texts)
+            out["imagination"] = z
+            out["integrated"] = policy.imagination.integration(p, z)
+    keep = (steps < lengths[:, None]).flatten()
+    return {k: v[keep] for k, v in out.items()}

@@ -166,6 +166,13 @@ presets:
           memoryvla_dense16_length4_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
           memoryvla_dense16_length4_seed2: {<<: *dense16_length4, seed: 2}
           memoryvla_dense16_length4_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
+          # the same arm with twice the steps, from each seed: is the plateau a matter of steps?
+          memoryvla_dense16_length4_5000: &dense16_length4_5000 {<<: *dense16_length4, steps: 5000, eval_every: 1250}
+          memoryvla_dense16_length4_5000_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_5000, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_5000_seed1: {<<: *dense16_length4_5000, seed: 1}
+          memoryvla_dense16_length4_5000_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_5000_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_5000_seed2: {<<: *dense16_length4_5000, seed: 2}
+          memoryvla_dense16_length4_5000_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_5000_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive: {policy: reactive}
           memoryvla_clip_aug: {policy: memoryvla, augment: {per: clip}}     # one draw per training row
           reactive_frame_aug: {policy: reactive, augment: {per: frame}}     # the paper's per-frame draws
