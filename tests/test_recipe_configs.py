@@ -72,6 +72,35 @@ def test_the_gpu_preset_composes_and_builds_its_policy():
     assert cfg.batch == 8
 
 
+def test_the_paper_preset_is_the_papers_recipe_without_this_projects_departures():
+    cfg = to_train_config(_compose("preset=paper"))
+    assert (cfg.batch * cfg.window, cfg.lr, cfg.schedule, cfg.warmup) == (256, 2e-5, "constant", 0)
+    assert (cfg.weight_decay, cfg.grad_clip, cfg.ema, cfg.sampler) == (0.0, 1.0, 0.0, "group")
+    assert cfg.augment.enabled and cfg.augment.per == "frame"
+    assert (cfg.decision_windows, cfg.decision_weight, cfg.noise_bias, cfg.keyframe_weight) == (
+        False,
+        1.0,
+        "none",
+        0.0,
+    )
+    pcfg = policy_config(cfg.policy, cfg.overrides)
+    assert cfg.policy == "memoryvla" and pcfg.cognition.layout == "visual_first"
+    assert (pcfg.memory.length, pcfg.memory.consolidation, pcfg.memory.backprop_writes) == (
+        16,
+        "merge",
+        False,
+    )
+    assert (pcfg.memory.shared_qk, pcfg.memory.key_init, pcfg.memory.qk_norm) == (False, "random", False)
+    assert (pcfg.action.chunk, pcfg.action.cfg_scale, pcfg.action.aux_weight) == (16, 1.5, 0.0)
+    assert pcfg.execution.ensemble_chunks == 2
+    # where the defaults depart from it
+    default = to_train_config(_compose())
+    assert (
+        not default.augment.enabled
+        and policy_config(default.policy, default.overrides).execution.ensemble_chunks == 1
+    )
+
+
 def test_help_lists_every_field_with_its_doc():
     text = imitation_help()
     for cls, prefix in [(TrainConfig, ""), (PolicyConfig, "policy.")]:
