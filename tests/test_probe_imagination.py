@@ -54,14 +54,9 @@ def test_probe_reports_each_token_set_beside_the_references(tmp_path):
     assert report["field"] == "ball_pos" and report["horizons"] == [1, 4]
     assert (report["train_episodes"], report["held_out_episodes"]) == (2, 2)
     errors = report["error_m"]
-    assert set(errors) == {
-        "perceptual",
-        "perceptual_mem",
-        "imagination",
-        "integrated",
-        "position_now",
-        "state_now",
-    }
+    tokens = {"perceptual", "perceptual_mem", "imagination", "integrated"}
+    world_model = {"world_model_input", "world_model_features"}
+    assert set(errors) == tokens | world_model | {"position_now", "state_now"}
     assert all(len(v) == 2 and all(e >= 0 for e in v) for v in errors.values())
     # the ball rolls: standing still is worse 4 steps ahead than 1; position and velocity
     # now read out the position ahead far better than assuming it stands still

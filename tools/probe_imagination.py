@@ -7,13 +7,15 @@ object's position, ``ball_pos`` or ``obj_pos``), each replayed from its start as
 training, a ridge regression reads the object's position k steps ahead (k in
 ``horizons``; privileged state, used by the probe only) out of each token set of every
 frame: (a) the current perceptual tokens p, (b) the memory-augmented p~, (c) the
-imagination latents z_img, (d) the integrated p_bar. Fitted on the first
-``train_fraction`` of the episodes (its penalty chosen on the last fifth of them), scored on
-the rest; the error is the mean distance in metres. Two references beside them: the
-position now (an object that stands still) and a read-out from the privileged position
-and velocity now (what one frame's state gives at best). If (c) predicts the future no
-better than (a) and (b), the world model's features or the FPN and former do not deliver
-it. Writes ``out`` (JSON) and ``figure`` (PNG).
+imagination latents z_img, (d) the integrated p_bar; and, for MemoryVLA++, the world
+model's input (the last P+1 frames' latents) and its UNet features, which z_img is made
+of. Fitted on the first ``train_fraction`` of the episodes (its penalty chosen on the last
+fifth of them), scored on the rest; the error is the mean distance in metres. Two
+references beside them: the position now (an object that stands still) and a read-out
+from the privileged position and velocity now (what one frame's state gives at best).
+If (c) predicts the future no better than (a) and (b), imagination does not deliver it:
+the UNet features no better than their input, the world model; z_img worse than the
+features, the FPN and former. Writes ``out`` (JSON) and ``figure`` (PNG).
 """
 
 from __future__ import annotations

@@ -166,10 +166,13 @@ def episode_tokens(
     """The tokens of every frame of the episodes whose first and last frames are ``starts``,
     ``ends`` [E] (indices of ``build.table``), each replayed from its start as in training
     (sequence mode, the bank carried, every frame imagined): the encoder's perceptual
-    tokens p [F, N, d_p], the memory-augmented p~, the imagination latents z_img
-    [F, K, N_q, d_p] and the integrated p_bar [F, N, d_p], F the episodes' frames in table
-    order (where the policy has each part: p always, p~ with the bank, the other two
-    with imagination)."""
+    tokens p [F, N, d_p], the memory-augmented p~, the world model's input (the last P+1
+    frames' latents [F, (P+1) C, h, w]) and its UNet features (flattened, [F, D]), the
+    imagination latents z_img [F, K, N_q, d_p] and the integrated p_bar [F, N, d_p], F the
+    episodes' frames in table order (where the policy has each part: p always, p~ with the
+    bank, the rest with imagination). The features against the input: what the world
+    model adds to the frames it reads; z_img against the features: what the FPN and
+    former keep of it."""
     policy.eval()
     lengths = ends - starts + 1
     span = int(lengths.max())
@@ -195,7 +198,11 @@ def episode_tokens(
         if policy.imagination is not None:
             _, texts = policy.inputs(policy_inputs(batch))
             frames = batch.get(IMAGINATION_FRAMES_KEY).flatten(0, 1)
-            z = policy.imagination.imagine(frames, texts)
+            zc = policy.imagination.world_model.condition(frames)
+            features = policy.imagination.latent_features(zc, texts)
+            z = policy.imagination.imagine(None, texts, features)
+            out["world_model_input"] = zc
+            out["world_model_features"] = torch.cat([f.flatten(1) for f in features], 1)
             out["imagination"] = z
             out["integrated"] = policy.imagination.integration(p, z)
     keep = (steps < lengths[:, None]).flatten()
