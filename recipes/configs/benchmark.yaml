@@ -174,6 +174,9 @@ presets:
           memoryvla_dense16_length4_5000_seed2: {<<: *dense16_length4_5000, seed: 2}
           memoryvla_dense16_length4_5000_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_5000_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive: {policy: reactive}
+          # the reactive policy with the dense arm's settings that apply to it (chunk 16, the
+          # auxiliary head, timesteps toward high noise, windows that hold the cue)
+          reactive_dense16: {policy: reactive, decision_windows: true, noise_bias: all, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}}}
           memoryvla_clip_aug: {policy: memoryvla, augment: {per: clip}}     # one draw per training row
           reactive_frame_aug: {policy: reactive, augment: {per: frame}}     # the paper's per-frame draws
           memoryvla_frame_aug: {policy: memoryvla, augment: {per: frame}}
