@@ -24,8 +24,9 @@ $(VENV)/.installed: pyproject.toml
 demo: setup
 	$(BIN)/python recipes/demo.py
 
+# one test process per core (pytest-xdist), each on one thread (tests/conftest.py)
 test: setup
-	$(BIN)/python -m pytest -q --durations=25
+	$(BIN)/python -m pytest -q -n auto --durations=25
 
 lint: setup
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .
