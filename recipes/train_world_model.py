@@ -30,9 +30,12 @@ def main(cfg: DictConfig) -> None:
     metrics = adapt_world_model(to_config(cfg))
     if "rank" in metrics:
         return
-    for name in ("world_model_1_step", "world_model_full", "copy_current_frame", "true_future_latents"):
-        m = metrics[name]
-        print(f"{name:20s} PSNR {m['psnr']:6.2f}  SSIM {m['ssim']:.3f}  flow EPE {m['epe']:.3f} px")
+    names = ("world_model_1_step", "world_model_full", "copy_current_frame", "true_future_latents")
+    for task, values in [("all tasks", metrics), *metrics["per_task"].items()]:
+        print(task)
+        for name in names:
+            m = values[name]
+            print(f"  {name:20s} PSNR {m['psnr']:6.2f}  SSIM {m['ssim']:.3f}  flow EPE {m['epe']:.3f} px")
     print(
         f"{metrics['train_minutes']:.1f} min; wrote {cfg.out_dir}/metrics.json and "
         f"{cfg.out_dir}/imagined_futures.png (rows: true future, 1 step, full denoising)"

@@ -12,9 +12,11 @@ import torch
 import torch.multiprocessing as mp
 
 from mvla_rl.config import WorldModelConfig
-from mvla_rl.data import DemoConfig, collect_demos
+from mvla_rl.data import DemoConfig, DemoDataset, collect_demos
+from mvla_rl.data.sampling import history_indices
+from mvla_rl.imagination.metrics import future_clips
 from mvla_rl.imagination.world_model import LatentVideoWorldModel
-from mvla_rl.training.world_model import WorldModelTrainConfig, adapt_world_model
+from mvla_rl.training.world_model import WorldModelTrainConfig, adapt_world_model, evaluate_world_model
 from tests.recipe_runner import run_recipe
 from tests.test_distributed import _port
 
@@ -55,13 +57,35 @@ def test_recipe_reports_metrics_beside_the_copy_baseline(moving, tmp_path):
         assert name in stdout
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["steps"] == 3 and metrics["horizon"] == 2 and metrics["held_out_clips"] == 2
-    for name in ("world_model_1_step", "world_model_full", "copy_current_frame", "true_future_latents"):
+    names = ("world_model_1_step", "world_model_full", "copy_current_frame", "true_future_latents")
+    for name in names:
         m = metrics[name]
         assert 0 < m["mse"] and 0 < m["psnr"] < 100 and -1 <= m["ssim"] <= 1 and m["epe"] >= 0
+    assert metrics["per_task"] == {"InterceptMedium": {name: metrics[name] for name in names}}  # one task
     untrained = metrics["world_model_1_step"]["ssim"]  # 3 steps: not yet a model
     assert metrics["copy_current_frame"]["ssim"] > untrained
     assert (out / "imagined_futures.png").stat().st_size > 0
     assert torch.load(out / "checkpoint.pt", weights_only=False)["step"] == 3
+
+
+def test_metrics_per_task_are_the_clips_of_each_task(moving):
+    ds = DemoDataset(moving)
+    images = ds.frames["observation", "image"].contiguous()
+    wm = LatentVideoWorldModel(dataclasses.replace(WorldModelConfig(**MODEL), image_size=32))
+    history = history_indices(ds.frames["episode"], 2)
+    current, future = future_clips(ds.frames["episode"].numpy(), ds.frames["step"].numpy(), 2, 1)
+    assert len(current) >= 6
+    current, future = current[:6], future[:6]
+    tasks = ["A", "B", "A", "A", "B", "A"]  # two made-up tasks over the same clips
+    texts = ds.frames["language_instruction"].tolist()
+    metrics, _ = evaluate_world_model(wm, images, history, texts, current, future, 2, 0, tasks)
+    per = metrics["per_task"]
+    assert list(per) == ["A", "B"]
+    for name in ("world_model_1_step", "copy_current_frame"):
+        for key in ("mse", "ssim", "epe"):  # the clip means: 4 clips of A, 2 of B
+            whole = (4 * per["A"][name][key] + 2 * per["B"][name][key]) / 6
+            assert whole == pytest.approx(metrics[name][key], rel=1e-6)
+    assert per["A"]["copy_current_frame"]["mse"] != per["B"]["copy_current_frame"]["mse"]
 
 
 def test_resume_continues_exactly_and_refuses_other_settings(moving, tmp_path):

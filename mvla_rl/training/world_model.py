@@ -126,11 +126,13 @@ def evaluate_world_model(
     future: np.ndarray,
     full_steps: int,
     seed: int,
-) -> tuple[dict[str, dict[str, float]], np.ndarray]:
+    tasks: list[str] | None = None,
+) -> tuple[dict[str, Any], np.ndarray]:
     """Mean MSE, PSNR (of the mean MSE), SSIM and flow EPE over the clips ``current [M]``,
     ``future [M, K]`` for 1 and ``full_steps`` denoising steps, for copying the current
     frame, and for the true future's latents decoded as an imagined change (the limit the
-    autoencoder sets); and a figure (rows true / 1 step / full, for the first two clips)."""
+    autoencoder sets); with ``tasks`` (each clip's task), the same per task under
+    ``"per_task"``; and a figure (rows true / 1 step / full, for the first two clips)."""
     names = ("world_model_1_step", "world_model_full", "copy_current_frame", "true_future_latents")
     buckets: dict[str, dict[str, list[float]]] = {name: {"mse": [], "ssim": [], "epe": []} for name in names}
     gen = torch.Generator().manual_seed(seed)
@@ -149,11 +151,19 @@ def evaluate_world_model(
             buckets[name]["epe"].append(flow_epe(cur, true, pred))
         if len(rows) < 2:
             rows.append(np.concatenate([np.concatenate(list(x), 1) for x in (true, one, many)], 0))
-    summary = {}
-    for name, b in buckets.items():
-        m = {k: float(np.mean(v)) for k, v in b.items()}
-        m["psnr"] = psnr_of_mse(m["mse"])  # PSNR of the mean MSE: clips with a static future stay finite
-        summary[name] = m
+
+    def summarise(keep: np.ndarray) -> dict[str, dict[str, float]]:
+        out = {}
+        for name, b in buckets.items():
+            m = {k: float(np.mean(np.asarray(v)[keep])) for k, v in b.items()}
+            m["psnr"] = psnr_of_mse(m["mse"])  # PSNR of the mean MSE: clips with a static future stay finite
+            out[name] = m
+        return out
+
+    summary: dict[str, Any] = summarise(np.ones(len(current), dtype=bool))
+    if tasks is not None:
+        labels = np.asarray(tasks)
+        summary["per_task"] = {t: summarise(labels == t) for t in dict.fromkeys(tasks)}
     return summary, np.concatenate(rows, 0)
 
 
@@ -230,8 +240,9 @@ def adapt_world_model(cfg: WorldModelTrainConfig) -> dict[str, Any]:
     distributed.cleanup()
     if rank > 0:
         return {"rank": rank, "steps": cfg.steps}
+    task_of = [ds.tasks[int(i)] for i in ds.frames["task_id"][torch.as_tensor(eval_cur)].tolist()]
     metrics, figure = evaluate_world_model(
-        wm, images, history, texts, eval_cur, eval_fut, cfg.eval_steps_full, cfg.seed
+        wm, images, history, texts, eval_cur, eval_fut, cfg.eval_steps_full, cfg.seed, task_of
     )
     results = {
         "dataset": cfg.dataset,
