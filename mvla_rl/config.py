@@ -169,7 +169,9 @@ class WorldModelConfig:
     text_width: int = 64  # the instruction embedding's width (the UNet's cross-attention)
     max_prompt_bytes: int = 96  # instruction bytes read
     train_steps: int = 100  # diffusion steps of the training schedule
-    past_frames: int = 1  # frames before the current one in the conditioning (motion; 0: the current alone)
+    # frames before the current one in the conditioning: two give velocity and its change
+    # (0: the current frame alone, which shows where a thing is, not where it goes)
+    past_frames: int = 2
     change_threshold: float = 0.2  # decoded change (0-1 colour) from which a pixel is the decoded future
     pretrained: str | None = None  # a local SVD directory (unet/, vae/): its weights and sizes
 

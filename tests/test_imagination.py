@@ -60,7 +60,8 @@ def _pp_policy(refresh: int):
     from tests.policy_utils import tiny_policy
 
     small = {
-        "world_model": {
+        "world_model": {  # one past frame: the encode and refresh counts below are for P = 1
+            "past_frames": 1,
             "horizon": 2,
             "vae_channels": (8, 16, 16),
             "unet_channels": (32, 32),

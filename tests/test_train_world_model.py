@@ -72,7 +72,7 @@ def test_metrics_per_task_are_the_clips_of_each_task(moving):
     ds = DemoDataset(moving)
     images = ds.frames["observation", "image"].contiguous()
     wm = LatentVideoWorldModel(dataclasses.replace(WorldModelConfig(**MODEL), image_size=32))
-    history = history_indices(ds.frames["episode"], 2)
+    history = history_indices(ds.frames["episode"], wm.cfg.past_frames + 1)
     current, future = future_clips(ds.frames["episode"].numpy(), ds.frames["step"].numpy(), 2, 1)
     assert len(current) >= 6
     current, future = current[:6], future[:6]

@@ -32,6 +32,9 @@ def _model() -> LatentVideoWorldModel:
     return LatentVideoWorldModel(WorldModelConfig(horizon=3, image_size=32, vae_channels=(8, 16, 16)))
 
 
+P1 = WorldModelConfig().past_frames + 1  # the frames the default world model reads, the current last
+
+
 def _frames(b: int, k: int | None = None, seed: int = 0) -> torch.Tensor:
     shape = (b, 3, 32, 32) if k is None else (b, k, 3, 32, 32)
     return torch.randint(0, 256, shape, dtype=torch.uint8, generator=torch.Generator().manual_seed(seed))
@@ -40,7 +43,7 @@ def _frames(b: int, k: int | None = None, seed: int = 0) -> torch.Tensor:
 def test_losses_train_and_imagination_has_the_right_shape():
     wm = _model()
     pipe = WorldModelPipeline(wm)
-    current, future = _frames(2, 2), _frames(2, 3, seed=1)  # [previous, current], then 3 future frames
+    current, future = _frames(2, P1), _frames(2, 3, seed=1)  # [past..., current], then 3 future frames
     opt = torch.optim.Adam(wm.parameters(), lr=3e-3)
     first = None
     for _ in range(15):
@@ -57,7 +60,7 @@ def test_losses_train_and_imagination_has_the_right_shape():
 def test_imagination_composites_the_current_frame_with_the_decoded_future():
     wm = _model().eval()
     pipe = WorldModelPipeline(wm)
-    frames = _frames(2, 2)
+    frames = _frames(2, P1)
     with torch.no_grad():
         torch.nn.init.zeros_(wm.unet.conv_out.weight)
         torch.nn.init.zeros_(wm.unet.conv_out.bias)
@@ -79,7 +82,7 @@ def test_imagination_composites_the_current_frame_with_the_decoded_future():
 def test_the_autoencoder_limit_is_the_true_future_decoded_as_a_change():
     wm = _model().eval()
     pipe = WorldModelPipeline(wm)
-    frames, future = _frames(2, 2), _frames(2, 3, seed=1)
+    frames, future = _frames(2, P1), _frames(2, 3, seed=1)
     current = frames[:, -1].float() / 255
     with torch.no_grad():
         still = pipe.reconstruct_future(frames, frames[:, -1:].expand(-1, 3, -1, -1, -1))
@@ -99,15 +102,15 @@ def test_the_autoencoder_limit_is_the_true_future_decoded_as_a_change():
 def test_features_are_multiscale_and_fixed_by_the_noise_seed():
     wm = _model().eval()
     pipe = WorldModelPipeline(wm)
-    current = _frames(2, 2)
+    current = _frames(2, P1)
     moved = current.clone()
-    moved[:, 0] = _frames(2, seed=9)  # the same current frame after another previous one
+    moved[:, 0] = _frames(2, seed=9)  # the same current frame after another earlier one
     with torch.no_grad():
         a = pipe.features(current, ["a", "b"], steps=1, generator=torch.Generator().manual_seed(5))
         b = pipe.features(current, ["a", "b"], steps=1, generator=torch.Generator().manual_seed(5))
         c = pipe.features(current, ["a", "b"], steps=3, generator=torch.Generator().manual_seed(5))
         m = pipe.features(moved, ["a", "b"], steps=1, generator=torch.Generator().manual_seed(5))
-        with pytest.raises(ValueError, match=r"last 2 frames as \[B, 2, 3, 32, 32\]"):
+        with pytest.raises(ValueError, match=rf"last {P1} frames as \[B, {P1}, 3, 32, 32\]"):
             pipe.features(current[:, 1], ["a", "b"])
     assert [f.shape[2] for f in a] == wm.feature_channels
     assert wm.latent_size == 8 and [f.shape[-1] for f in a] == [4, 8, 8]  # mid block, then up blocks

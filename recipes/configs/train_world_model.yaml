@@ -8,7 +8,7 @@ defaults:
 dataset: data/demo
 model:                  # mvla_rl.config.WorldModelConfig (a policy's imagination.world_model); image_size: the dataset's
   horizon: 4            # K imagined frames
-  past_frames: 1        # frames before the current one it reads (0: the current frame alone)
+  past_frames: 2        # frames before the current one it reads (0: the current frame alone)
   change_threshold: 0.2 # decoded change at which an imagined pixel is the decoded future's
   latent_channels: 4    # the sizes must match the policy's imagination.world_model to load into MemoryVLA++
   vae_channels: [16, 32, 32, 32]
