@@ -47,10 +47,10 @@ presets:
     tables:
       main:
         tasks: [ShellGameTouch, RememberColor3]
-        # issue 5's 2-hour budget: training validates at the test's execution, so the best/ it
-        # keeps (of its four validations, the last one final/'s) is tested without validating
-        # best/ and final/ again. The byte LM keeps the paper's prompt template: without it a step
-        # is 1.12-1.24x cheaper, but the shell game's memory was learned less (table shell, README)
+        # a 2-hour budget: training validates at the test's execution, so the best/ it keeps
+        # (of its four validations, the last one final/'s) is tested without validating best/
+        # and final/ again. The byte LM keeps the paper's prompt template (the bare prompt is
+        # cheaper; docs/findings.md and table shell say what it cost the memory)
         train: &main_train {overrides: {execution: {ensemble_chunks: 1}}}
         checkpoints: [best]
         methods:
