@@ -28,6 +28,7 @@ TABLES = {
         "benchmark_shell.json",
         [
             "reactive",
+            "reactive_dense16",
             "memoryvla_dense16_length4",
             "memoryvla_dense16_length4_one_entry",
             "memoryvla_dense16_length4_seed1",
