@@ -95,9 +95,10 @@ def probe(cfg: DictConfig) -> dict:
     tokens, index = tokens_by_episode(policy, table, chosen, cfg.episodes_at_once)
     _, ends = episode_bounds(table.episode)
     train_episode = torch.isin(table.episode[index], episodes[:n_train_episodes])
-    references = {"position_now": position}
-    if vel_field is not None:
-        references["state_now"] = torch.cat([position, layout.get(privileged, vel_field).float()], -1)
+    state = (
+        None if vel_field is None else torch.cat([position, layout.get(privileged, vel_field).float()], -1)
+    )
+    references = ["position_now"] + ([] if state is None else ["state_now"])
     error: dict[str, list[float]] = {k: [] for k in [*tokens, *references]}
     counts = []
     for k in cfg.horizons:
@@ -112,10 +113,8 @@ def probe(cfg: DictConfig) -> dict:
         for name, x in tokens.items():
             error[name].append(ridge_probe(x[order], target, n_train)["error"])
         error["position_now"].append(float((position[index[order]] - target)[n_train:].norm(dim=-1).mean()))
-        if "state_now" in references:
-            error["state_now"].append(
-                ridge_probe(references["state_now"][index[order]], target, n_train)["error"]
-            )
+        if state is not None:
+            error["state_now"].append(ridge_probe(state[index[order]], target, n_train)["error"])
         print(f"k={k}: " + ", ".join(f"{n} {error[n][-1] * 100:.2f} cm" for n in error))
     report = {
         "checkpoint": cfg.checkpoint,

@@ -19,7 +19,7 @@ import envs
 from envs.base import TaskEnv
 from mvla_rl.data.sampling import episode_bounds
 from mvla_rl.keys import IMAGINATION_FRAMES_KEY
-from mvla_rl.policy import MemoryVLAPolicy
+from mvla_rl.policy import MemoryVLAPolicy, instructions_of
 from mvla_rl.training.imitation import BatchBuilder, policy_inputs
 
 
@@ -182,8 +182,9 @@ def episode_tokens(
     batch = build(idx, is_init)
     e, t = idx.shape
     out: dict[str, Tensor] = {}
+    inputs = policy_inputs(batch)
     with torch.no_grad():
-        p, c = policy.encode(policy_inputs(batch))
+        p, c = policy.encode(inputs)
         out["perceptual"] = p
         if policy.memory is not None:
             p, c, _ = policy.memory.sequence(
@@ -196,7 +197,7 @@ def episode_tokens(
             p = p.flatten(0, 1)
             out["perceptual_mem"] = p
         if policy.imagination is not None:
-            _, texts = policy.inputs(policy_inputs(batch))
+            texts = instructions_of(inputs, e * t)
             frames = batch.get(IMAGINATION_FRAMES_KEY).flatten(0, 1)
             zc = policy.imagination.world_model.condition(frames)
             features = policy.imagination.latent_features(zc, texts)
