@@ -16,8 +16,10 @@ Sections, every ratio from one process with the variants timed in alternating ro
    seconds, achieved GFLOP/s;
 3. a policy call at 64 px, batch 1 and 8 (a full memory bank; MemoryVLA++ refreshing its
    imagination every call), with the compiled denoiser and world-model UNet (the
-   defaults) and with the eager ones; FLOPs and milliseconds, and the memory's and the
-   imagination's ratios of each (MemoryVLA over reactive, MemoryVLA++ over MemoryVLA);
+   defaults) and with the eager ones, and MemoryVLA++ with its world model run beside the
+   encoder and memory (``execution.overlap_imagination``); FLOPs and milliseconds, and the
+   memory's and the imagination's ratios of each (MemoryVLA over reactive, MemoryVLA++
+   over MemoryVLA);
 4. the same FLOP ratios at a paper-scale configuration (a 4096-wide 32-layer LM,
    1024/1152-wide 24-layer towers on 224 px (256 perceptual tokens), a DiT-B expert,
    SVD's UNet widths), counted on the ``meta`` device: no memory, no time.
@@ -317,16 +319,21 @@ def main(cfg: DictConfig) -> None:
     latency: dict[str, dict[str, float]] = {}
     call_flops: dict[str, dict[str, float]] = {}
     compiled, eager = (inference_policies(cfg.image_size, d) for d in ("torchscript", "eager"))
+    # MemoryVLA++ with its world model run beside the encoder and memory (a second thread)
+    overlapped = {"memoryvla_pp": copy.deepcopy(compiled["memoryvla_pp"])}
+    overlapped["memoryvla_pp"].config.execution.overlap_imagination = True
     with torch.no_grad():
         for batch in cfg.batches:
             eager_fns = call_cases(eager, batch)  # counted eager: the compiled graphs run the same arithmetic
             call_flops[f"batch{batch}"] = {name: gflop(fn) * 1e3 for name, fn in eager_fns.items()}
             fns = call_cases(compiled, batch) | {f"{name}_eager": fn for name, fn in eager_fns.items()}
+            fns |= {f"{name}_overlap": fn for name, fn in call_cases(overlapped, batch).items()}
             ms = {k: v * 1e3 for k, v in alternating(fns, cfg.repeats, cfg.calls).items()}
             latency[f"batch{batch}"] = ms
             print(
                 f"batch {batch} call: "
-                + " | ".join(f"{m} {ms[m]:.1f} ms (eager {ms[m + '_eager']:.1f})" for m in METHODS),
+                + " | ".join(f"{m} {ms[m]:.1f} ms (eager {ms[m + '_eager']:.1f})" for m in METHODS)
+                + f" | memoryvla_pp beside {ms['memoryvla_pp_overlap']:.1f} ms",
                 flush=True,
             )
     results["latency_ms"] = latency
@@ -339,6 +346,7 @@ def main(cfg: DictConfig) -> None:
     results["time_ratio"] = {
         "memory": b1["memoryvla"] / b1["reactive"],
         "imagination": b1["memoryvla_pp"] / b1["memoryvla"],
+        "imagination_overlap": b1["memoryvla_pp_overlap"] / b1["memoryvla"],
     }
     # the meta count checked against the CPU one at the default config, then at paper scale
     check = meta_gflop(
