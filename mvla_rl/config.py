@@ -303,9 +303,6 @@ class ExecutionConfig:
     # imagination head): eager, or graphs compiled per input shape (mvla_rl.compiled),
     # torchscript (a second to trace) or inductor (tens of seconds); training is always eager
     compiled: Literal["eager", "torchscript", "inductor"] = "torchscript"
-    # a rollout call runs MemoryVLA++'s world model in a second thread beside the encoder
-    # and memory, which it does not read (mvla_rl.overlap); inference only, same outputs
-    overlap_imagination: bool = False
 
     def __post_init__(self) -> None:
         check_types(self, "execution.")

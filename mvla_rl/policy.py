@@ -48,7 +48,6 @@ from mvla_rl.keys import (
     MEMORY_KEY,
 )
 from mvla_rl.memory import PerceptualCognitiveMemory
-from mvla_rl.overlap import beside
 
 CONFIG_FILE, WEIGHTS_FILE, STATS_FILE = "config.json", "model.safetensors", "action_stats.json"
 TOKENIZER_FILE = "tokenizer.json"  # the built-in LM's BPE tokeniser (tokenizers' JSON)
@@ -258,12 +257,6 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         flat = int(torch.Size(batch).numel())
         device = is_init.device
         images, texts = self.inputs(tensordict)
-        imagined = None  # a rollout's imagination reads neither p nor the memory: started first
-        if self.imagination is not None and not sequence and write:
-            state = self._state(tensordict, "imagination", lambda: self.imagination.empty(batch, device))
-            args = (self._newest(images[0]), texts, state.reshape(flat), is_init)
-            overlap = self.config.execution.overlap_imagination and not self.training
-            imagined = beside(self.imagination.advance, *args, enabled=overlap)
         p, c = self._encode(images, texts)
         final: dict[str, TensorDictBase] = {}
         if self.memory is not None:
@@ -280,13 +273,15 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         if self.imagination is not None:
             if sequence:  # every frame imagines (refresh 1) in training
                 p = self.imagination.integration(p, self._imagine_frames(tensordict, images, texts))
-            elif imagined is not None:
-                latents, new_imagination, _ = imagined()
-                p = self.imagination.integrate(p, latents)
-                tensordict.set(("next", "imagination"), new_imagination.reshape(batch))
-            else:  # the stored latents the action was computed with
+            else:
                 state = self._state(tensordict, "imagination", lambda: self.imagination.empty(batch, device))
-                p = self.imagination.integration(p, state.reshape(flat)["latents"])
+                if write:
+                    p, new_imagination, _ = self.imagination.step(
+                        p, self._newest(images[0]), texts, state.reshape(flat), is_init
+                    )
+                    tensordict.set(("next", "imagination"), new_imagination.reshape(batch))
+                else:  # the stored latents the action was computed with
+                    p = self.imagination.integration(p, state.reshape(flat)["latents"])
         if self.lstm is not None:
             if sequence:  # BPTT within the window
                 b, t = batch

@@ -16,10 +16,10 @@ Sections, every ratio from one process with the variants timed in alternating ro
    seconds, achieved GFLOP/s;
 3. a policy call at 64 px, batch 1 and 8 (a full memory bank; MemoryVLA++ refreshing its
    imagination every call), with the compiled denoiser and world-model UNet (the
-   defaults) and with the eager ones, and MemoryVLA++ with its world model run beside the
-   encoder and memory (``execution.overlap_imagination``); FLOPs and milliseconds, and the
-   memory's and the imagination's ratios of each (MemoryVLA over reactive, MemoryVLA++
-   over MemoryVLA);
+   defaults) and with the eager ones, at each of ``call_threads`` torch threads (at batch 1
+   one thread can beat two: a call is many small kernels, each too small to split); FLOPs
+   and milliseconds, and the memory's and the imagination's ratios of each (MemoryVLA over
+   reactive, MemoryVLA++ over MemoryVLA) at the thread count that serves the batch fastest;
 4. the same FLOP ratios at a paper-scale configuration (a 4096-wide 32-layer LM,
    1024/1152-wide 24-layer towers on 224 px (256 perceptual tokens), a DiT-B expert,
    SVD's UNet widths), counted on the ``meta`` device: no memory, no time.
@@ -318,25 +318,31 @@ def main(cfg: DictConfig) -> None:
 
     latency: dict[str, dict[str, float]] = {}
     call_flops: dict[str, dict[str, float]] = {}
+    by_threads: dict[str, dict[str, dict[str, float]]] = {}
+    call_threads: dict[str, int] = {}
     compiled, eager = (inference_policies(cfg.image_size, d) for d in ("torchscript", "eager"))
-    # MemoryVLA++ with its world model run beside the encoder and memory (a second thread)
-    overlapped = {"memoryvla_pp": copy.deepcopy(compiled["memoryvla_pp"])}
-    overlapped["memoryvla_pp"].config.execution.overlap_imagination = True
     with torch.no_grad():
         for batch in cfg.batches:
             eager_fns = call_cases(eager, batch)  # counted eager: the compiled graphs run the same arithmetic
             call_flops[f"batch{batch}"] = {name: gflop(fn) * 1e3 for name, fn in eager_fns.items()}
             fns = call_cases(compiled, batch) | {f"{name}_eager": fn for name, fn in eager_fns.items()}
-            fns |= {f"{name}_overlap": fn for name, fn in call_cases(overlapped, batch).items()}
-            ms = {k: v * 1e3 for k, v in alternating(fns, cfg.repeats, cfg.calls).items()}
-            latency[f"batch{batch}"] = ms
-            print(
-                f"batch {batch} call: "
-                + " | ".join(f"{m} {ms[m]:.1f} ms (eager {ms[m + '_eager']:.1f})" for m in METHODS)
-                + f" | memoryvla_pp beside {ms['memoryvla_pp_overlap']:.1f} ms",
-                flush=True,
-            )
+            for threads in cfg.call_threads:  # every variant timed side by side at each count
+                torch.set_num_threads(threads)
+                ms = {k: v * 1e3 for k, v in alternating(fns, cfg.repeats, cfg.calls).items()}
+                by_threads.setdefault(str(threads), {})[f"batch{batch}"] = ms
+                print(
+                    f"batch {batch} call, {threads} threads: "
+                    + " | ".join(f"{m} {ms[m]:.1f} ms (eager {ms[m + '_eager']:.1f})" for m in METHODS),
+                    flush=True,
+                )
+            # the record: each batch size at the thread count that serves it fastest
+            best = min(by_threads, key=lambda t: by_threads[t][f"batch{batch}"]["memoryvla"])
+            latency[f"batch{batch}"] = by_threads[best][f"batch{batch}"]
+            call_threads[f"batch{batch}"] = int(best)
+    torch.set_num_threads(cfg.threads)
     results["latency_ms"] = latency
+    results["latency_threads"] = call_threads
+    results["latency_ms_by_threads"] = by_threads
     results["call_mflop"] = call_flops
     b1, f1 = latency["batch1"], call_flops["batch1"]
     results["flops_ratio"] = {
@@ -346,7 +352,6 @@ def main(cfg: DictConfig) -> None:
     results["time_ratio"] = {
         "memory": b1["memoryvla"] / b1["reactive"],
         "imagination": b1["memoryvla_pp"] / b1["memoryvla"],
-        "imagination_overlap": b1["memoryvla_pp_overlap"] / b1["memoryvla"],
     }
     # the meta count checked against the CPU one at the default config, then at paper scale
     check = meta_gflop(

@@ -215,36 +215,6 @@ def test_a_rollout_with_the_traced_imagination_equals_the_eager_one():
     assert im.head._graphs and im.integrate._graphs and im.world_model.unet_features._graphs
 
 
-def test_the_world_model_run_beside_the_encoder_gives_the_same_rollout():
-    import threading
-
-    from tests.policy_utils import obs
-
-    alone = _pp_policy(refresh=1)
-    beside = copy.deepcopy(alone)
-    beside.config.execution.overlap_imagination = True
-    threads = []
-    advance = beside.imagination.advance
-    beside.imagination.advance = lambda *a: threads.append(threading.current_thread().name) or advance(*a)
-    frames = torch.randint(
-        0, 256, (3, 2, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(3)
-    )
-    resets = [[True, True], [False, False], [False, True]]
-    with torch.no_grad():
-        a, _, _ = _roll(alone, frames, resets)
-        b, _, _ = _roll(beside, frames, resets)
-    assert len(threads) == 3 and all(name.startswith("mvla-beside") for name in threads)
-    for x, y in zip(a, b, strict=True):
-        assert torch.equal(x["latents"], y["latents"]) and torch.equal(x["past"], y["past"])
-    td = obs(frames[0], ["push", "pull"], [True, True])
-    td.update(alone.initial_state((2,)))
-    with torch.no_grad():
-        assert torch.equal(alone(td.clone())["action"], beside(td.clone())["action"])
-    threads.clear()
-    beside(td.clone())  # with gradients (RL's log-probabilities) it runs in the caller's thread
-    assert threads == [threading.current_thread().name]
-
-
 def test_the_world_model_config_is_embedded_and_old_checkpoints_flat_keys_load():
     from mvla_rl.config import PolicyConfig, WorldModelConfig
 

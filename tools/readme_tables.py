@@ -119,6 +119,7 @@ def speed_table() -> str:
     step = d["train_step"]
     paper, once = step["memoryvla_visual_first"], step["memoryvla_repeat1"]
     fr, tr, pr = d["flops_ratio"], d["time_ratio"], d["paper_scale_flops_ratio"]
+    threads = ", ".join(f"{n} at batch {b.removeprefix('batch')}" for b, n in d["latency_threads"].items())
     lines += [
         "",
         f"Training: 8 windows x 8 frames at 32 px; MemoryVLA with the paper's visual-first LM "
@@ -128,7 +129,9 @@ def speed_table() -> str:
         f"Batch 1: memory {tr['memory']:.2f}x the reactive call's time ({fr['memory']:.2f}x its FLOPs), "
         f"imagination {tr['imagination']:.2f}x MemoryVLA's ({fr['imagination']:.2f}x); at paper scale "
         f"(a 7B-sized LM, 256 perceptual tokens) the FLOPs are {pr['memory']:.3f}x and "
-        f"{pr['imagination']:.2f}x. {d['threads']} threads, matmul {d['matmul_gflops']:.0f} GFLOP/s; "
+        f"{pr['imagination']:.2f}x. Training on {d['threads']} threads, calls on the faster of "
+        f"{' or '.join(map(str, d['config']['call_threads']))} ({threads}), matmul "
+        f"{d['matmul_gflops']:.0f} GFLOP/s; "
         f"`{command}` (results/{file}).",
     ]
     return "\n".join(lines)

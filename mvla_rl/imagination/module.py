@@ -121,15 +121,6 @@ class LatentImagination(nn.Module):
     ) -> tuple[Tensor, TensorDict, Tensor]:
         """Flat batch, the current frames uint8 [B, 3, H, W]: (p_bar [B, N, d], new state
         [B], refreshed [B] bool)."""
-        latents, new, refresh = self.advance(image, instructions, state, is_init)
-        return self.integrate(p, latents), new, refresh
-
-    def advance(
-        self, image: Tensor, instructions: list[str], state: TensorDictBase, is_init: Tensor
-    ) -> tuple[Tensor, TensorDict, Tensor]:
-        """``step`` without the integration: (z_img [B, K, N_q, d] this call reads, new state
-        [B], refreshed [B] bool). It reads neither the perceptual tokens nor the memory, so
-        a rollout can run it beside them (``execution.overlap_imagination``)."""
         n, pf = self.cfg.refresh, self.cfg.world_model.past_frames
         age = state["age"].squeeze(-1)
         fresh_state = is_init | ~state["valid"].squeeze(-1)
@@ -156,7 +147,7 @@ class LatentImagination(nn.Module):
             feats = self.latent_features(frames[rows].flatten(1, 2), [instructions[i] for i in rows.tolist()])
             latents = latents.index_copy(0, rows, self.head(*feats).to(latents.dtype))
         new["latents"] = latents.detach()
-        return latents, TensorDict(new, batch_size=state.batch_size), refresh
+        return self.integrate(p, latents), TensorDict(new, batch_size=state.batch_size), refresh
 
     def _encode(self, image: Tensor, rows: Tensor) -> Tensor:
         """The latents [B, C, h, w] of the frames uint8 [B, 3, H, W] where ``rows`` [B] bool

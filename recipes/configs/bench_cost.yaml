@@ -4,7 +4,8 @@ defaults:
   - override hydra/job_logging: disabled
   - override hydra/hydra_logging: disabled
 
-threads: 2
+threads: 2               # the training step's (and the default elsewhere)
+call_threads: [1, 2]     # policy calls are timed at each; the record keeps the faster per batch size
 repeats: 5               # alternating rounds; the median round is reported
 calls: 10                # policy calls per round and variant
 image_size: 64           # policy calls: the default config's

@@ -173,21 +173,17 @@ presets:
           memoryvla_dense16_length4_5000_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_5000_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
           memoryvla_dense16_length4_5000_seed2: {<<: *dense16_length4_5000, seed: 2}
           memoryvla_dense16_length4_5000_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_5000_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
-          # retrieval made learnable from the start, screened from the seeds the arm failed on:
-          # keys projected first with the queries' weights (a token starts by attending to the
-          # stored tokens most like it), and QK-norm (the attention's sharpness one parameter)
-          memoryvla_dense16_length4_key_query_seed1: &dense16_length4_key_query {<<: *dense16_length4, seed: 1, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true, length: 4, key_init: query}}}
-          memoryvla_dense16_length4_key_query_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_key_query_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
-          memoryvla_dense16_length4_key_query_seed2: {<<: *dense16_length4_key_query, seed: 2}
-          memoryvla_dense16_length4_key_query_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_key_query_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
-          memoryvla_dense16_length4_key_query: {<<: *dense16_length4_key_query, seed: 0}
-          memoryvla_dense16_length4_key_query_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_key_query, overrides: {memory: {length: 1, consolidation: fifo}}}
-          memoryvla_dense16_length4_qk_norm_seed1: &dense16_length4_qk_norm {<<: *dense16_length4, seed: 1, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true, length: 4, qk_norm: true}}}
-          memoryvla_dense16_length4_qk_norm_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_qk_norm_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
-          memoryvla_dense16_length4_qk_norm_seed2: {<<: *dense16_length4_qk_norm, seed: 2}
-          memoryvla_dense16_length4_qk_norm_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_qk_norm_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
-          memoryvla_dense16_length4_qk_norm: {<<: *dense16_length4_qk_norm, seed: 0}
-          memoryvla_dense16_length4_qk_norm_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_qk_norm, overrides: {memory: {length: 1, consolidation: fifo}}}
+          # screened from a seed the arm failed on (their probes; stopped where they showed no
+          # emergence): retrieval learnable from the start (keys first projected with the queries'
+          # weights; QK-norm; the gate opened toward the memory) and decision frames weighted 4x
+          memoryvla_dense16_length4_key_query_seed1: {<<: *dense16_length4, seed: 1, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true, length: 4, key_init: query}}}
+          memoryvla_dense16_length4_qk_norm_seed1: {<<: *dense16_length4, seed: 1, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true, length: 4, qk_norm: true}}}
+          memoryvla_dense16_length4_gate2_seed1: {<<: *dense16_length4, seed: 1, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true, length: 4, gate_bias: 2.0}}}
+          memoryvla_dense16_length4_decision4_seed1: {<<: *dense16_length4, seed: 1, decision_weight: 4.0}
+          memoryvla_dense16_length4_gate2_decision4_seed1: &gate2_decision4 {<<: *dense16_length4, seed: 1, decision_weight: 4.0, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true, length: 4, gate_bias: 2.0}}}
+          memoryvla_dense16_length4_gate2_decision4_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_gate2_decision4_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_gate2_decision4_seed2: {<<: *gate2_decision4, seed: 2}
+          memoryvla_dense16_length4_gate2_decision4_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_gate2_decision4_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive: {policy: reactive}
           # the reactive policy with the dense arm's settings that apply to it (chunk 16, the
           # auxiliary head, timesteps toward high noise, windows that hold the cue)
