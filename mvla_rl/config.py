@@ -136,6 +136,10 @@ class MemoryConfig:
     # the fusion gate's initial bias: sigmoid(gate_bias) is the retrieved tokens' initial share
     # (0: half, the paper's; > 0 toward the memory, < 0 toward the current frame)
     gate_bias: float = 0.0
+    # the perceptual retrieval's queries and keys also carry each token's place in its frame
+    # (a learned embedding; the paper's keys carry the timestep alone), so that with
+    # key_init=query a current token starts by attending to the stored tokens at its place
+    token_position: bool = False
 
     def __post_init__(self) -> None:
         check_types(self, "memory.")

@@ -246,6 +246,37 @@ def test_qk_norm_bounds_the_scores_by_the_learnable_temperature():
     assert float(sharp.amax(-1).mean()) > float(weights.amax(-1).mean())
 
 
+def test_token_positions_make_a_query_initialised_retrieval_look_up_the_token_at_its_place():
+    """Frames whose tokens all look alike (the shell game's cups): content cannot tell the
+    stored tokens apart, their places can."""
+    n, width = 16, 64
+    g = torch.Generator().manual_seed(0)
+    stored = torch.nn.functional.layer_norm(torch.randn(64, 4, 1, width, generator=g), (width,))
+    entries = stored.expand(-1, -1, n, -1) + 0.05 * torch.randn(64, 4, n, width, generator=g)
+    x = entries[:, -1] + 0.05 * torch.randn(64, n, width, generator=g)
+    same_place = {}
+    for positions in (0, n):
+        torch.manual_seed(1)
+        stream = MemoryStream(
+            width,
+            layers=1,
+            heads=4,
+            fusion="gate",
+            timestep_encoding=False,
+            key_init="query",
+            token_positions=positions,
+        ).eval()
+        values, keys = stream._keys_values(entries, torch.zeros(64, 4))
+        _, weights = stream.layers[0](x, keys, values, None, True, stream.position)
+        per_place = weights.view(64, n, 4, n).sum(2)  # [B, query place, stored place]
+        same_place[positions] = float(per_place.diagonal(dim1=1, dim2=2).mean())
+    assert same_place[n] > 0.25 and same_place[0] < 0.15, same_place  # chance: 1 / 16
+    assert MemoryStream(width, 1, 4, "gate", False).position is None  # off: the paper's keys
+    mem = PerceptualCognitiveMemory(MemoryConfig(token_position=True), n, width, 32)
+    assert mem.stream["perceptual"].position.shape == (n, width)
+    assert mem.stream["cognitive"].position is None  # one token: no places to tell apart
+
+
 @pytest.mark.parametrize(("bias", "share"), [(0.0, 0.5), (2.0, 0.8808), (-2.0, 0.1192)])
 def test_the_gate_bias_sets_the_retrieved_tokens_initial_share(bias, share):
     torch.manual_seed(0)

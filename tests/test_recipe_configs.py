@@ -90,7 +90,13 @@ def test_the_paper_preset_is_the_papers_recipe_without_this_projects_departures(
         "merge",
         False,
     )
-    assert (pcfg.memory.shared_qk, pcfg.memory.key_init, pcfg.memory.qk_norm) == (False, "random", False)
+    memory = pcfg.memory
+    assert (memory.shared_qk, memory.key_init, memory.qk_norm, memory.token_position) == (
+        False,
+        "random",
+        False,
+        False,
+    )
     assert (pcfg.action.chunk, pcfg.action.cfg_scale, pcfg.action.aux_weight) == (16, 1.5, 0.0)
     assert pcfg.execution.ensemble_chunks == 2
     # where the defaults depart from it

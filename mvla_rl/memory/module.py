@@ -60,6 +60,7 @@ class PerceptualCognitiveMemory(TensorDictModuleBase):
                     cfg.qk_norm,
                     cfg.gate_bias,
                     compiled,
+                    n_tokens if cfg.token_position and s == "perceptual" else 0,
                 )
                 for s in self.streams
             }

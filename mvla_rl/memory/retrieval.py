@@ -90,13 +90,20 @@ class RetrievalLayer(nn.Module):
         self.norm2 = nn.LayerNorm(width)
 
     def forward(
-        self, q: Tensor, k: Tensor, v: Tensor, ignore: Tensor | None, need_weights: bool = False
+        self,
+        q: Tensor,
+        k: Tensor,
+        v: Tensor,
+        ignore: Tensor | None,
+        need_weights: bool = False,
+        position: Tensor | None = None,
     ) -> tuple[Tensor, Tensor | None]:
-        """``ignore [B, Nk]`` (True: padding) as ``key_padding_mask``. Returns the updated
-        queries and, if asked, the head-averaged attention [B, Nq, Nk]."""
+        """``ignore [B, Nk]`` (True: padding) as ``key_padding_mask``; ``position`` [Nq, D]
+        added to the queries where they are projected (not to the residual stream). Returns
+        the updated queries and, if asked, the head-averaged attention [B, Nq, Nk]."""
         b, n, d = q.shape
         w, bias = self.attn.in_proj_weight, self.attn.in_proj_bias
-        qh = project_heads(q, w[:d], bias[:d], self.heads)
+        qh = project_heads(q if position is None else q + position, w[:d], bias[:d], self.heads)
         rows = slice(0, d) if self.shared_qk else slice(d, 2 * d)
         kh = project_heads(k, w[rows], bias[rows], self.heads)
         vh = project_heads(v, w[2 * d :], bias[2 * d :], self.heads)
@@ -149,11 +156,18 @@ class MemoryStream(nn.Module):
         qk_norm: bool = False,
         gate_bias: float = 0.0,
         compiled: Backend = "eager",
+        token_positions: int = 0,
     ):
-        """``compiled``: how inference runs a full bank's retrieval (``mvla_rl.compiled``)."""
+        """``compiled``: how inference runs a full bank's retrieval (``mvla_rl.compiled``);
+        ``token_positions``: N > 0 adds a learned embedding of a token's place in its frame
+        (0..N-1) to the queries and the keys, so a current token can look up the stored token
+        at its own place (0: none, the paper's). It starts as independent unit-variance draws,
+        as large as the layer-normed tokens and nearly orthogonal between places, so that
+        with query-initialised keys the same place starts out preferred."""
         super().__init__()
         if fusion not in ("gate", "add"):
             raise ValueError(f"unknown fusion {fusion!r}: use 'gate' or 'add'")
+        self.position = nn.Parameter(torch.randn(token_positions, width)) if token_positions else None
         self.layers = nn.ModuleList(
             RetrievalLayer(width, heads, shared_qk, key_init, qk_norm) for _ in range(layers)
         )
@@ -185,7 +199,8 @@ class MemoryStream(nn.Module):
             ignore[:, 0] &= ~empty  # an empty bank attends to one slot; replaced below
         h, weights = x, None
         for i, layer in enumerate(self.layers):
-            h, weights = layer(h, keys, values, ignore, need_weights and i == len(self.layers) - 1)
+            last = need_weights and i == len(self.layers) - 1
+            h, weights = layer(h, keys, values, ignore, last, self.position)
         if weights is not None:
             weights = weights.mean(1).view(b, cap, n).sum(-1) * (~empty)[:, None]
             weights = F.pad(weights, (0, capacity - cap))
@@ -198,7 +213,10 @@ class MemoryStream(nn.Module):
     def _keys_values(self, entries: Tensor, times: Tensor) -> tuple[Tensor, Tensor]:
         """The bank's values [B, L N, D] and keys (with the timestep encoding) [B, L N, D]."""
         values = entries.flatten(1, 2)
-        return values, values if self.te is None else (entries + self.te(times)[:, :, None]).flatten(1, 2)
+        keys = entries if self.te is None else entries + self.te(times)[:, :, None]
+        if self.position is not None:  # [N, D]: the same place in every entry
+            keys = keys + self.position
+        return values, values if keys is entries else keys.flatten(1, 2)
 
     def _fuse(self, x: Tensor, retrieved: Tensor) -> Tensor:
         if self.fusion == "add":
@@ -211,7 +229,7 @@ class MemoryStream(nn.Module):
         values, keys = self._keys_values(entries, times)
         h = x
         for layer in self.layers:
-            h, _ = layer(h, keys, values, None)
+            h, _ = layer(h, keys, values, None, False, self.position)
         return self._fuse(x, h)
 
 

@@ -180,10 +180,14 @@ presets:
           memoryvla_dense16_length4_qk_norm_seed1: {<<: *dense16_length4, seed: 1, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true, length: 4, qk_norm: true}}}
           memoryvla_dense16_length4_gate2_seed1: {<<: *dense16_length4, seed: 1, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true, length: 4, gate_bias: 2.0}}}
           memoryvla_dense16_length4_decision4_seed1: {<<: *dense16_length4, seed: 1, decision_weight: 4.0}
-          memoryvla_dense16_length4_gate2_decision4_seed1: &gate2_decision4 {<<: *dense16_length4, seed: 1, decision_weight: 4.0, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true, length: 4, gate_bias: 2.0}}}
-          memoryvla_dense16_length4_gate2_decision4_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_gate2_decision4_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
-          memoryvla_dense16_length4_gate2_decision4_seed2: {<<: *gate2_decision4, seed: 2}
-          memoryvla_dense16_length4_gate2_decision4_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_gate2_decision4_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
+          # retrieval by place: the tokens' places on the queries and keys, the keys first projected
+          # with the queries' weights (a current token starts by looking up the stored tokens at its place)
+          memoryvla_dense16_length4_place_seed1: &dense16_length4_place {<<: *dense16_length4, seed: 1, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true, length: 4, key_init: query, token_position: true}}}
+          memoryvla_dense16_length4_place_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_place_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_place_seed2: {<<: *dense16_length4_place, seed: 2}
+          memoryvla_dense16_length4_place_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_place_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_place: {<<: *dense16_length4_place, seed: 0}
+          memoryvla_dense16_length4_place_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_place, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive: {policy: reactive}
           # the reactive policy with the dense arm's settings that apply to it (chunk 16, the
           # auxiliary head, timesteps toward high noise, windows that hold the cue)
