@@ -35,6 +35,8 @@ TABLES = {
             "memoryvla_dense16_length4_seed2",
             "memoryvla_dense16_length4_5000_seed1",
             "memoryvla_dense16_length4_5000_seed2",
+            "memoryvla_dense16_length4_gate2_seed1",
+            "memoryvla_dense16_length4_decision4_seed1",
             "memoryvla_dense16",
             "memoryvla",
         ],
