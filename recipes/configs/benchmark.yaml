@@ -166,6 +166,8 @@ presets:
           memoryvla_dense16_length4_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
           memoryvla_dense16_length4_seed2: {<<: *dense16_length4, seed: 2}
           memoryvla_dense16_length4_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_seed3: {<<: *dense16_length4, seed: 3}
+          memoryvla_dense16_length4_seed3_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_seed3, overrides: {memory: {length: 1, consolidation: fifo}}}
           # the same arm with twice the steps, from each seed: is the plateau a matter of steps?
           memoryvla_dense16_length4_5000: &dense16_length4_5000 {<<: *dense16_length4, steps: 5000, eval_every: 1250}
           memoryvla_dense16_length4_5000_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_5000, overrides: {memory: {length: 1, consolidation: fifo}}}
@@ -180,6 +182,9 @@ presets:
           memoryvla_dense16_length4_qk_norm_seed1: {<<: *dense16_length4, seed: 1, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true, length: 4, qk_norm: true}}}
           memoryvla_dense16_length4_gate2_seed1: {<<: *dense16_length4, seed: 1, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true, length: 4, gate_bias: 2.0}}}
           memoryvla_dense16_length4_decision4_seed1: {<<: *dense16_length4, seed: 1, decision_weight: 4.0}
+          # the bank holds the encoder's tokens, not the fused ones (memory.write=raw)
+          memoryvla_dense16_length4_write_raw_seed1: {<<: *dense16_length4, seed: 1, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true, length: 4, write: raw}}}
+          memoryvla_dense16_length4_write_raw_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_write_raw_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
           # retrieval by place: the tokens' places on the queries and keys, the keys first projected
           # with the queries' weights (a current token starts by looking up the stored tokens at its place)
           memoryvla_dense16_length4_place_seed1: &dense16_length4_place {<<: *dense16_length4, seed: 1, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all}, memory: {backprop_writes: true, length: 4, key_init: query, token_position: true}}}
