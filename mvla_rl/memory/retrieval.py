@@ -212,11 +212,10 @@ class MemoryStream(nn.Module):
 
     def _keys_values(self, entries: Tensor, times: Tensor) -> tuple[Tensor, Tensor]:
         """The bank's values [B, L N, D] and keys (with the timestep encoding) [B, L N, D]."""
-        values = entries.flatten(1, 2)
         keys = entries if self.te is None else entries + self.te(times)[:, :, None]
         if self.position is not None:  # [N, D]: the same place in every entry
             keys = keys + self.position
-        return values, values if keys is entries else keys.flatten(1, 2)
+        return entries.flatten(1, 2), keys.flatten(1, 2)
 
     def _fuse(self, x: Tensor, retrieved: Tensor) -> Tensor:
         if self.fusion == "add":
