@@ -277,12 +277,18 @@ class ActionConfig:
     # what the auxiliary head reads of the perceptual tokens: their mean, or all of them
     # flattened (each token's place kept: where in the frame the retrieved cue was)
     aux_tokens: Literal["mean", "all"] = "mean"
+    # a foresight loss (a departure from the paper, 0: none): a second head of the same shape
+    # regresses, from each frame before a decision (``decision_frames``: the first move after
+    # an opening hold, found from the demo actions alone), the clean chunk at that decision.
+    # In a memory task the frames of the cue and of the delay then carry a target that the
+    # cue decides, so the cue must be written legibly and carried forward; used in training only
+    foresight_weight: float = 0.0
 
     def __post_init__(self) -> None:
         check_types(self, "action.")
         names = ("action_dim", "chunk", "width", "depth", "heads", "train_steps", "inference_steps", "repeat")
         _at_least(self, "action", 1, *names)
-        _at_least(self, "action", 0, "aux_weight")
+        _at_least(self, "action", 0, "aux_weight", "foresight_weight")
         if self.inference_steps > self.train_steps:
             raise ValueError(
                 f"action.inference_steps={self.inference_steps} must be <= train_steps={self.train_steps}"

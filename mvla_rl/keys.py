@@ -7,6 +7,10 @@ from __future__ import annotations
 MEMORY_KEY = "memory"  # the memory bank, recurrent state: read at the root, written to ("next", "memory")
 FEATURES = "vla_features"  # the policy's intermediate tokens (outputs, for probes and figures)
 CHUNK_KEY = ("vla_action", "chunk")  # the action chunk a call planned [*B, T, A]
+# training targets of the foresight loss: the chunk at the frame's next decision [B, T, chunk, A]
+# and its padding [B, T, chunk] (all True for frames with no decision ahead)
+FORESIGHT_KEY = ("vla_action", "foresight")
+FORESIGHT_PAD_KEY = ("vla_action", "foresight_is_pad")
 ATTENTION_KEY = (FEATURES, "memory_attention")  # {stream: [*B, L], stream_time, stream_valid}
 IMAGINATION_FEATURES_KEY = "imagination_features"  # cached world-model features of a dataset frame
 IMAGINATION_FRAMES_KEY = "imagination_frames"  # a frame's last P+1 frames, what the world model reads

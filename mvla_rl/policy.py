@@ -43,6 +43,8 @@ from mvla_rl.imagination.module import LatentImagination
 from mvla_rl.keys import (
     ATTENTION_KEY,
     CHUNK_KEY,
+    FORESIGHT_KEY,
+    FORESIGHT_PAD_KEY,
     IMAGINATION_FEATURES_KEY,
     IMAGINATION_FRAMES_KEY,
     MEMORY_KEY,
@@ -144,13 +146,17 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         self.state_normalizer = ActionNormalizer(pc.dim) if pc.enabled else None
         self.expert = DiffusionActionExpert(config.action, cw, pw, config.execution.compiled)
         ac = config.action
-        # training only: [perceptual tokens (their mean, or all); cognitive token] -> the clean chunk
+        # training only: [perceptual tokens (their mean, or all); cognitive token] -> a clean
+        # chunk, the frame's own (aux) or its next decision's (foresight)
         reads = (pw if ac.aux_tokens == "mean" else n_tokens * pw) + cw
-        self.aux_head = (
-            nn.Sequential(nn.Linear(reads, cw), nn.GELU(), nn.Linear(cw, ac.chunk * ac.action_dim))
-            if ac.aux_weight > 0
-            else None
-        )
+
+        def readout_head(weight: float) -> nn.Module | None:
+            if weight == 0:
+                return None
+            return nn.Sequential(nn.Linear(reads, cw), nn.GELU(), nn.Linear(cw, ac.chunk * ac.action_dim))
+
+        self.aux_head = readout_head(ac.aux_weight)
+        self.foresight_head = readout_head(ac.foresight_weight)
         self.normalizer = ActionNormalizer(config.action.action_dim)
         self.executor = ChunkExecutor(config.execution, config.action.chunk, config.action.action_dim)
         self.image_keys = [("observation", cam) for cam in config.vision.cameras]
@@ -457,7 +463,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         self, batch: TensorDictBase, state: TensorDictBase | None = None
     ) -> tuple[Tensor, TensorDict | None]:
         """Diffusion BC loss on a [B, T] batch in time order (memory in sequence mode), plus
-        ``action.aux_weight`` times the auxiliary head's (``aux_loss``) where it has one.
+        ``action.aux_weight`` times the auxiliary head's and ``action.foresight_weight`` times
+        the foresight head's read-out loss (``readout_loss``) where it has them.
 
         Reads images, instructions, ``is_init``, ``("vla_action", "chunk")`` [B, T, chunk, A]
         (raw actions) and optionally ``action_is_pad`` [B, T, chunk], ``step`` [B, T] (the
@@ -487,24 +494,43 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         weight = weight.flatten(0, 1) if weight is not None else None
         carry = TensorDict(final, batch_size=[b]) if final else None
         loss = self.expert.loss(p, c, target, pad, noise, tau, weight)
+        ac = self.config.action
         if self.aux_head is not None:
-            loss = loss + self.config.action.aux_weight * self.aux_loss(p, c, target, pad, weight)
+            loss = loss + ac.aux_weight * self.readout_loss(self.aux_head, p, c, target, pad, weight)
+        if self.foresight_head is not None:
+            ahead = batch.get(FORESIGHT_KEY, None)
+            if ahead is None:
+                raise ValueError(
+                    f"action.foresight_weight={ac.foresight_weight} needs the batch's {FORESIGHT_KEY} "
+                    f"and {FORESIGHT_PAD_KEY} (mvla_rl.training.imitation.BatchBuilder writes them)"
+                )
+            ahead_pad = batch.get(FORESIGHT_PAD_KEY).flatten(0, 1)
+            ahead = self.normalizer.normalize(ahead).flatten(0, 1)
+            loss = loss + ac.foresight_weight * self.readout_loss(self.foresight_head, p, c, ahead, ahead_pad)
         return loss, carry
 
-    def aux_chunk(self, p: Tensor, c: Tensor) -> Tensor:
-        """The auxiliary head's normalised chunk [B*, chunk, A] from the tokens the DiT reads:
-        p [B*, N, d_p] (their mean, or all flattened: ``action.aux_tokens``), c [B*, d_c]."""
+    def aux_chunk(self, p: Tensor, c: Tensor, head: nn.Module | None = None) -> Tensor:
+        """A read-out head's normalised chunk [B*, chunk, A] (the auxiliary head's unless
+        ``head``) from the tokens the DiT reads: p [B*, N, d_p] (their mean, or all
+        flattened: ``action.aux_tokens``), c [B*, d_c]."""
         ac = self.config.action
         seen = p.mean(1) if ac.aux_tokens == "mean" else p.flatten(1)
-        return self.aux_head(torch.cat([seen, c], -1)).view(len(c), ac.chunk, ac.action_dim)
+        head = self.aux_head if head is None else head
+        return head(torch.cat([seen, c], -1)).view(len(c), ac.chunk, ac.action_dim)
 
-    def aux_loss(
-        self, p: Tensor, c: Tensor, target: Tensor, pad: Tensor | None, weight: Tensor | None
+    def readout_loss(
+        self,
+        head: nn.Module,
+        p: Tensor,
+        c: Tensor,
+        target: Tensor,
+        pad: Tensor | None,
+        weight: Tensor | None = None,
     ) -> Tensor:
-        """The auxiliary head's masked MSE: ``aux_chunk(p, c)`` regresses the normalised clean
-        chunk ``target`` [B*, chunk, A]; ``pad`` [B*, chunk] and ``weight`` [B*] as in the
-        diffusion loss."""
-        pred = self.aux_chunk(p, c)
+        """A read-out head's masked MSE: ``aux_chunk(p, c, head)`` regresses the normalised
+        clean chunk ``target`` [B*, chunk, A]; ``pad`` [B*, chunk] and ``weight`` [B*] as in
+        the diffusion loss (0 where every step is padded)."""
+        pred = self.aux_chunk(p, c, head)
         err = (pred - target).pow(2).mean(-1)
         keep = torch.ones_like(err) if pad is None else (~pad).to(err.dtype)
         if weight is not None:

@@ -238,6 +238,27 @@ def test_decision_weights_and_high_noise_timesteps_reach_the_batch(demos):
         BatchBuilder(table, config, None, noise_bias="low")
 
 
+def test_foresight_targets_are_the_next_decisions_chunk_and_padded_after_it(demos):
+    table = FrameTable([demos])
+    idx = torch.arange(table.episode.shape[0])[None]
+    is_init = torch.zeros_like(idx, dtype=torch.bool)
+    plain = BatchBuilder(table, policy_config("memoryvla", TINY), None)(idx, is_init)
+    assert ("vla_action", "foresight") not in plain.keys(True)
+    config = policy_config("memoryvla", {**TINY, "action": {**TINY["action"], "foresight_weight": 1.0}})
+    batch = BatchBuilder(table, config, None)(idx, is_init)
+    decision = torch.nonzero(decision_frames(table.action, table.episode)).squeeze(-1)
+    assert len(decision) > 1
+    ahead, pad = batch["vla_action", "foresight"][0], batch["vla_action", "foresight_is_pad"][0]
+    chunk = batch["vla_action", "chunk"][0]
+    for d in decision.tolist():
+        start = int(torch.nonzero(table.episode == table.episode[d])[0])
+        assert start < d
+        for frame in (start, d - 1):  # frames before the decision: its chunk, its padding
+            torch.testing.assert_close(ahead[frame], chunk[d])
+            assert torch.equal(pad[frame], batch["action_is_pad"][0, d])
+        assert pad[d].all() and pad[d + 1].all()  # at and after the decision: no target
+
+
 def test_decision_switches_are_checked_and_train(demos, tmp_path):
     with pytest.raises(ValueError, match="decision_windows=true samples groups: use sampler=group"):
         _cfg(demos, tmp_path, decision_windows=True, sampler="stream")

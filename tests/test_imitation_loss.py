@@ -88,3 +88,37 @@ def test_the_auxiliary_head_is_not_used_at_inference_and_round_trips(tmp_path):
     loaded = type(policy).from_pretrained(tmp_path / "p")
     assert loaded.aux_head is not None and loaded.config.action.aux_weight == 1.0
     torch.testing.assert_close(loaded.aux_head[0].weight, policy.aux_head[0].weight)
+
+
+def test_the_foresight_head_regresses_the_next_decisions_chunk_from_the_frames_before_it():
+    action = {"cfg_dropout": 0.0, "foresight_weight": 0.5}
+    policy = tiny_policy(True, action=action).train()
+    policy.normalizer.low.fill_(-1.0)
+    policy.normalizer.high.fill_(1.0)
+    batch = _batch()
+    b, t = batch.batch_size
+    with pytest.raises(ValueError, match="foresight_weight=0.5 needs the batch's"):
+        policy.loss(batch)
+    ahead = torch.rand(b, t, *batch["vla_action", "chunk"].shape[2:]) * 2 - 1
+    pad = torch.ones(b, t, ahead.shape[2], dtype=torch.bool)
+    pad[:, 0] = False  # only the first frame of each window has a decision ahead
+    batch["vla_action", "foresight"], batch["vla_action", "foresight_is_pad"] = ahead, pad
+    with_foresight = policy.loss(batch)[0]
+    head, policy.foresight_head = policy.foresight_head, None
+    diffusion = policy.loss(batch)[0]
+    policy.foresight_head = head
+    term = with_foresight - diffusion
+    # the term is the head's MSE on the first frames alone
+    with torch.no_grad():
+        p, c, _ = policy._temporal(batch, batch["is_init"].reshape(b, t), start=None, sequence=True)
+        pred = policy.aux_chunk(p, c, head).view(b, t, *ahead.shape[2:])
+        expected = 0.5 * (pred[:, 0] - ahead[:, 0]).pow(2).mean()
+    torch.testing.assert_close(term, expected)
+    batch["vla_action", "foresight"][:, 1:] += 10.0  # targets under the padding do not count
+    torch.testing.assert_close(policy.loss(batch)[0], with_foresight)
+    policy.zero_grad()
+    term.backward()  # reaches the memory (what is written and carried), not the DiT
+    grads = {n: p.grad for n, p in policy.named_parameters()}
+    assert all(g is None or float(g.abs().sum()) == 0 for n, g in grads.items() if n.startswith("expert."))
+    memory = [g for n, g in grads.items() if n.startswith("memory.") and g is not None]
+    assert memory and sum(float(g.abs().sum()) for g in memory) > 0

@@ -97,7 +97,8 @@ def test_the_paper_preset_is_the_papers_recipe_without_this_projects_departures(
         False,
         False,
     )
-    assert (pcfg.action.chunk, pcfg.action.cfg_scale, pcfg.action.aux_weight) == (16, 1.5, 0.0)
+    action = pcfg.action
+    assert (action.chunk, action.cfg_scale, action.aux_weight, action.foresight_weight) == (16, 1.5, 0.0, 0.0)
     assert pcfg.execution.ensemble_chunks == 2
     # where the defaults depart from it
     default = to_train_config(_compose())

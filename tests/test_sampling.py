@@ -11,6 +11,7 @@ from mvla_rl.data.sampling import (
     decision_frames,
     history_indices,
     keyframe_weights,
+    next_decisions,
 )
 
 # three episodes of lengths 3, 5, 2 (frames 0-2, 3-7, 8-9)
@@ -49,6 +50,12 @@ def test_decision_frames_are_the_first_move_after_an_opening_hold():
     action[7, 6] = 1.0  # ... and later only its gripper changes: not a move
     action[9, 2] = -1.0  # episode 2 holds one frame, then moves
     assert torch.nonzero(decision_frames(action, EPISODE)).squeeze(-1).tolist() == [2, 9]
+
+
+def test_next_decisions_point_the_frames_before_a_decision_at_it():
+    decision = torch.zeros(10, dtype=torch.bool)
+    decision[[2, 9]] = True  # episode 0's frame 2, episode 2's frame 9; episode 1 has none
+    assert next_decisions(decision, EPISODE).tolist() == [2, 2, -1, -1, -1, -1, -1, -1, 9, -1]
 
 
 def test_group_sampler_draws_sorted_frames_of_one_episode():

@@ -70,6 +70,18 @@ def decision_frames(action: Tensor, episode: Tensor, dims: int = 3) -> Tensor:
     return first & (torch.arange(episode.shape[0]) > starts)
 
 
+def next_decisions(decision: Tensor, episode: Tensor) -> Tensor:
+    """For each frame [N], the index of its episode's first decision frame (``decision``
+    [N], as ``decision_frames`` marks them) where that lies after the frame, else -1."""
+    n = decision.shape[0]
+    index = torch.arange(n)
+    _, ep = torch.unique_consecutive(torch.as_tensor(episode), return_inverse=True)
+    first = torch.full((int(ep.max()) + 1,), n, dtype=torch.long)
+    first.scatter_reduce_(0, ep[decision], index[decision], reduce="amin")
+    at = first[ep]
+    return torch.where((at < n) & (index < at), at, torch.full_like(at, -1))
+
+
 def history_indices(episode: Tensor, frames: int) -> Tensor:
     """For each frame, its last ``frames`` frames oldest first [N, frames], repeating the
     episode's first frame before it starts (as ``CatFrames`` pads at reset)."""

@@ -39,9 +39,16 @@ from mvla_rl.data.sampling import (
     decision_frames,
     history_indices,
     keyframe_weights,
+    next_decisions,
 )
 from mvla_rl.evaluation.selection import validation_success
-from mvla_rl.keys import CHUNK_KEY, IMAGINATION_FEATURES_KEY, IMAGINATION_FRAMES_KEY
+from mvla_rl.keys import (
+    CHUNK_KEY,
+    FORESIGHT_KEY,
+    FORESIGHT_PAD_KEY,
+    IMAGINATION_FEATURES_KEY,
+    IMAGINATION_FRAMES_KEY,
+)
 from mvla_rl.policy import MemoryVLAPolicy
 from mvla_rl.schema import check_types
 from mvla_rl.training import distributed
@@ -249,6 +256,8 @@ class BatchBuilder:
         self.noise_bias = noise_bias
         self.repeat, self.train_steps = config.action.repeat, config.action.train_steps
         self.chunk, self.pad = chunk_indices(table.episode, config.action.chunk)
+        # per frame: its episode's decision frame if that is still ahead, else -1
+        self.ahead = next_decisions(self.decision, table.episode) if config.action.foresight_weight else None
         k = config.vision.history
         self.history = history_indices(table.episode, k) if k > 1 else None
         im = config.imagination
@@ -278,6 +287,11 @@ class BatchBuilder:
         )
         if self.weight is not None:
             td.set("loss_weight", self.weight[idx])
+        if self.ahead is not None:
+            ahead = self.ahead[idx]
+            at = ahead.clamp(min=0)
+            td.set(FORESIGHT_KEY, t_.action[self.chunk[at]])
+            td.set(FORESIGHT_PAD_KEY, self.pad[at] | (ahead < 0)[..., None])
         if self.noise_bias != "none":
             td.set(("vla_action", "tau"), self.timesteps(idx))
         if t_.features is not None:

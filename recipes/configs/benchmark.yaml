@@ -193,6 +193,14 @@ presets:
           memoryvla_dense16_length4_place_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_place_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
           memoryvla_dense16_length4_place: {<<: *dense16_length4_place, seed: 0}
           memoryvla_dense16_length4_place_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_place, overrides: {memory: {length: 1, consolidation: fifo}}}
+          # foresight: every frame before the decision also regresses the decision's chunk
+          # (action.foresight_weight), so the cue frames and the delay carry a target the cue decides
+          memoryvla_dense16_length4_foresight: &dense16_length4_foresight {<<: *dense16_length4, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all, foresight_weight: 1.0}, memory: {backprop_writes: true, length: 4}}}
+          memoryvla_dense16_length4_foresight_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_foresight_seed1: {<<: *dense16_length4_foresight, seed: 1}
+          memoryvla_dense16_length4_foresight_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_foresight_seed2: {<<: *dense16_length4_foresight, seed: 2}
+          memoryvla_dense16_length4_foresight_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive: {policy: reactive}
           # the reactive policy with the dense arm's settings that apply to it (chunk 16, the
           # auxiliary head, timesteps toward high noise, windows that hold the cue)
