@@ -283,6 +283,10 @@ class ActionConfig:
     # In a memory task the frames of the cue and of the delay then carry a target that the
     # cue decides, so the cue must be written legibly and carried forward; used in training only
     foresight_weight: float = 0.0
+    # the read-out heads (aux, foresight) standardise what they read per feature (BatchNorm):
+    # the tokens vary little across episodes beside their common part (a ball a few pixels
+    # wide), and unstandardised a head learns that part slowly from a few windows a step
+    readout_norm: bool = False
 
     def __post_init__(self) -> None:
         check_types(self, "action.")

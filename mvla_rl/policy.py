@@ -153,7 +153,10 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         def readout_head(weight: float) -> nn.Module | None:
             if weight == 0:
                 return None
-            return nn.Sequential(nn.Linear(reads, cw), nn.GELU(), nn.Linear(cw, ac.chunk * ac.action_dim))
+            norm = [nn.BatchNorm1d(reads)] if ac.readout_norm else []
+            return nn.Sequential(
+                *norm, nn.Linear(reads, cw), nn.GELU(), nn.Linear(cw, ac.chunk * ac.action_dim)
+            )
 
         self.aux_head = readout_head(ac.aux_weight)
         self.foresight_head = readout_head(ac.foresight_weight)

@@ -122,3 +122,15 @@ def test_the_foresight_head_regresses_the_next_decisions_chunk_from_the_frames_b
     assert all(g is None or float(g.abs().sum()) == 0 for n, g in grads.items() if n.startswith("expert."))
     memory = [g for n, g in grads.items() if n.startswith("memory.") and g is not None]
     assert memory and sum(float(g.abs().sum()) for g in memory) > 0
+
+
+def test_readout_norm_makes_the_heads_blind_to_what_every_frame_shares():
+    normed = tiny_policy(True, action={"aux_weight": 1.0, "readout_norm": True}).train()
+    plain = tiny_policy(True, action={"aux_weight": 1.0}).train()
+    torch.manual_seed(0)
+    p, c = torch.randn(8, 16, 16), torch.randn(8, 32)
+    shifted = (p + 5.0, c - 3.0)  # a common part added to every frame, as the static scene
+    torch.testing.assert_close(normed.aux_chunk(*shifted), normed.aux_chunk(p, c), atol=1e-4, rtol=1e-4)
+    assert not torch.allclose(plain.aux_chunk(*shifted), plain.aux_chunk(p, c), atol=1e-2)
+    scaled = normed.aux_chunk(p * 0.1, c * 0.1)  # and a small variation is read as a large one
+    torch.testing.assert_close(scaled, normed.aux_chunk(p, c), atol=1e-2, rtol=1e-2)

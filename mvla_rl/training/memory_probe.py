@@ -16,7 +16,11 @@ step mode, the policy's state carried as in a rollout, and reports at the decisi
 - for a policy with the auxiliary head (``action.aux_weight``), ``aux_decision_error``:
   the error of the head's first action, read from the tokens the DiT is given at the
   decision. It says whether the retrieval brings the cue into those tokens, apart from
-  whether the DiT reads it.
+  whether the DiT reads it;
+- for a policy with the foresight head (``action.foresight_weight``),
+  ``foresight_error_first`` and ``foresight_error_last``: the error of that head's first
+  action against the decision's, read at the episode's first frame (is the cue written
+  legibly?) and at the frame before the decision (is it carried over the delay?).
 
 ``emerged(rows, fraction)``: the first probe step whose decision error is below
 ``fraction`` times the guessing error, the criterion "memory emerged at step S".
@@ -100,6 +104,8 @@ class MemoryProbe:
         state = policy.initial_state((n,)).to(device)
         pred, aux = torch.empty(n, 3), torch.empty(n, 3)
         has_aux = policy.aux_head is not None
+        has_foresight = policy.foresight_head is not None
+        ahead_first, ahead_last = torch.empty(n, 3), torch.empty(n, 3)
         streams = list(policy.memory.streams) if has_memory else []
         first = {s: torch.zeros(n) for s in streams}
         entropy = {s: torch.zeros(n) for s in streams}
@@ -112,6 +118,12 @@ class MemoryProbe:
             at = (self.starts + t == self.decision).cpu()
             if has_aux and at.any():  # the tokens the call below conditions the DiT on
                 aux[at] = self._aux_action(policy, td[at.to(device)]).cpu()
+            last = (self.starts + t + 1 == self.decision).cpu()
+            if has_foresight and (t == 0 or last.any()):
+                ahead = self._aux_action(policy, td, policy.foresight_head).cpu()
+                if t == 0:
+                    ahead_first = ahead
+                ahead_last[last] = ahead[last]
             out = policy(td)
             state = out["next"].select(*state.keys())
             if not at.any():
@@ -135,6 +147,9 @@ class MemoryProbe:
         }
         if has_aux:
             out["aux_decision_error"] = float((aux - self.true)[:, self.lateral].abs().mean())
+        if has_foresight:
+            for name, ahead in (("first", ahead_first), ("last", ahead_last)):
+                out[f"foresight_error_{name}"] = float((ahead - self.true)[:, self.lateral].abs().mean())
         for s in streams:
             out[f"attention_first/{s}"] = float(first[s].mean())
             out[f"attention_entropy/{s}"] = float(entropy[s].mean())
@@ -143,11 +158,12 @@ class MemoryProbe:
         return out
 
     @staticmethod
-    def _aux_action(policy: MemoryVLAPolicy, td) -> Tensor:
-        """The auxiliary head's first action (position dims, raw units) [n, 3] from the
-        tokens of ``td`` and its stored state, as the policy call computes them."""
+    def _aux_action(policy: MemoryVLAPolicy, td, head=None) -> Tensor:
+        """A read-out head's (the auxiliary one unless ``head``) first action (position
+        dims, raw units) [n, 3] from the tokens of ``td`` and its stored state, as the
+        policy call computes them."""
         p, c = policy.temporal_tokens(td)
-        return policy.normalizer.unnormalize(policy.aux_chunk(p, c))[:, 0, :3].float()
+        return policy.normalizer.unnormalize(policy.aux_chunk(p, c, head))[:, 0, :3].float()
 
 
 def emerged(rows: list[dict], fraction: float) -> int | None:

@@ -201,6 +201,13 @@ presets:
           memoryvla_dense16_length4_foresight_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
           memoryvla_dense16_length4_foresight_seed2: {<<: *dense16_length4_foresight, seed: 2}
           memoryvla_dense16_length4_foresight_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
+          # and its read-out heads standardising what they read (action.readout_norm)
+          memoryvla_dense16_length4_foresight_norm: &dense16_length4_foresight_norm {<<: *dense16_length4, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all, foresight_weight: 1.0, readout_norm: true}, memory: {backprop_writes: true, length: 4}}}
+          memoryvla_dense16_length4_foresight_norm_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_norm, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_foresight_norm_seed1: {<<: *dense16_length4_foresight_norm, seed: 1}
+          memoryvla_dense16_length4_foresight_norm_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_norm_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_foresight_norm_seed2: {<<: *dense16_length4_foresight_norm, seed: 2}
+          memoryvla_dense16_length4_foresight_norm_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_norm_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive: {policy: reactive}
           # the reactive policy with the dense arm's settings that apply to it (chunk 16, the
           # auxiliary head, timesteps toward high noise, windows that hold the cue)
@@ -277,6 +284,11 @@ presets:
         methods:
           memoryvla: {policy: memoryvla}
           memoryvla_pp: {policy: memoryvla_pp}   # world model adapted first on the same demos
+      static:                # the static control of table imagination: picking a cube that does not move,
+        tasks: [PickPlace]   # trained as table imagination trains (its rows' grasps are measured)
+        train: *dynamic_train
+        methods:
+          reactive: {policy: reactive}
       imagination_5000:      # table imagination's rows on its demos with twice its steps (as main_5000)
         tasks: [InterceptMedium, ConveyorPickMid]
         demos_of: imagination
