@@ -208,6 +208,14 @@ presets:
           memoryvla_dense16_length4_foresight_norm_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_norm_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
           memoryvla_dense16_length4_foresight_norm_seed2: {<<: *dense16_length4_foresight_norm, seed: 2}
           memoryvla_dense16_length4_foresight_norm_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_norm_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
+          # the heads reading the perceptual tokens' mean, not each token: the cue frame's
+          # answer must then be in what a retrieval that averages an entry's tokens brings back
+          memoryvla_dense16_length4_foresight_mean_norm_seed1: &dense16_length4_foresight_mean_norm {<<: *dense16_length4, seed: 1, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 1.0, readout_norm: true}, memory: {backprop_writes: true, length: 4}}}
+          memoryvla_dense16_length4_foresight_mean_norm_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_mean_norm_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_foresight_mean_norm_seed2: {<<: *dense16_length4_foresight_mean_norm, seed: 2}
+          memoryvla_dense16_length4_foresight_mean_norm_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_mean_norm_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_foresight_mean_norm_seed3: {<<: *dense16_length4_foresight_mean_norm, seed: 3}
+          memoryvla_dense16_length4_foresight_mean_norm_seed3_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_mean_norm_seed3, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive: {policy: reactive}
           # the reactive policy with the dense arm's settings that apply to it (chunk 16, the
           # auxiliary head, timesteps toward high noise, windows that hold the cue)
