@@ -214,8 +214,18 @@ presets:
           memoryvla_dense16_length4_foresight_mean_norm_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_mean_norm_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
           memoryvla_dense16_length4_foresight_mean_norm_seed2: {<<: *dense16_length4_foresight_mean_norm, seed: 2}
           memoryvla_dense16_length4_foresight_mean_norm_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_mean_norm_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_foresight_mean_norm: {<<: *dense16_length4_foresight_mean_norm, seed: 0}
+          memoryvla_dense16_length4_foresight_mean_norm_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_mean_norm, overrides: {memory: {length: 1, consolidation: fifo}}}
           memoryvla_dense16_length4_foresight_mean_norm_seed3: {<<: *dense16_length4_foresight_mean_norm, seed: 3}
           memoryvla_dense16_length4_foresight_mean_norm_seed3_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_mean_norm_seed3, overrides: {memory: {length: 1, consolidation: fifo}}}
+          # retrieval by place with the foresight target and standardised heads: a current token
+          # starts by looking up the stored tokens at its place, where the ball's cup is in the cue's entry
+          memoryvla_dense16_length4_place_foresight_norm_seed1: &dense16_length4_place_foresight_norm {<<: *dense16_length4, seed: 1, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all, foresight_weight: 1.0, readout_norm: true}, memory: {backprop_writes: true, length: 4, key_init: query, token_position: true}}}
+          memoryvla_dense16_length4_place_foresight_norm_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_place_foresight_norm_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_place_foresight_norm_seed2: {<<: *dense16_length4_place_foresight_norm, seed: 2}
+          memoryvla_dense16_length4_place_foresight_norm_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_place_foresight_norm_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_place_foresight_norm: {<<: *dense16_length4_place_foresight_norm, seed: 0}
+          memoryvla_dense16_length4_place_foresight_norm_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_place_foresight_norm, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive: {policy: reactive}
           # the reactive policy with the dense arm's settings that apply to it (chunk 16, the
           # auxiliary head, timesteps toward high noise, windows that hold the cue)
