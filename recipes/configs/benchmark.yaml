@@ -226,6 +226,8 @@ presets:
           memoryvla_dense16_length4_place_foresight_norm_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_place_foresight_norm_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
           memoryvla_dense16_length4_place_foresight_norm: {<<: *dense16_length4_place_foresight_norm, seed: 0}
           memoryvla_dense16_length4_place_foresight_norm_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_place_foresight_norm, overrides: {memory: {length: 1, consolidation: fifo}}}
+          # the reactive policy with the mean-reading foresight arm's settings that apply to it
+          reactive_dense16_foresight_mean_norm: {policy: reactive, decision_windows: true, noise_bias: all, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 1.0, readout_norm: true}}}
           reactive: {policy: reactive}
           # the reactive policy with the dense arm's settings that apply to it (chunk 16, the
           # auxiliary head, timesteps toward high noise, windows that hold the cue)
