@@ -29,6 +29,7 @@ TABLES = {
         [
             "reactive",
             "reactive_dense16",
+            "reactive_dense16_foresight_mean_norm",
             "memoryvla_dense16_length4",
             "memoryvla_dense16_length4_seed1",
             "memoryvla_dense16_length4_seed2",
