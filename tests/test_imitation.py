@@ -323,6 +323,15 @@ def test_the_memory_probe_measures_known_values_on_a_hand_made_policy(demos):
     middle = (aux.normalizer.low[0] + aux.normalizer.high[0]) / 2
     rows = MemoryProbe(BatchBuilder(table, aux.config, None), ids)(aux)
     assert abs(rows["aux_decision_error"] - float((true - middle).abs().mean())) < 1e-5
+    assert "foresight_error_first" not in rows
+    # the foresight head's, at the cue's frame and at the frame before the decision: a head
+    # that answers the normalised 0 answers the middle of the range at both, for every episode
+    ahead = policy_for(table, "memoryvla", {**TINY, "action": {**TINY["action"], "foresight_weight": 1.0}})
+    torch.nn.init.zeros_(ahead.foresight_head[-1].weight)
+    torch.nn.init.zeros_(ahead.foresight_head[-1].bias)
+    rows = MemoryProbe(BatchBuilder(table, ahead.config, None), ids)(ahead)
+    for name in ("first", "last"):
+        assert abs(rows[f"foresight_error_{name}"] - float((true - middle).abs().mean())) < 1e-5
 
 
 def test_training_with_the_probe_holds_its_episodes_out_and_writes_probes_json(demos, tmp_path):

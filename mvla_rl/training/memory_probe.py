@@ -119,11 +119,11 @@ class MemoryProbe:
             if has_aux and at.any():  # the tokens the call below conditions the DiT on
                 aux[at] = self._aux_action(policy, td[at.to(device)]).cpu()
             last = (self.starts + t + 1 == self.decision).cpu()
-            if has_foresight and (t == 0 or last.any()):
-                ahead = self._aux_action(policy, td, policy.foresight_head).cpu()
-                if t == 0:
-                    ahead_first = ahead
-                ahead_last[last] = ahead[last]
+            if has_foresight and t == 0:  # the cue's frame, every episode's first
+                ahead_first = self._aux_action(policy, td, policy.foresight_head).cpu()
+                ahead_last[last] = ahead_first[last]
+            elif has_foresight and last.any():  # the frame before the decision, where it is
+                ahead_last[last] = self._aux_action(policy, td[last.to(device)], policy.foresight_head).cpu()
             out = policy(td)
             state = out["next"].select(*state.keys())
             if not at.any():
