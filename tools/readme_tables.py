@@ -21,8 +21,7 @@ sys.path.insert(0, str(ROOT))
 
 from mvla_rl.data.demos import task_label  # noqa: E402
 
-# name: (results file, rows to show (None: all), the command that reproduces it; None: a
-# record of earlier task versions, results/v0/, made by the code of the commit each row records)
+# name: (results file, rows to show (None: all), the command that reproduces it)
 TABLES = {
     "shell": (  # every arm's one-entry retest is in the JSON; the learned arm's shown
         "benchmark_shell.json",
@@ -37,17 +36,13 @@ TABLES = {
             "memoryvla_dense16_length4_foresight_mean_norm_seed2",
             "memoryvla_dense16_length4_foresight_mean_norm_seed3",
             "memoryvla_dense16_length4_foresight_mean_norm_seed1_one_entry",
+            "memoryvla_dense16_length4_mean_norm_seed1",
             "memoryvla_dense16",
             "memoryvla",
         ],
         "python recipes/benchmark.py table=shell",
     ),
-    "main_v0": ("v0/benchmark_main.json", None, None),
-    "shell_v0": (
-        "v0/benchmark_shell.json",
-        ["memoryvla", "memoryvla_seed1", "reactive", "memoryvla_frame_aug", "reactive_frame_aug"],
-        None,
-    ),
+    "remember": ("benchmark_remember.json", None, "python recipes/benchmark.py table=remember"),
     "imagination": ("benchmark_imagination.json", None, "python recipes/benchmark.py table=imagination"),
 }
 COST = ("bench_cost.json", "python recipes/bench_cost.py")

@@ -70,25 +70,32 @@ presets:
           memoryvla: {policy: memoryvla, seed: 1}
           framestack4: {policy: framestack4, seed: 1}
           reactive: {policy: reactive, seed: 1}
-      joint:                 # the main table's memory and history rows from 3 seeds (seed 0: table main's
-        tasks: [ShellGameTouch, RememberColor3]   # runs), grouped by seed in results/benchmark_seeds.json
-        demos_of: main
-        train: *main_train
+      joint:                 # the memory and history rows from 3 seeds, grouped by seed in results/benchmark_seeds.json,
+        tasks: [ShellGameTouch, RememberColor3]   # every row with the memory arm's training settings (table shell:
+        demos_of: main                            # the arm that learned ShellGameTouch-v1's memory from every seed)
+        train: {<<: *main_train, probe_every: 250}
         checkpoints: [best]
         by_seed: seeds
         methods:
-          memoryvla: {policy: memoryvla}
-          memoryvla_seed1: {policy: memoryvla, seed: 1}
-          memoryvla_seed2: {policy: memoryvla, seed: 2}
-          reactive: {policy: reactive}
-          reactive_seed1: {policy: reactive, seed: 1}
-          reactive_seed2: {policy: reactive, seed: 2}
-          framestack8: {policy: framestack8}
-          framestack8_seed1: {policy: framestack8, seed: 1}
-          framestack8_seed2: {policy: framestack8, seed: 2}
-          lstm: {policy: lstm, sampler: stream}
-          lstm_seed1: {policy: lstm, sampler: stream, seed: 1}
-          lstm_seed2: {policy: lstm, sampler: stream, seed: 2}
+          # a bank of 4 whose writes keep their gradient, chunks of 16, windows that hold the cue,
+          # noise toward high, and the two training-only heads (aux, foresight) reading the
+          # tokens' mean, standardised
+          memoryvla: &joint_memoryvla {policy: memoryvla, decision_windows: true, noise_bias: all, overrides: {action: &arm_heads {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 1.0, readout_norm: true}, memory: {backprop_writes: true, length: 4}}}
+          memoryvla_seed1: {<<: *joint_memoryvla, seed: 1}
+          memoryvla_seed2: {<<: *joint_memoryvla, seed: 2}
+          memoryvla_one_entry: {kind: counterfactual, of: memoryvla, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_seed1_one_entry: {kind: counterfactual, of: memoryvla_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_seed2_one_entry: {kind: counterfactual, of: memoryvla_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
+          reactive: &joint_reactive {policy: reactive, decision_windows: true, noise_bias: all, overrides: {action: *arm_heads}}
+          reactive_seed1: {<<: *joint_reactive, seed: 1}
+          reactive_seed2: {<<: *joint_reactive, seed: 2}
+          framestack8: &joint_framestack8 {<<: *joint_reactive, policy: framestack8}
+          framestack8_seed1: {<<: *joint_framestack8, seed: 1}
+          framestack8_seed2: {<<: *joint_framestack8, seed: 2}
+          # streams carry the state over whole episodes: the cue always comes before its decision
+          lstm: &joint_lstm {policy: lstm, sampler: stream, noise_bias: all, overrides: {action: *arm_heads}}
+          lstm_seed1: {<<: *joint_lstm, seed: 1}
+          lstm_seed2: {<<: *joint_lstm, seed: 2}
       main_5000:             # main-table rows on its demos with twice its steps (not the table's budget):
         tasks: [ShellGameTouch, RememberColor3]   # is the joint table's unused memory a matter of frames per task?
         demos_of: main
@@ -227,7 +234,16 @@ presets:
           memoryvla_dense16_length4_place_foresight_norm: {<<: *dense16_length4_place_foresight_norm, seed: 0}
           memoryvla_dense16_length4_place_foresight_norm_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_place_foresight_norm, overrides: {memory: {length: 1, consolidation: fifo}}}
           # the reactive policy with the mean-reading foresight arm's settings that apply to it
-          reactive_dense16_foresight_mean_norm: {policy: reactive, decision_windows: true, noise_bias: all, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 1.0, readout_norm: true}}}
+          reactive_dense16_foresight_mean_norm: &reactive_dense16_foresight_mean_norm {policy: reactive, decision_windows: true, noise_bias: all, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 1.0, readout_norm: true}}}
+          # the foresight term weighted 4x: does the cue frame learn to show the answer sooner?
+          # And with one noise draw per window (a step at 0.6x the time)
+          memoryvla_dense16_length4_foresight4_mean_norm_seed1: {<<: *dense16_length4_foresight_mean_norm, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true}, memory: {backprop_writes: true, length: 4}}}
+          memoryvla_dense16_length4_foresight4_mean_norm_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed1: {<<: *dense16_length4_foresight_mean_norm, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true, repeat: 1}, memory: {backprop_writes: true, length: 4}}}
+          memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
+          # the mean-reading arm without the foresight head: is foresight the lever, or the heads' reading?
+          memoryvla_dense16_length4_mean_norm_seed1: {<<: *dense16_length4, seed: 1, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, readout_norm: true}, memory: {backprop_writes: true, length: 4}}}
+          memoryvla_dense16_length4_mean_norm_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_mean_norm_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive: {policy: reactive}
           # the reactive policy with the dense arm's settings that apply to it (chunk 16, the
           # auxiliary head, timesteps toward high noise, windows that hold the cue)
@@ -290,6 +306,18 @@ presets:
           memoryvla_conv_stem: {policy: memoryvla, overrides: {vision: {stem: conv}}}   # tokens say what, not where
           reactive_conv_stem: {policy: reactive, overrides: {vision: {stem: conv}}}
           framestack8_conv_stem: {policy: framestack8, overrides: {vision: {stem: conv}}}   # the cue in view: is the match learned?
+          # the arm that learns ShellGameTouch-v1's memory from every seed (table shell), and the
+          # reactive policy with its settings
+          memoryvla_dense16_length4_foresight_mean_norm: {<<: *dense16_length4_foresight_mean_norm, seed: 0}
+          memoryvla_dense16_length4_foresight_mean_norm_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_mean_norm, overrides: {memory: {length: 1, consolidation: fifo}}}
+          reactive_dense16_foresight_mean_norm: *reactive_dense16_foresight_mean_norm
+          # retrieval keys first projected with the queries' weights: a choice cube starts by
+          # attending to the stored cube most like it, the cue when their colours match
+          memoryvla_dense16_length4_foresight_mean_norm_key_query: {<<: *dense16_length4_foresight_mean_norm, seed: 0, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 1.0, readout_norm: true}, memory: {backprop_writes: true, length: 4, key_init: query}}}
+          memoryvla_dense16_length4_foresight_mean_norm_key_query_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_mean_norm_key_query, overrides: {memory: {length: 1, consolidation: fifo}}}
+          # and the heads reading every token: which choice matched the cue is where it is, lost in the mean
+          memoryvla_dense16_length4_foresight_all_norm_key_query: {<<: *dense16_length4_foresight_mean_norm, seed: 0, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all, foresight_weight: 1.0, readout_norm: true}, memory: {backprop_writes: true, length: 4, key_init: query}}}
+          memoryvla_dense16_length4_foresight_all_norm_key_query_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_all_norm_key_query, overrides: {memory: {length: 1, consolidation: fifo}}}
       remember2k:            # table remember with 4x the demos: below ~2,000 the colour match itself is not
         tasks: [RememberColor3]   # learned, even with the cue frame given (tools/diagnose_matching.py)
         demo_episodes: 2000

@@ -19,7 +19,16 @@ train:                    # TrainConfig fields (both methods)
   warmup: 100
   checkpoint_every: 250
   augment: {enabled: false}
-  overrides: {action: {chunk: 8}}   # the memory task's episodes are 15-30 steps long
+  # the memory arm (benchmark table shell; departures from the paper's recipe, docs/findings.md):
+  # windows with a decision hold the cue, diffusion noise toward high, a bank of 4 whose writes
+  # keep their gradient, and two training-only heads on the tokens' mean, standardised: one
+  # regresses each frame's chunk, one the coming decision's chunk. The reactive policy gets
+  # the same (its memory fields unused)
+  decision_windows: true
+  noise_bias: all
+  overrides:
+    action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 1.0, readout_norm: true}
+    memory: {length: 4, backprop_writes: true}
 
 hydra:
   run:
