@@ -201,7 +201,7 @@ def test_a_rollout_with_the_traced_imagination_equals_the_eager_one():
     eager = _pp_policy(refresh=1)
     traced = copy.deepcopy(eager)
     im = traced.imagination
-    for call in (im.world_model.unet_features, im.head, im.integrate):
+    for call in (im.world_model.unet_features, im.world_model.posterior_mean, im.head, im.integrate):
         call.backend = "torchscript"
     frames = torch.randint(
         0, 256, (3, 2, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(2)
@@ -213,6 +213,24 @@ def test_a_rollout_with_the_traced_imagination_equals_the_eager_one():
     for x, y in zip(a, b, strict=True):
         torch.testing.assert_close(x["latents"], y["latents"], rtol=1e-4, atol=1e-5)
     assert im.head._graphs and im.integrate._graphs and im.world_model.unet_features._graphs
+    assert im.world_model.posterior_mean._graphs
+
+
+def test_the_traced_encoder_gives_the_eager_latents_and_training_runs_eager():
+    wm = _pp_policy(refresh=1).imagination.world_model
+    eager = copy.deepcopy(wm)
+    wm.posterior_mean.backend = "torchscript"
+    frames = torch.randint(
+        0, 256, (2, 3, 3, 32, 32), dtype=torch.uint8, generator=torch.Generator().manual_seed(3)
+    )
+    with torch.no_grad():
+        want = eager.encode(frames)
+        for _ in range(2):  # traced, then from the graph
+            torch.testing.assert_close(wm.encode(frames), want, rtol=1e-4, atol=1e-5)
+    assert want.shape[:2] == (2, 3) and want.abs().sum() > 0
+    assert len(wm.posterior_mean._graphs) == 1
+    wm.train()
+    assert not wm.posterior_mean.usable()
 
 
 def test_the_world_model_config_is_embedded_and_old_checkpoints_flat_keys_load():

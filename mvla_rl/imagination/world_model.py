@@ -73,6 +73,18 @@ def _load_svd(root: str, past_frames: int) -> tuple[nn.Module, UNetSpatioTempora
     return vae, unet
 
 
+class PosteriorMean(nn.Module):
+    """The autoencoder's posterior mean, scaled: images in [-1, 1] [N, 3, H, W] -> latents
+    [N, C, h, w]; a module of its own so that inference runs it as a compiled graph."""
+
+    def __init__(self, vae: nn.Module):
+        super().__init__()
+        self.vae = vae
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.vae.encode(x).latent_dist.mean * self.vae.config.scaling_factor
+
+
 class LatentVideoWorldModel(nn.Module):
     """``cfg.pretrained``: the UNet and autoencoder of a local SVD checkpoint (their sizes
     replace ``latent_channels``, ``vae_channels``, ``unet_channels`` and ``text_width``);
@@ -99,6 +111,9 @@ class LatentVideoWorldModel(nn.Module):
         self.cfg = cfg
         self.unet_features = CompiledCall(
             UNetFeatures(self.unet), compiled, owner=self.unet, field="execution.compiled"
+        )
+        self.posterior_mean = CompiledCall(
+            PosteriorMean(self.vae), compiled, owner=self.vae, field="execution.compiled"
         )
         self.latent_size = cfg.image_size // 2 ** (len(cfg.vae_channels) - 1)
         self.tokenizer = ByteTokenizer(cfg.max_prompt_bytes, field="max_prompt_bytes")
@@ -152,7 +167,7 @@ class LatentVideoWorldModel(nn.Module):
         """uint8 [..., 3, H, W] -> latents [..., C, h, w] (the posterior mean, scaled)."""
         lead = frames.shape[:-3]
         x = frames.reshape(-1, *frames.shape[-3:]).float() / 127.5 - 1
-        z = self.vae.encode(x).latent_dist.mean * self.vae.config.scaling_factor
+        z = self.posterior_mean(x)
         return z.reshape(*lead, *z.shape[1:])
 
     def _vae_decode(self, z: Tensor, frames: int) -> Tensor:
