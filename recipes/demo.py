@@ -1,4 +1,4 @@
-"""The ten-minute demonstration: a policy with memory against one without, on a memory task.
+"""The demonstration: a policy with memory against one without, on a memory task (~12 minutes on 2 cores).
 
     python recipes/demo.py        # make demo
 
@@ -13,6 +13,7 @@ episodes)``.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import hydra
@@ -26,6 +27,7 @@ from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
 from mvla_rl.evaluation.video import write_video
 from mvla_rl.training.imitation import TrainConfig, train
 from mvla_rl.training.jobs import Job, run_jobs
+from recipes.benchmark import commit
 from recipes.evaluate import demo_seeds
 
 METHODS = ("memoryvla", "reactive")
@@ -37,6 +39,7 @@ def train_one(cfg: dict) -> dict:
 
 @hydra.main(config_path="configs", config_name="demo", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    start = time.perf_counter()
     out = Path(cfg.out_dir)
     data = collect_demos(
         DemoConfig(
@@ -65,7 +68,7 @@ def main(cfg: DictConfig) -> None:
     }
     trained: dict[str, dict] = {}
     run_jobs(work, cfg.jobs, lambda name, result: trained.__setitem__(name, result))
-    report = {"task": cfg.task, "episodes": cfg.eval_episodes, "methods": {}}
+    report = {"commit": commit(), "task": cfg.task, "episodes": cfg.eval_episodes, "methods": {}}
     ecfg = EvalConfig(episodes=cfg.eval_episodes, num_envs=cfg.eval_envs, video_episodes=1)
     for m in METHODS:
         policy = MemoryVLAPolicy.from_pretrained(out / m / "final", seed=0)
@@ -87,6 +90,7 @@ def main(cfg: DictConfig) -> None:
                     title=f"{m} on {cfg.task}, layout seed {ep.seed}: {outcome}",
                     cue=cue_steps(cfg.task, ep.seed),
                 )
+    report["minutes"] = (time.perf_counter() - start) / 60  # the whole demo: demos, training, tests
     write_json(out / "demo.json", report)
 
     def cell(m: str) -> str:

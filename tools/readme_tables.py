@@ -134,8 +134,25 @@ def speed_table() -> str:
     return "\n".join(lines)
 
 
+def demo_table() -> str:
+    """``make demo``'s last report (results/demo.json): each policy's success and training time."""
+    d = json.loads((ROOT / "results" / "demo.json").read_text())
+    lines = ["| policy | " + d["task"] + " | training (min) |", "|---|---|---|"]
+    for name, m in d["methods"].items():
+        lo, hi = m["ci95"]
+        lines.append(f"| {name} | {_pct(m['success'])} [{_pct(lo)}, {_pct(hi)}] | {m['train_minutes']:.1f} |")
+    lines += [
+        "",
+        f"Success % [95% CI] on {d['episodes']} held-out episodes; {d['minutes']:.1f} minutes in all "
+        f"(demos, training side by side, tests) on 2 cores; `{d['command']}` (results/demo.json).",
+    ]
+    return "\n".join(lines)
+
+
 def table(name: str) -> str:
-    return speed_table() if name == "speed" else benchmark_table(name)
+    if name == "speed":
+        return speed_table()
+    return demo_table() if name == "demo" else benchmark_table(name)
 
 
 def render(text: str) -> str:

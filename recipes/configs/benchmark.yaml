@@ -237,10 +237,20 @@ presets:
           reactive_dense16_foresight_mean_norm: &reactive_dense16_foresight_mean_norm {policy: reactive, decision_windows: true, noise_bias: all, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 1.0, readout_norm: true}}}
           # the foresight term weighted 4x: does the cue frame learn to show the answer sooner?
           # And with one noise draw per window (a step at 0.6x the time)
-          memoryvla_dense16_length4_foresight4_mean_norm_seed1: {<<: *dense16_length4_foresight_mean_norm, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true}, memory: {backprop_writes: true, length: 4}}}
+          memoryvla_dense16_length4_foresight4_mean_norm_seed1: &foresight4 {<<: *dense16_length4_foresight_mean_norm, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true}, memory: {backprop_writes: true, length: 4}}}
           memoryvla_dense16_length4_foresight4_mean_norm_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
-          memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed1: {<<: *dense16_length4_foresight_mean_norm, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true, repeat: 1}, memory: {backprop_writes: true, length: 4}}}
+          memoryvla_dense16_length4_foresight4_mean_norm_seed2: {<<: *foresight4, seed: 2}
+          memoryvla_dense16_length4_foresight4_mean_norm_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_foresight4_mean_norm_seed3: {<<: *foresight4, seed: 3}
+          memoryvla_dense16_length4_foresight4_mean_norm_seed3_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_seed3, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed1: &foresight4_repeat1 {<<: *dense16_length4_foresight_mean_norm, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true, repeat: 1}, memory: {backprop_writes: true, length: 4}}}
           memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed2: {<<: *foresight4_repeat1, seed: 2}
+          memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed3: {<<: *foresight4_repeat1, seed: 3}
+          memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed3_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed3, overrides: {memory: {length: 1, consolidation: fifo}}}
+          # the reactive policy with the same settings
+          reactive_dense16_foresight4_mean_norm_repeat1: {policy: reactive, decision_windows: true, noise_bias: all, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true, repeat: 1}}}
           # the mean-reading arm without the foresight head: is foresight the lever, or the heads' reading?
           memoryvla_dense16_length4_mean_norm_seed1: {<<: *dense16_length4, seed: 1, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, readout_norm: true}, memory: {backprop_writes: true, length: 4}}}
           memoryvla_dense16_length4_mean_norm_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_mean_norm_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
