@@ -78,9 +78,9 @@ presets:
         by_seed: seeds
         methods:
           # a bank of 4 whose writes keep their gradient, chunks of 16, windows that hold the cue,
-          # noise toward high, and the two training-only heads (aux, foresight) reading the
-          # tokens' mean, standardised
-          memoryvla: &joint_memoryvla {policy: memoryvla, decision_windows: true, noise_bias: all, overrides: {action: &arm_heads {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 1.0, readout_norm: true}, memory: {backprop_writes: true, length: 4}}}
+          # noise toward high, and the two training-only heads (aux, foresight weighted 4x)
+          # reading the tokens' mean, standardised: the arm that emerged soonest from every seed
+          memoryvla: &joint_memoryvla {policy: memoryvla, decision_windows: true, noise_bias: all, overrides: {action: &arm_heads {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true}, memory: {backprop_writes: true, length: 4}}}
           memoryvla_seed1: {<<: *joint_memoryvla, seed: 1}
           memoryvla_seed2: {<<: *joint_memoryvla, seed: 2}
           memoryvla_one_entry: {kind: counterfactual, of: memoryvla, overrides: {memory: {length: 1, consolidation: fifo}}}
