@@ -96,9 +96,8 @@ def benchmark_table(name: str) -> str:
         lines.append(f"| {method} | " + " | ".join(cells) + f" | {100 * mean:.1f} |")
     episodes = next(iter(methods.values()))["tasks"][tasks[0]]["episodes"]
     lines.append("")
-    source = f"`{command}`" if command else "the v0 tasks, no longer the suite's"
     lines.append(
-        f"Success % [95% CI] on {episodes} held-out test episodes per task; {source} "
+        f"Success % [95% CI] on {episodes} held-out test episodes per task; `{command}` "
         f"(results/{file}, with each row's recipe and its code's commit)."
     )
     return "\n".join(lines)

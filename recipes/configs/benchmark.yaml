@@ -243,14 +243,8 @@ presets:
           memoryvla_dense16_length4_foresight4_mean_norm_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
           memoryvla_dense16_length4_foresight4_mean_norm_seed3: {<<: *foresight4, seed: 3}
           memoryvla_dense16_length4_foresight4_mean_norm_seed3_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_seed3, overrides: {memory: {length: 1, consolidation: fifo}}}
-          memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed1: &foresight4_repeat1 {<<: *dense16_length4_foresight_mean_norm, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true, repeat: 1}, memory: {backprop_writes: true, length: 4}}}
+          memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed1: {<<: *dense16_length4_foresight_mean_norm, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true, repeat: 1}, memory: {backprop_writes: true, length: 4}}}
           memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
-          memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed2: {<<: *foresight4_repeat1, seed: 2}
-          memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
-          memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed3: {<<: *foresight4_repeat1, seed: 3}
-          memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed3_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed3, overrides: {memory: {length: 1, consolidation: fifo}}}
-          # the reactive policy with the same settings
-          reactive_dense16_foresight4_mean_norm_repeat1: {policy: reactive, decision_windows: true, noise_bias: all, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true, repeat: 1}}}
           # the mean-reading arm without the foresight head: is foresight the lever, or the heads' reading?
           memoryvla_dense16_length4_mean_norm_seed1: {<<: *dense16_length4, seed: 1, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, readout_norm: true}, memory: {backprop_writes: true, length: 4}}}
           memoryvla_dense16_length4_mean_norm_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_mean_norm_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
@@ -321,11 +315,9 @@ presets:
           memoryvla_dense16_length4_foresight_mean_norm: {<<: *dense16_length4_foresight_mean_norm, seed: 0}
           memoryvla_dense16_length4_foresight_mean_norm_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_mean_norm, overrides: {memory: {length: 1, consolidation: fifo}}}
           reactive_dense16_foresight_mean_norm: *reactive_dense16_foresight_mean_norm
-          # retrieval keys first projected with the queries' weights: a choice cube starts by
-          # attending to the stored cube most like it, the cue when their colours match
-          memoryvla_dense16_length4_foresight_mean_norm_key_query: {<<: *dense16_length4_foresight_mean_norm, seed: 0, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 1.0, readout_norm: true}, memory: {backprop_writes: true, length: 4, key_init: query}}}
-          memoryvla_dense16_length4_foresight_mean_norm_key_query_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_mean_norm_key_query, overrides: {memory: {length: 1, consolidation: fifo}}}
-          # and the heads reading every token: which choice matched the cue is where it is, lost in the mean
+          # retrieval keys first projected with the queries' weights (a choice cube starts by
+          # attending to the stored cube most like it, the cue when their colours match) and the
+          # heads reading every token: which choice matched the cue is where it is, lost in the mean
           memoryvla_dense16_length4_foresight_all_norm_key_query: {<<: *dense16_length4_foresight_mean_norm, seed: 0, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all, foresight_weight: 1.0, readout_norm: true}, memory: {backprop_writes: true, length: 4, key_init: query}}}
           memoryvla_dense16_length4_foresight_all_norm_key_query_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_all_norm_key_query, overrides: {memory: {length: 1, consolidation: fifo}}}
       remember2k:            # table remember with 4x the demos: below ~2,000 the colour match itself is not
