@@ -320,8 +320,8 @@ presets:
           # heads reading every token: which choice matched the cue is where it is, lost in the mean
           memoryvla_dense16_length4_foresight_all_norm_key_query: {<<: *dense16_length4_foresight_mean_norm, seed: 0, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: all, foresight_weight: 1.0, readout_norm: true}, memory: {backprop_writes: true, length: 4, key_init: query}}}
           memoryvla_dense16_length4_foresight_all_norm_key_query_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight_all_norm_key_query, overrides: {memory: {length: 1, consolidation: fifo}}}
-      remember2k:            # table remember with 4x the demos: below ~2,000 the colour match itself is not
-        tasks: [RememberColor3]   # learned, even with the cue frame given (tools/diagnose_matching.py)
+      remember2k:            # table remember with 4x the demos: on the v0 tasks the colour match needed ~2,000
+        tasks: [RememberColor3]   # even with the cue frame given; on v1 it takes 250 (tools/diagnose_matching.py)
         demo_episodes: 2000
         methods:
           memoryvla: {policy: memoryvla}
@@ -392,7 +392,7 @@ presets:
           reactive: {policy: reactive}
           reactive_seed1: {policy: reactive, seed: 1}
   gpu:                       # one GPU: the whole suite, longer training
-    demo_episodes: 2000      # per task: RememberColor3's colour match needs ~2,000 (tools/diagnose_matching.py)
+    demo_episodes: 2000      # per task: the GPU budget's demos
     image_size: 64
     eval_episodes: 100
     eval_envs: 20
