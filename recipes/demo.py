@@ -37,6 +37,27 @@ def train_one(cfg: dict) -> dict:
     return train(TrainConfig(**cfg))
 
 
+def test_one(name: str, task: str, ecfg: EvalConfig, out: Path, trained: dict) -> dict:
+    """Test ``name``'s final policy on the held-out seeds; write its first episode's video
+    (and, with memory, the attention figure). A job of its own, so that the policy that
+    finishes training first is tested while the other still trains."""
+    policy = MemoryVLAPolicy.from_pretrained(out / name / "final", seed=0)
+    policy.record_memory_attention(policy.memory is not None)
+    r = evaluate_policy(policy, task, ecfg, demo_seeds(out / name / "final"))
+    for ep in (e for e in r["results"] if e.frames is not None):
+        outcome = "success" if ep.success else "fail"
+        write_video(ep.video if ep.video is not None else ep.frames, out / f"{name}_{task}_{outcome}.mp4")
+        if ep.extra.get("attention"):
+            save_attention_figure(
+                ep.extra["attention"],
+                out / f"{name}_{task}_memory_attention.png",
+                policy.memory.streams,
+                title=f"{name} on {task}, layout seed {ep.seed}: {outcome}",
+                cue=cue_steps(task, ep.seed),
+            )
+    return {k: r[k] for k in ("success", "ci95", "episodes")} | {"train_minutes": trained["train_minutes"]}
+
+
 @hydra.main(config_path="configs", config_name="demo", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     start = time.perf_counter()
@@ -51,45 +72,16 @@ def main(cfg: DictConfig) -> None:
         progress=False,
     )
     train_cfg = OmegaConf.to_container(cfg.train, resolve=True)
-    work = {
-        m: Job(
-            train_one,
-            (
-                {
-                    **train_cfg,
-                    "datasets": [str(data)],
-                    "policy": m,
-                    "out_dir": str(out / m),
-                    "progress": False,
-                },
-            ),
-        )
-        for m in METHODS
-    }
-    trained: dict[str, dict] = {}
-    run_jobs(work, cfg.jobs, lambda name, result: trained.__setitem__(name, result))
-    report = {"commit": commit(), "task": cfg.task, "episodes": cfg.eval_episodes, "methods": {}}
     ecfg = EvalConfig(episodes=cfg.eval_episodes, num_envs=cfg.eval_envs, video_episodes=1)
+    work: dict[str, Job] = {}
     for m in METHODS:
-        policy = MemoryVLAPolicy.from_pretrained(out / m / "final", seed=0)
-        policy.record_memory_attention(policy.memory is not None)
-        r = evaluate_policy(policy, cfg.task, ecfg, demo_seeds(out / m / "final"))
-        report["methods"][m] = {k: r[k] for k in ("success", "ci95", "episodes")} | {
-            "train_minutes": trained[m]["train_minutes"]
-        }
-        for ep in (e for e in r["results"] if e.frames is not None):
-            outcome = "success" if ep.success else "fail"
-            write_video(
-                ep.video if ep.video is not None else ep.frames, out / f"{m}_{cfg.task}_{outcome}.mp4"
-            )
-            if ep.extra.get("attention"):
-                save_attention_figure(
-                    ep.extra["attention"],
-                    out / f"{m}_{cfg.task}_memory_attention.png",
-                    policy.memory.streams,
-                    title=f"{m} on {cfg.task}, layout seed {ep.seed}: {outcome}",
-                    cue=cue_steps(cfg.task, ep.seed),
-                )
+        run = {**train_cfg, "datasets": [str(data)], "policy": m, "out_dir": str(out / m), "progress": False}
+        work[m] = Job(train_one, (run,))
+        work[f"{m}/test"] = Job(test_one, (m, cfg.task, ecfg, out), after=m, result_as="trained")
+    results: dict[str, dict] = {}
+    run_jobs(work, cfg.jobs, lambda name, result: results.__setitem__(name, result))
+    report = {"commit": commit(), "task": cfg.task, "episodes": cfg.eval_episodes}
+    report["methods"] = {m: results[f"{m}/test"] for m in METHODS}
     report["minutes"] = (time.perf_counter() - start) / 60  # the whole demo: demos, training, tests
     write_json(out / "demo.json", report)
 

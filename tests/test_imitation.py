@@ -373,3 +373,13 @@ def test_the_probe_plot_reads_probes_json_and_names_the_emergence(tmp_path):
     assert lines == [f"{run}: memory emerged at step 200"] and (tmp_path / "p.png").stat().st_size > 0
     with pytest.raises(FileNotFoundError, match="train with probe_every=N"):
         plot([tmp_path], tmp_path / "q.png")
+
+
+@pytest.mark.parametrize("eval_every, validated_at", [(0, [4]), (2, [2, 4])])
+def test_validation_runs_every_eval_every_steps_and_at_the_end(demos, tmp_path, eval_every, validated_at):
+    cfg = _cfg(demos, tmp_path, steps=4, eval_every=eval_every, eval_episodes=1, eval_envs=1)
+    summary = train(cfg)
+    assert summary["best_val_success"] is not None
+    rows = (tmp_path / "imitation" / "scalars" / "val_success.csv").read_text().split()
+    assert [int(r.split(",")[0]) + 1 for r in rows] == validated_at
+    assert (tmp_path / "best").is_dir() or summary["best_val_success"] == 0.0

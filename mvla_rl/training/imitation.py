@@ -507,7 +507,8 @@ def train(cfg: TrainConfig) -> dict:
             flag = torch.tensor([float(done)], device=device)
             torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
             done = bool(flag.item())
-        if rank == 0 and cfg.eval_every and cfg.eval_episodes and ((step + 1) % cfg.eval_every == 0 or done):
+        periodic = bool(cfg.eval_every) and (step + 1) % cfg.eval_every == 0
+        if rank == 0 and cfg.eval_episodes and (periodic or done):
             rate = validation_success(
                 final_policy, table.tasks, cfg.eval_episodes, cfg.eval_envs, table.demo_seeds
             )
