@@ -35,7 +35,7 @@ def test_wilson_interval_values():
 def test_expert_scores_full_marks_on_the_held_out_seeds_and_memoryless_does_not():
     cfg = EvalConfig(episodes=12, num_envs=4, video_episodes=1)
     r = evaluate_policy(envs.make_expert("RememberColor3"), "RememberColor3", cfg, image_size=32)
-    assert r["episodes"] == 12 and r["success"] == 1.0 and r["score"] == 100.0
+    assert r["episodes"] == 12 and r["success"] == 1.0 and r["score"] == 100.0 and r["timeouts"] == 0.0
     assert sorted(e.seed for e in r["results"]) == sorted(held_out_seeds("RememberColor3", 12))
     video = [e for e in r["results"] if e.frames is not None]
     assert len(video) == 1 and video[0].frames.shape[1:] == (32, 32, 3)
@@ -49,6 +49,18 @@ def test_expert_scores_full_marks_on_the_held_out_seeds_and_memoryless_does_not(
         envs.make_expert("RememberColor3", memoryless=True), "RememberColor3", cfg, image_size=32
     )
     assert forgetful["success"] < 1.0  # the same episodes, guessed after the cue is gone
+    assert forgetful["timeouts"] == 0.0  # a guess is a wrong touch, not no touch
+
+
+def test_a_policy_that_never_touches_times_out_every_episode():
+    still = torch.nn.Linear(STATE_DIM, ACTION_DIM)
+    with torch.no_grad():
+        still.weight.zero_()
+        still.bias.zero_()
+    policy = TensorDictModule(still, in_keys=[("observation", "state")], out_keys=["action"])
+    r = evaluate_policy(policy, "ShellGameTouch", EvalConfig(episodes=2, num_envs=2), image_size=32)
+    assert r["success"] == 0.0 and r["timeouts"] == 1.0
+    assert all(e.length == envs.max_steps("ShellGameTouch") for e in r["results"])
 
 
 def test_two_worker_processes_play_the_same_episodes():

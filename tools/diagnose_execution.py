@@ -13,7 +13,8 @@ they agree and follows the newest where they do not; K = 1 is the newest alone. 
 whose network forgets gains from that carry, one that remembers can lose by it. Sampled
 as the benchmark's validation is (DDIM from noise seed 0), never on the test seeds.
 Writes ``out`` (JSON): ``{"episodes", "tasks", "candidates", "runs": {RUN: [{TASK: success}
-per candidate]}}``.
+per candidate]}, "timeouts": {RUN: [{TASK: share of episodes that ran to the step limit
+unsuccessful} per candidate]}}``.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.demos import DemoDataset
-from mvla_rl.evaluation.selection import validation_success
+from mvla_rl.evaluation.selection import validation_results
 from mvla_rl.policy import CONFIG_FILE
 from mvla_rl.training.imitation import best_checkpoint
 
@@ -48,17 +49,23 @@ def main(cfg: DictConfig) -> None:
     candidates = OmegaConf.to_container(cfg.candidates, resolve=True)
     checkpoints = {str(run): checkpoint_of(run) for run in cfg.runs}  # all found before any rollout
     demo_seeds = {e["seed"] for e in DemoDataset(cfg.demos).card["episodes"]} if cfg.demos else set()
-    report = {"episodes": cfg.episodes, "tasks": list(cfg.tasks), "candidates": candidates, "runs": {}}
+    report = {"episodes": cfg.episodes, "tasks": list(cfg.tasks), "candidates": candidates}
+    report |= {"runs": {}, "timeouts": {}}
     for run, checkpoint in checkpoints.items():
-        report["runs"][run] = []
+        report["runs"][run], report["timeouts"][run] = [], []
         for overrides in candidates:
             policy = MemoryVLAPolicy.from_pretrained(checkpoint, config_overrides=overrides)
-            rates = {
-                task: validation_success(policy, [task], cfg.episodes, cfg.num_envs, demo_seeds)
+            results = {
+                task: validation_results(policy, task, cfg.episodes, cfg.num_envs, demo_seeds)
                 for task in cfg.tasks
             }
+            rates = {task: r["success"] for task, r in results.items()}
             report["runs"][run].append(rates)
-            shown = "  ".join(f"{task} {100 * r:5.1f}%" for task, r in rates.items())
+            report["timeouts"][run].append({task: r["timeouts"] for task, r in results.items()})
+            shown = "  ".join(
+                f"{task} {100 * r['success']:5.1f}% (timed out {100 * r['timeouts']:.0f}%)"
+                for task, r in results.items()
+            )
             print(f"{run}  {json.dumps(overrides)}:  {shown}", flush=True)
     write_json(Path(cfg.out), report)
     print(f"wrote {cfg.out} in {time.perf_counter() - t0:.0f} s")

@@ -308,6 +308,9 @@ def evaluate_policy(
         "success": wins / len(flat),
         "ci95": [lo, hi],
         "episodes": len(flat),
+        # episodes that ran to the task's step limit unsuccessful: no outcome at all (e.g. a
+        # touch that never lands), where the others ended in a wrong one
+        "timeouts": sum(not r.success and r.length >= max_steps for r in flat) / len(flat),
         "score": float(np.mean([r.score for r in flat])),
         "seconds": time.perf_counter() - start,
         "results": flat,

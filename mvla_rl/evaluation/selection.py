@@ -19,22 +19,31 @@ from mvla_rl.policy import WEIGHTS_FILE, MemoryVLAPolicy
 from mvla_rl.seeds import VALIDATION_SEED
 
 
-def validation_success(
-    policy: MemoryVLAPolicy, tasks: list[str], episodes: int, num_envs: int, demo_seeds: set[int]
-) -> float:
-    """Mean success over ``tasks`` on the first ``episodes`` validation seeds of each,
-    sampled as the test is (DDIM from noise seed 0). Computed from the success count, so
-    that equal counts give the same float (a tie is a tie)."""
+def validation_results(
+    policy: MemoryVLAPolicy, task: str, episodes: int, num_envs: int, demo_seeds: set[int]
+) -> dict:
+    """``evaluate_policy`` on the first ``episodes`` validation seeds of ``task``, sampled
+    as the test is (DDIM from noise seed 0)."""
     ecfg = EvalConfig(
         episodes=episodes, num_envs=min(num_envs, episodes), seed=VALIDATION_SEED, video_episodes=0
     )
     seed, policy.seed = policy.seed, 0
     try:
-        wins = [
-            round(evaluate_policy(policy, task, ecfg, demo_seeds)["success"] * episodes) for task in tasks
-        ]
+        return evaluate_policy(policy, task, ecfg, demo_seeds)
     finally:
         policy.seed = seed
+
+
+def validation_success(
+    policy: MemoryVLAPolicy, tasks: list[str], episodes: int, num_envs: int, demo_seeds: set[int]
+) -> float:
+    """Mean success over ``tasks`` on the first ``episodes`` validation seeds of each
+    (``validation_results``). Computed from the success count, so that equal counts give
+    the same float (a tie is a tie)."""
+    wins = [
+        round(validation_results(policy, task, episodes, num_envs, demo_seeds)["success"] * episodes)
+        for task in tasks
+    ]
     return sum(wins) / (episodes * len(tasks))
 
 
