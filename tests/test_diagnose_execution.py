@@ -31,7 +31,8 @@ def test_diagnose_execution_reports_each_candidate_per_task(tmp_path):
     assert rows[0] == rows[1]  # the checkpoint's own execution is K = 2: the same episodes, the same draws
     timeouts = report["timeouts"][str(tmp_path / "run")]
     assert len(timeouts) == 3
-    assert all(0.0 <= t["ShellGameTouch"] <= 1.0 - r["ShellGameTouch"] for t, r in zip(timeouts, rows, strict=True))
+    for t, r in zip(timeouts, rows, strict=True):
+        assert 0.0 <= t["ShellGameTouch"] <= 1.0 - r["ShellGameTouch"]
     assert printed.count("ShellGameTouch") == 3
     # the checkpoint directory itself: the same checkpoint, the same episodes
     direct = tmp_path / "direct.json"
