@@ -13,6 +13,8 @@ episodes)``.
 
 from __future__ import annotations
 
+import shlex
+import sys
 import time
 from pathlib import Path
 
@@ -80,7 +82,8 @@ def main(cfg: DictConfig) -> None:
         work[f"{m}/test"] = Job(test_one, (m, cfg.task, ecfg, out), after=m, result_as="trained")
     results: dict[str, dict] = {}
     run_jobs(work, cfg.jobs, lambda name, result: results.__setitem__(name, result))
-    report = {"commit": commit(), "task": cfg.task, "episodes": cfg.eval_episodes}
+    command = shlex.join(["python", "recipes/demo.py", *sys.argv[1:]])  # what gave these figures
+    report = {"commit": commit(), "command": command, "task": cfg.task, "episodes": cfg.eval_episodes}
     report["methods"] = {m: results[f"{m}/test"] for m in METHODS}
     report["minutes"] = (time.perf_counter() - start) / 60  # the whole demo: demos, training, tests
     write_json(out / "demo.json", report)

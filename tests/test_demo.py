@@ -33,5 +33,6 @@ def test_the_demo_trains_both_policies_and_prints_them_side_by_side(tmp_path):
     assert set(report["methods"]) == {"memoryvla", "reactive"}
     assert all(m["episodes"] == 2 for m in report["methods"].values())
     assert report["minutes"] > 0 and report["commit"]
+    assert report["command"].startswith("python recipes/demo.py ") and "train.steps=2" in report["command"]
     assert list(tmp_path.glob("memoryvla_ShellGameTouch_*.mp4")) and list(tmp_path.glob("reactive_*.mp4"))
     assert (tmp_path / "memoryvla_ShellGameTouch_memory_attention.png").exists()
