@@ -5,6 +5,7 @@
     python recipes/train_imitation.py ... sampler=stream steps=4000 eval_every=500 eval_episodes=20
     python recipes/train_imitation.py ... policy=reactive policy.action.chunk=8   # any PolicyConfig field
     python recipes/train_imitation.py ... preset=gpu                                # one GPU
+    python recipes/train_imitation.py ... preset=memory   # the arm that learns the memory (docs/findings.md)
     python recipes/train_imitation.py --help                                       # every field, with its doc
 
 Rerunning the same command continues from ``out_dir/checkpoint.pt`` (``resume=false`` to

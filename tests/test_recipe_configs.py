@@ -149,3 +149,21 @@ def test_the_other_recipes_yaml_match_their_dataclasses():
 def test_augment_fields_are_all_reachable():
     cfg = to_train_config(_compose("augment.per=clip", "augment.enabled=true"))  # on, as given
     assert cfg.augment.per == "clip" and cfg.augment.enabled is True
+
+
+def test_the_memory_preset_is_the_benchmark_arm_that_learned_the_memory_from_every_seed():
+    """``preset=memory`` trains as the shell table's foresight-4 rows did (the CPU preset's
+    rate and steps, the row's own fields): the preset and the benchmark cannot drift apart."""
+    bench = OmegaConf.load(CONFIGS.parents[0] / "benchmark.yaml").presets.cpu
+    methods = bench.tables.shell.methods
+    row = OmegaConf.to_container(methods.memoryvla_dense16_length4_foresight4_mean_norm_seed1)
+    cfg = to_train_config(_compose("preset=memory"))
+    assert cfg.policy == row["policy"] == "memoryvla"
+    assert (cfg.decision_windows, cfg.noise_bias) == (row["decision_windows"], row["noise_bias"])
+    train = bench.train
+    assert (cfg.steps, cfg.lr, cfg.warmup, cfg.window) == (train.steps, train.lr, train.warmup, train.window)
+    pcfg = policy_config(cfg.policy, cfg.overrides)
+    assert pcfg == policy_config(row["policy"], row["overrides"])
+    assert (pcfg.memory.length, pcfg.memory.backprop_writes, pcfg.action.foresight_weight) == (4, True, 4.0)
+    assert not cfg.augment.enabled and not train.augment.enabled
+    assert pcfg.execution.ensemble_chunks == bench.executions[0].execution.ensemble_chunks == 1
