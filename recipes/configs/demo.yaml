@@ -5,15 +5,15 @@ defaults:
   - override hydra/hydra_logging: disabled
 
 task: ShellGameTouch
-demo_episodes: 500        # scripted demos (held-out seeds are tested; 500 take ~25 s)
+demo_episodes: 200        # scripted demos (held-out seeds are tested)
 image_size: 32
 eval_episodes: 50         # per method, the same held-out seeds
 eval_envs: 10
 jobs: 2                   # the two policies trained side by side, one core each
 out_dir: outputs/demo
 train:                    # TrainConfig fields (both methods)
-  steps: 1000              # the memory emerges by step 750 at 8 windows a step (docs/findings.md)
-  batch: 8                 # windows a step: 1.6x a step of 4's time for twice its frames
+  steps: 1500              # the memory emerges after about 1,000 steps (benchmark table shell)
+  batch: 4
   window: 16               # a window holds the cue and the decision, 9-13 frames later
   lr: 5e-4
   warmup: 100
