@@ -24,13 +24,11 @@ from omegaconf import DictConfig, OmegaConf
 from mvla_rl import MemoryVLAPolicy
 from mvla_rl.data import DemoConfig, collect_demos
 from mvla_rl.data.atomic import write_json
-from mvla_rl.evaluation.attention import cue_steps, save_attention_figure
 from mvla_rl.evaluation.rollout import EvalConfig, evaluate_policy
-from mvla_rl.evaluation.video import write_video
 from mvla_rl.training.imitation import TrainConfig, train
 from mvla_rl.training.jobs import Job, run_jobs
 from recipes.benchmark import commit
-from recipes.evaluate import demo_seeds
+from recipes.evaluate import demo_seeds, write_episode_media
 
 METHODS = ("memoryvla", "reactive")
 
@@ -39,24 +37,14 @@ def train_one(cfg: dict) -> dict:
     return train(TrainConfig(**cfg))
 
 
-def test_one(name: str, task: str, ecfg: EvalConfig, out: Path, trained: dict) -> dict:
+def evaluate_one(name: str, task: str, ecfg: EvalConfig, out: Path, trained: dict) -> dict:
     """Test ``name``'s final policy on the held-out seeds; write its first episode's video
     (and, with memory, the attention figure). A job of its own, so that the policy that
     finishes training first is tested while the other still trains."""
     policy = MemoryVLAPolicy.from_pretrained(out / name / "final", seed=0)
     policy.record_memory_attention(policy.memory is not None)
     r = evaluate_policy(policy, task, ecfg, demo_seeds(out / name / "final"))
-    for ep in (e for e in r["results"] if e.frames is not None):
-        outcome = "success" if ep.success else "fail"
-        write_video(ep.video if ep.video is not None else ep.frames, out / f"{name}_{task}_{outcome}.mp4")
-        if ep.extra.get("attention"):
-            save_attention_figure(
-                ep.extra["attention"],
-                out / f"{name}_{task}_memory_attention.png",
-                policy.memory.streams,
-                title=f"{name} on {task}, layout seed {ep.seed}: {outcome}",
-                cue=cue_steps(task, ep.seed),
-            )
+    write_episode_media(r, policy, task, out, name)
     return {k: r[k] for k in ("success", "ci95", "episodes")} | {"train_minutes": trained["train_minutes"]}
 
 
@@ -79,7 +67,7 @@ def main(cfg: DictConfig) -> None:
     for m in METHODS:
         run = {**train_cfg, "datasets": [str(data)], "policy": m, "out_dir": str(out / m), "progress": False}
         work[m] = Job(train_one, (run,))
-        work[f"{m}/test"] = Job(test_one, (m, cfg.task, ecfg, out), after=m, result_as="trained")
+        work[f"{m}/test"] = Job(evaluate_one, (m, cfg.task, ecfg, out), after=m, result_as="trained")
     results: dict[str, dict] = {}
     run_jobs(work, cfg.jobs, lambda name, result: results.__setitem__(name, result))
     command = shlex.join(["python", "recipes/demo.py", *sys.argv[1:]])  # what gave these figures

@@ -38,6 +38,27 @@ def demo_seeds(policy_dir: Path) -> set[int]:
     return seeds
 
 
+def write_episode_media(
+    r: dict, policy: MemoryVLAPolicy, task: str, out: Path, name: str | None = None
+) -> None:
+    """The videos of ``evaluate_policy``'s recorded episodes ``r`` under ``out`` and, with memory,
+    the attention figure: per task and numbered (``{task}_ep{i}_{outcome}.mp4``), or under a
+    policy's ``name`` beside others' (``{name}_{task}_{outcome}.mp4``, the demo's)."""
+    prefix = f"{name}_" if name else ""
+    for i, ep in enumerate(e for e in r["results"] if e.frames is not None):
+        outcome = "success" if ep.success else "fail"
+        stem = f"{prefix}{task}_{outcome}" if name else f"{task}_ep{i}_{outcome}"
+        write_video(ep.video if ep.video is not None else ep.frames, out / f"{stem}.mp4")
+        if ep.extra.get("attention"):
+            save_attention_figure(
+                ep.extra["attention"],
+                out / f"{prefix}{task}_memory_attention.png",
+                policy.memory.streams,
+                title=f"{name + ' on ' if name else ''}{task}, layout seed {ep.seed}: {outcome}",
+                cue=cue_steps(task, ep.seed),
+            )
+
+
 @hydra.main(config_path="configs", config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     tasks = list(cfg.tasks) if not isinstance(cfg.tasks, str) else None
@@ -68,17 +89,7 @@ def main(cfg: DictConfig) -> None:
     for task in tasks:
         r = evaluate_policy(policy, task, ecfg, exclude)
         report["tasks"][task] = {k: r[k] for k in ("success", "ci95", "episodes", "score", "seconds")}
-        for i, ep in enumerate(e for e in r["results"] if e.frames is not None):
-            outcome = "success" if ep.success else "fail"
-            write_video(ep.video if ep.video is not None else ep.frames, out / f"{task}_ep{i}_{outcome}.mp4")
-            if ep.extra.get("attention"):
-                save_attention_figure(
-                    ep.extra["attention"],
-                    out / f"{task}_memory_attention.png",
-                    policy.memory.streams,
-                    title=f"{task}, layout seed {ep.seed}: {outcome}",
-                    cue=cue_steps(task, ep.seed),
-                )
+        write_episode_media(r, policy, task, out)
         lo, hi = r["ci95"]
         print(
             f"{task:20s} success {r['success']:6.1%} [{lo:.1%}, {hi:.1%}]  score {r['score']:5.1f}  "
