@@ -4,12 +4,8 @@ temporary files behind."""
 
 from __future__ import annotations
 
-import json
-import os
 import random
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -17,54 +13,54 @@ import pytest
 import torch
 
 from mvla_rl.data import DemoConfig, DemoDataset, collect_demos
+from tests.recipe_runner import forkserver
 
-ROOT = Path(__file__).resolve().parents[1]
 KILLS = 10
 
-COLLECT = """
-import sys
-from mvla_rl.data import DemoConfig, collect_demos
-cfg = DemoConfig(tasks=["ShellGameTouch"], episodes=24, image_size=32, out_dir=sys.argv[1])
-print("ready", flush=True)
-collect_demos(cfg, progress=False)
-print("done", flush=True)
-"""
 
-TRAIN = """
-import json, sys
-from mvla_rl.training.imitation import TrainConfig, train
-kw = json.loads(sys.argv[1])
-cfg = TrainConfig(**kw)
-print("ready", flush=True)
-train(cfg)
-print("done", flush=True)
-"""
+def _collect(out_dir: str, ready) -> None:
+    ready.set()
+    collect_demos(
+        DemoConfig(tasks=["ShellGameTouch"], episodes=48, image_size=32, out_dir=out_dir), progress=False
+    )
 
 
-def _run_with_kills(code: str, args: list[str], seed: int, window: float) -> int:
-    """Start ``code`` again and again, SIGKILL it at a random time ``window`` seconds
-    after it is ready, ``KILLS`` times; then let it finish. Returns the kills that landed
-    before it finished."""
+def _train(kw: dict, ready) -> None:
+    from mvla_rl.training.imitation import TrainConfig, train
+
+    torch.set_num_threads(1)
+    cfg = TrainConfig(**kw)
+    ready.set()
+    train(cfg)
+
+
+def _run_with_kills(target, args: tuple, seed: int, window: float) -> int:
+    """Run ``target(*args, ready)`` in a process again and again, SIGKILL it at a random time
+    ``window`` seconds after it sets ``ready``, ``KILLS`` times; then let it finish. Returns
+    the kills that landed before it finished. The processes are forked from a server that
+    has imported the library once (``tests.recipe_runner.forkserver``), so that a life is spent
+    on the work, not on imports; a SIGKILL ends one as it ends any process."""
     rng = random.Random(seed)
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    ctx = forkserver()
     kills = 0
     while True:
-        proc = subprocess.Popen(
-            [sys.executable, "-c", code, *args], cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True
-        )
-        assert proc.stdout.readline().strip() == "ready"
+        ready = ctx.Event()
+        proc = ctx.Process(target=target, args=(*args, ready))
+        proc.start()
+        assert ready.wait(timeout=120) or proc.exitcode is not None
         if kills >= KILLS:
-            # read() drains what readline() already buffered; communicate() would not
-            out = proc.stdout.read()
-            assert proc.wait(timeout=600) == 0 and "done" in out
+            proc.join(timeout=600)
+            assert proc.exitcode == 0
             return kills
         time.sleep(rng.uniform(0.0, window))
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGKILL)
-            proc.wait()
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+            assert proc.exitcode == -signal.SIGKILL
             kills += 1
         else:
-            assert proc.returncode == 0
+            proc.join()
+            assert proc.exitcode == 0
             return kills
 
 
@@ -75,11 +71,11 @@ def _leftovers(root: Path) -> list[Path]:
 @pytest.mark.slow
 def test_collection_killed_at_random_points_resumes_to_the_same_dataset(tmp_path):
     killed = tmp_path / "killed"
-    # lives of up to 0.6 s: more work (24 episodes) than ten of them do on an idle machine
-    kills = _run_with_kills(COLLECT, [str(killed)], seed=0, window=0.6)
+    # lives of up to 0.3 s: more work (48 episodes) than ten of them do on an idle machine
+    kills = _run_with_kills(_collect, (str(killed),), seed=0, window=0.3)
     assert kills >= KILLS
     whole = collect_demos(
-        DemoConfig(tasks=["ShellGameTouch"], episodes=24, image_size=32, out_dir=str(tmp_path / "whole")),
+        DemoConfig(tasks=["ShellGameTouch"], episodes=48, image_size=32, out_dir=str(tmp_path / "whole")),
         progress=False,
     )
     assert DemoDataset(killed).content_hash() == DemoDataset(whole).content_hash()
@@ -96,7 +92,7 @@ def test_training_killed_at_random_points_resumes_to_the_same_weights(tmp_path):
         progress=False,
     )
     kw = tiny_training([data], tmp_path / "killed", steps=200, checkpoint_every=1)
-    kills = _run_with_kills(TRAIN, [json.dumps(kw)], seed=1, window=1.0)
+    kills = _run_with_kills(_train, (kw,), seed=1, window=1.0)
     assert kills >= KILLS
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the killed runs: the same kernels, the same float results
