@@ -131,6 +131,37 @@ def test_fpn_tokens_mix_every_scale():
     assert not torch.allclose(fpn(coarse), out)  # the top-down path carries the coarsest scale
 
 
+def test_time_only_3d_convolutions_run_as_2d_with_the_same_outputs_and_gradients():
+    import copy
+
+    from torch import nn
+
+    from mvla_rl.imagination.world_model import TemporalConv
+
+    wm = _model()
+    ours = wm.unet
+    temporal = [m for m in ours.modules() if isinstance(m, TemporalConv)]
+    assert len(temporal) == 16 and not [m for m in ours.modules() if type(m) is nn.Conv3d]
+    theirs = copy.deepcopy(ours)
+    for m in theirs.modules():
+        if isinstance(m, TemporalConv):
+            m.__class__ = nn.Conv3d  # diffusers' own layer, with the same weights
+    assert ours.state_dict().keys() == theirs.state_dict().keys()
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 3, ours.config.in_channels, 8, 8, generator=gen)
+    tau, ctx, ids = (
+        torch.tensor([10, 50]),
+        torch.randn(2, 1, wm.cfg.text_width, generator=gen),
+        torch.zeros(2, 3),
+    )
+    a, b = ours(x, tau, ctx, ids).sample, theirs(x, tau, ctx, ids).sample
+    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    a.square().sum().backward()
+    b.square().sum().backward()
+    for (name, p), q in zip(ours.named_parameters(), theirs.parameters(), strict=True):
+        torch.testing.assert_close(p.grad, q.grad, rtol=1e-4, atol=1e-5, msg=name)
+
+
 def _tiny_svd(root) -> tuple[UNetSpatioTemporalConditionModel, AutoencoderKLTemporalDecoder]:
     """A tiny checkpoint in Stable Video Diffusion's layout (unet/, vae/), saved with
     ``save_pretrained`` as real SVD weights are."""

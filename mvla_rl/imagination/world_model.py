@@ -38,6 +38,41 @@ if TYPE_CHECKING:  # diffusers' model packages import every model they hold (sec
     from diffusers import AutoencoderKL, UNetSpatioTemporalConditionModel
 
 
+class TemporalConv(nn.Conv3d):
+    """A 3-D convolution over time alone (kernel (k, 1, 1), SVD's temporal ResNet blocks),
+    computed as the 2-D convolution it is over [B, C, T, H*W]: the same weights and result
+    as ``nn.Conv3d``, without PyTorch's slow reference 3-D kernel, which small CPU shapes
+    fall back to."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        b, c, t, h, w = x.shape
+        y = F.conv2d(
+            x.reshape(b, c, t, h * w), self.weight.squeeze(-1), self.bias, padding=(self.padding[0], 0)
+        )
+        return y.reshape(b, y.shape[1], y.shape[2], h, w)
+
+    @staticmethod
+    def applies_to(conv: nn.Module) -> bool:
+        return (
+            type(conv) is nn.Conv3d
+            and tuple(conv.kernel_size[1:]) == (1, 1)
+            and tuple(conv.stride) == (1, 1, 1)
+            and tuple(conv.dilation) == (1, 1, 1)
+            and tuple(conv.padding[1:]) == (0, 0)
+            and conv.groups == 1
+            and conv.padding_mode == "zeros"
+        )
+
+
+def temporal_convs(module: nn.Module) -> int:
+    """Turn ``module``'s time-only 3-D convolutions into ``TemporalConv`` in place (their
+    parameters, state-dict keys and outputs unchanged); returns how many."""
+    convs = [m for m in module.modules() if TemporalConv.applies_to(m)]
+    for m in convs:
+        m.__class__ = TemporalConv
+    return len(convs)
+
+
 def _load_svd(root: str, past_frames: int) -> tuple[nn.Module, UNetSpatioTemporalConditionModel]:
     """The autoencoder and UNet of a local Stable Video Diffusion directory (diffusers'
     layout: ``unet/`` and ``vae/``, an ``AutoencoderKLTemporalDecoder`` or ``AutoencoderKL``).
@@ -106,6 +141,7 @@ class LatentVideoWorldModel(nn.Module):
             )
         else:
             self.vae, self.unet = self._small(cfg)
+        temporal_convs(self.unet)
         # SVD's temporal decoder mixes a clip's frames, so it is told how many a clip holds
         self._clip_decoder = "num_frames" in inspect.signature(self.vae.decode).parameters
         self.cfg = cfg
