@@ -66,6 +66,10 @@ class PerceptionConfig:
     hidden: int = 128  # reference 512
     se_reduction: int = 16  # 512 -> 32 in the reference
     width: int = 64  # d_p, reference 256
+    # scale and shift the perceptual tokens by a projection of the cognitive token (FiLM, as
+    # RT-1 conditions its vision on the instruction), zero-initialised so it starts as the
+    # paper's unconditioned tokens: what the instruction names can stand out where it is
+    instruction_film: bool = False
 
     def __post_init__(self) -> None:
         check_types(self, "perception.")

@@ -54,3 +54,32 @@ def test_a_policy_with_the_conv_stem_acts_and_round_trips(tmp_path):
 def test_an_unknown_stem_is_a_clear_error():
     with pytest.raises(TypeError, match="vision.stem='pixel' must be one of 'patch', 'conv'"):
         MemoryVLAPolicy(tiny_config(vision={"stem": "pixel"}))
+
+
+def test_instruction_film_starts_as_the_plain_tokens_and_then_reads_the_instruction():
+    images = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8)
+    same = ["touch the red cube", "touch the red cube"]
+    torch.manual_seed(0)
+    plain = MemoryVLAPolicy(tiny_config()).eval()
+    torch.manual_seed(0)
+    film = MemoryVLAPolicy(tiny_config(perception={"instruction_film": True})).eval()
+    with torch.no_grad():
+        torch.testing.assert_close(
+            film.encoder([images], same)[0], plain.encoder([images], same)[0], rtol=0, atol=0
+        )
+        film.encoder.film.weight.normal_(std=0.1)  # as training moves it off zero
+        p_red, c = film.encoder([images], same)
+        p_blue, _ = film.encoder([images], ["touch the blue cube", "touch the blue cube"])
+        q_red, _ = plain.encoder([images], same)
+        q_blue, _ = plain.encoder([images], ["touch the blue cube", "touch the blue cube"])
+    assert torch.equal(q_red, q_blue)  # the paper's perceptual tokens do not read the instruction
+    assert (p_red - p_blue).abs().max() > 1e-3  # these do
+    scale, shift = film.encoder.film(c).chunk(2, -1)
+    torch.testing.assert_close(p_red, q_red * (1 + scale[:, None]) + shift[:, None])
+    # a frame stack: each row's instruction conditions all of its frames
+    stacked = MemoryVLAPolicy(tiny_config(perception={"instruction_film": True}, vision={"history": 2}))
+    with torch.no_grad():
+        stacked.encoder.film.weight.normal_(std=0.1)
+        frames = torch.randint(0, 256, (4, 3, 32, 32), dtype=torch.uint8)
+        p, c = stacked.encoder([frames], ["touch the red cube", "touch the blue cube"], frames=2)
+    assert p.shape == (4, 16, 16) and c.shape == (2, 32)

@@ -22,6 +22,7 @@ class VisionLanguageCognition(nn.Module):
     p [B, views * N_p, d_p]: per view, DINO- and SigLIP-style patch tokens concatenated
     along channels, then the SE bottleneck. c [B, d_c]: the LM's EOS hidden state over
     [projected visual tokens of every view; "What action should the robot take to ...?"].
+    ``perception.instruction_film``: p scaled and shifted by a projection of c.
     """
 
     def __init__(self, cfg: PolicyConfig, tokenizer: PromptTokenizer | None = None):
@@ -51,6 +52,10 @@ class VisionLanguageCognition(nn.Module):
         self.tokens_per_view = self.grid * self.grid
         self.perceptual_width = pc.width
         self.cognitive_width = self.cognition.width
+        self.film = nn.Linear(self.cognitive_width, 2 * pc.width) if pc.instruction_film else None
+        if self.film is not None:
+            nn.init.zeros_(self.film.weight)
+            nn.init.zeros_(self.film.bias)
 
     def _raw(self, image: Tensor) -> Tensor:
         x = image.float() / 255.0
@@ -75,6 +80,9 @@ class VisionLanguageCognition(nn.Module):
             p = torch.cat(ps, 1)
         visual = torch.cat([_resize_grid(r, self.pool) if self.pool != self.grid else r for r in raws], 1)
         c = self.cognition(visual, [self.prompt.format(instruction=s) for s in instructions])
+        if self.film is not None:  # p [B * frames, N, d_p], c [B, d_c]
+            scale, shift = self.film(c).repeat_interleave(frames, 0).unsqueeze(1).chunk(2, -1)
+            p = p * (1 + scale) + shift
         return p, c
 
     def _distinct(self, image: Tensor, frames: int) -> tuple[Tensor, Tensor]:
