@@ -91,3 +91,21 @@ def test_datasets_with_other_settings_in_one_process_get_their_own_env(tmp_path)
         )
         frames = DemoDataset(collect_demos(cfg, progress=False)).frames
         assert frames["observation", "image"].shape[-1] == size
+
+
+def test_a_worker_that_dies_is_an_error_that_names_the_fix_not_a_hang(tmp_path):
+    import subprocess
+    import sys
+
+    # the classic one: a script without a main guard (each spawned worker imports it, and dies)
+    script = tmp_path / "collect.py"
+    script.write_text(
+        "from mvla_rl.data import DemoConfig, collect_demos\n"
+        "cfg = DemoConfig(tasks=['ShellGameTouch'], episodes=4, image_size=32,"
+        f" out_dir={str(tmp_path / 'd')!r}, workers=2)\n"
+        "collect_demos(cfg, progress=False)\n"
+    )
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert out.returncode != 0
+    assert "a demo-collection worker process died" in out.stderr
+    assert "if __name__ == '__main__':" in out.stderr

@@ -27,6 +27,8 @@ import hashlib
 import json
 import multiprocessing as mp
 import shutil
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -236,10 +238,19 @@ def collect_demos(cfg: DemoConfig, progress: bool = True, limit: int | None = No
         jobs = jobs[:limit]
     bar = tqdm(total=len(jobs), desc="episodes", disable=not progress, unit="ep")
     if cfg.workers > 1 and len(jobs) > 1:
-        with mp.get_context("spawn").Pool(cfg.workers) as pool:
-            for s in pool.imap_unordered(_collect_one, jobs):
-                bar.update()
-                bar.set_postfix(success=s["success"])
+        # an executor, not a Pool: a Pool replaces a worker that dies and waits for its
+        # episode forever; an executor raises
+        with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
+            try:
+                for s in pool.map(_collect_one, jobs):
+                    bar.update()
+                    bar.set_postfix(success=s["success"])
+            except BrokenProcessPool as e:
+                raise RuntimeError(
+                    f"a demo-collection worker process died ({e}); the episodes finished so far are "
+                    "kept and a rerun collects the rest. From a script, call collect_demos under "
+                    "`if __name__ == '__main__':` (the workers are spawned: each imports the main module)"
+                ) from e
     else:
         for job in jobs:
             s = _collect_one(job)
