@@ -273,6 +273,11 @@ class ActionConfig:
     # token: the condition is only the prepended token (the paper); adaln: it also scales
     # and shifts every block's LayerNorms (DiT's adaLN), a stronger path for the condition
     conditioning: Literal["token", "adaln"] = "token"
+    # add a fixed 2-D sin-cos encoding of each perceptual token's cell in its view's patch
+    # grid to the tokens the expert reads (a departure from the paper): otherwise where a
+    # token sits is only in the ViT's small learned position embedding, and the expert
+    # learns to read it slowly (docs/findings.md: finding the named cube)
+    perceptual_position: bool = False
     # an auxiliary loss (a departure from the paper, 0: none): an MLP on the tokens the DiT
     # reads (the perceptual tokens and the cognitive token, memory and state included)
     # regresses the clean chunk, weighted by this against the diffusion loss. It is a short,

@@ -144,7 +144,9 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             nn.Sequential(nn.Linear(pc.dim, cw), nn.GELU(), nn.Linear(cw, cw)) if pc.enabled else None
         )
         self.state_normalizer = ActionNormalizer(pc.dim) if pc.enabled else None
-        self.expert = DiffusionActionExpert(config.action, cw, pw, config.execution.compiled)
+        self.expert = DiffusionActionExpert(
+            config.action, cw, pw, config.execution.compiled, self.encoder.grid
+        )
         ac = config.action
         # training only: [perceptual tokens (their mean, or all); cognitive token] -> a clean
         # chunk, the frame's own (aux) or its next decision's (foresight)

@@ -244,3 +244,41 @@ def test_sample_prediction_regresses_the_clean_chunk_and_ddim_returns_it():
     torch.testing.assert_close(sampled, target)  # ... is sampled
     with pytest.raises(TypeError, match="action.prediction='velocity' must be one of 'sample', 'epsilon'"):
         _expert(prediction="velocity")
+
+
+def test_perceptual_position_tells_the_expert_where_each_token_sits(tmp_path):
+    from mvla_rl import MemoryVLAPolicy
+    from mvla_rl.action.dit import DiT, grid_position
+    from tests.policy_utils import obs, tiny_policy
+
+    torch.manual_seed(0)
+    plain = DiT(7, 4, 32, 1, 2, 16, 16)
+    torch.manual_seed(0)
+    placed = DiT(7, 4, 32, 1, 2, 16, 16, grid=2)
+    assert plain.grid_position is None and "grid_position" not in placed.state_dict()
+    pos = grid_position(2, 16)
+    assert pos.shape == (4, 16) and torch.unique(pos, dim=0).shape[0] == 4  # one code per cell
+    same = torch.randn(1, 1, 16).expand(1, 8, 16)  # two views of 2 x 2 tokens, all alike
+    (k_plain, _), (k_placed, _) = plain.perceptual_kv(same)[0], placed.perceptual_kv(same)[0]
+    assert torch.unique(k_plain[0].transpose(0, 1).flatten(1), dim=0).shape[0] == 1  # alike to it
+    keys = k_placed[0].transpose(0, 1).flatten(1)  # [N, heads * d]
+    assert torch.unique(keys.round(decimals=5), dim=0).shape[0] == 4  # each cell apart, views alike
+    torch.testing.assert_close(keys[:4], keys[4:])
+    torch.testing.assert_close(
+        placed.perceptual_kv(same)[0][0], plain.perceptual_kv(same + pos.repeat(2, 1))[0][0]
+    )
+    with pytest.raises(ValueError, match="not whole 4-token patch grids"):
+        placed.perceptual_kv(torch.randn(1, 6, 16))
+    with pytest.raises(ValueError, match="divisible by 4"):
+        grid_position(2, 18)
+    policy = tiny_policy(action={"perceptual_position": True})
+    assert policy.expert.model.grid_position.shape == (16, 16)  # the encoder's 4 x 4 grid
+    images = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8)
+    out = policy(obs(images, ["touch the red cube"] * 2, [True, True], policy))
+    policy.save_pretrained(tmp_path / "p")
+    loaded = MemoryVLAPolicy.from_pretrained(tmp_path / "p", seed=0).eval()
+    policy.seed = 0
+    a = policy(obs(images, ["touch the red cube"] * 2, [True, True], policy))
+    b = loaded(obs(images, ["touch the red cube"] * 2, [True, True], loaded))
+    torch.testing.assert_close(a["action"], b["action"])
+    assert out["action"].shape == (2, 7)

@@ -22,9 +22,15 @@ class DiffusionActionExpert(nn.Module):
     (``prediction="epsilon"``, the paper) or the clean chunk (``"sample"``)."""
 
     def __init__(
-        self, cfg: ActionConfig, cognitive_width: int, perceptual_width: int, compiled: Backend = "eager"
+        self,
+        cfg: ActionConfig,
+        cognitive_width: int,
+        perceptual_width: int,
+        compiled: Backend = "eager",
+        grid: int | None = None,
     ):
-        """``compiled``: how inference runs the denoising step (``mvla_rl.compiled``)."""
+        """``compiled``: how inference runs the denoising step (``mvla_rl.compiled``);
+        ``grid``: the encoder's patch-grid side (read with ``cfg.perceptual_position``)."""
         super().__init__()
         if cfg.prediction not in ("epsilon", "sample"):
             raise ValueError(f"unknown prediction {cfg.prediction!r}: use 'epsilon' or 'sample'")
@@ -38,6 +44,7 @@ class DiffusionActionExpert(nn.Module):
             cognitive_width,
             perceptual_width,
             cfg.conditioning,
+            grid if cfg.perceptual_position else None,
         )
         self.denoise = CompiledDenoiser(self.model, compiled)  # model.denoise, compiled in inference
         self.null_cognitive = nn.Parameter(torch.randn(cognitive_width) * 0.02)  # CFG's unconditional token

@@ -31,6 +31,17 @@ def _in_projections(attn: nn.MultiheadAttention) -> tuple[Tensor, Tensor, Tensor
     return attn.q_proj_weight, attn.k_proj_weight, attn.v_proj_weight
 
 
+def grid_position(grid: int, width: int) -> Tensor:
+    """A fixed 2-D encoding of a ``grid`` x ``grid`` patch grid, row-major [grid^2, width]:
+    the sin-cos encoding of the column in the first half of the channels, of the row in the
+    second."""
+    if width % 4:
+        raise ValueError(f"a 2-D position encoding needs a width divisible by 4, got {width}")
+    rows, cols = torch.meshgrid(torch.arange(grid), torch.arange(grid), indexing="ij")
+    half = width // 2
+    return torch.cat([sinusoidal(cols.flatten(), half, 16.0), sinusoidal(rows.flatten(), half, 16.0)], -1)
+
+
 class DiTBlock(nn.Module):
     def __init__(self, width: int, heads: int, perceptual_width: int, adaln: bool = False):
         super().__init__()
@@ -104,9 +115,15 @@ class DiT(nn.Module):
         cognitive_width: int,
         perceptual_width: int,
         conditioning: str = "token",
+        grid: int | None = None,
     ):
+        """``grid``: the side of the patch grid each view's perceptual tokens come from, to
+        add its fixed 2-D position encoding to them (None: none)."""
         super().__init__()
         self.width = width
+        self.register_buffer(
+            "grid_position", None if grid is None else grid_position(grid, perceptual_width), persistent=False
+        )
         self.action_in = nn.Linear(action_dim, width)
         self.pos = nn.Parameter(torch.randn(1, chunk + 1, width) * 0.02)
         self.time = nn.Sequential(nn.Linear(width, width), nn.SiLU(), nn.Linear(width, width))
@@ -121,7 +138,16 @@ class DiT(nn.Module):
         nn.init.zeros_(self.out.bias)
 
     def perceptual_kv(self, perceptual: Tensor) -> KeysValues:
-        """Each block's perception keys and values of ``perceptual [B, N, d_p]``."""
+        """Each block's perception keys and values of ``perceptual [B, N, d_p]`` (with the
+        grid position, when the DiT has one, tiled over the views and frames N holds)."""
+        if self.grid_position is not None:
+            cells = self.grid_position.shape[0]
+            if perceptual.shape[1] % cells:
+                raise ValueError(
+                    f"{perceptual.shape[1]} perceptual tokens are not whole {cells}-token patch grids: "
+                    "action.perceptual_position needs tokens in grids of the encoder's"
+                )
+            perceptual = perceptual + self.grid_position.repeat(perceptual.shape[1] // cells, 1)
         return [block.perceptual_kv(perceptual) for block in self.blocks]
 
     def denoise(self, noisy: Tensor, tau: Tensor, cognitive: Tensor, kv: KeysValues) -> Tensor:

@@ -339,6 +339,8 @@ presets:
         train: *dynamic_train
         methods:
           reactive: {policy: reactive}
+          # the action expert told where each perceptual token sits (action.perceptual_position)
+          reactive_position: {policy: reactive, overrides: {action: {perceptual_position: true}}}
       imagination_5000:      # table imagination's rows on its demos with twice its steps (as main_5000)
         tasks: [InterceptMedium, ConveyorPickMid]
         demos_of: imagination
