@@ -158,8 +158,10 @@ def test_time_only_3d_convolutions_run_as_2d_with_the_same_outputs_and_gradients
     torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
     a.square().sum().backward()
     b.square().sum().backward()
+    # float sums in another order: each parameter's gradient close against the gradients' scale
+    scale = max(float(q.grad.abs().max()) for q in theirs.parameters())
     for (name, p), q in zip(ours.named_parameters(), theirs.parameters(), strict=True):
-        torch.testing.assert_close(p.grad, q.grad, rtol=1e-4, atol=1e-5, msg=name)
+        assert float((p.grad - q.grad).abs().max()) <= 1e-5 * scale, name
 
 
 def _tiny_svd(root) -> tuple[UNetSpatioTemporalConditionModel, AutoencoderKLTemporalDecoder]:
