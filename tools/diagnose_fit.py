@@ -65,13 +65,17 @@ def demo_seeds(dataset: str) -> list[int]:
     return [e["seed"] for e in json.loads((Path(dataset) / "card.json").read_text())["episodes"]]
 
 
-def first_action_error(policy: MemoryVLAPolicy, batch) -> list[float]:
-    """MAE of the first predicted action's position dims on single-frame rows [B, 1]."""
+def first_actions(policy: MemoryVLAPolicy, batch) -> torch.Tensor:
+    """The first predicted action [B, A] of single-frame rows [B, 1], each from a fresh state."""
     policy.eval()
     with torch.no_grad():
         rows = policy_inputs(batch[:, 0])
-        out = policy(rows.update(policy.initial_state(rows.batch_size)))  # single frames: fresh state
-    pred, true = out[CHUNK_KEY][:, 0, :3], batch[CHUNK_KEY][:, 0, 0, :3]
+        return policy(rows.update(policy.initial_state(rows.batch_size)))[CHUNK_KEY][:, 0]
+
+
+def first_action_error(policy: MemoryVLAPolicy, batch) -> list[float]:
+    """MAE of the first predicted action's position dims on single-frame rows [B, 1]."""
+    pred, true = first_actions(policy, batch)[:, :3], batch[CHUNK_KEY][:, 0, 0, :3]
     return (pred - true).abs().mean(0).tolist()
 
 

@@ -64,13 +64,12 @@ class TemporalConv(nn.Conv3d):
         )
 
 
-def temporal_convs(module: nn.Module) -> int:
+def temporal_convs(module: nn.Module) -> None:
     """Turn ``module``'s time-only 3-D convolutions into ``TemporalConv`` in place (their
-    parameters, state-dict keys and outputs unchanged); returns how many."""
-    convs = [m for m in module.modules() if TemporalConv.applies_to(m)]
-    for m in convs:
-        m.__class__ = TemporalConv
-    return len(convs)
+    parameters, state-dict keys and outputs unchanged)."""
+    for m in module.modules():
+        if TemporalConv.applies_to(m):
+            m.__class__ = TemporalConv
 
 
 def _load_svd(root: str, past_frames: int) -> tuple[nn.Module, UNetSpatioTemporalConditionModel]:
