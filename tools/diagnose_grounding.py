@@ -39,8 +39,7 @@ from envs.tasks.pick import PickPlace
 from mvla_rl.data.atomic import write_json
 from mvla_rl.data.sampling import episode_bounds
 from mvla_rl.keys import CHUNK_KEY
-from mvla_rl.training.imitation import BatchBuilder, FrameTable, policy_for
-from tools.diagnose_fit import first_actions
+from mvla_rl.training.imitation import BatchBuilder, FrameTable, policy_for, policy_inputs
 
 COLOURS = PickPlace.COLORS
 
@@ -112,7 +111,10 @@ def policy_curve(cfg: DictConfig, table: FrameTable, train: Tensor, held: Tensor
         torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
         opt.step()
         if step % cfg.eval_every == 0:
-            x = first_actions(policy, held_rows)[:, 0]
+            policy.eval()
+            with torch.no_grad():  # single frames, each from a fresh state
+                rows = policy_inputs(held_rows[:, 0])
+                x = policy(rows.update(policy.initial_state(rows.batch_size)))[CHUNK_KEY][:, 0, 0]
             curve.append({"step": step, "loss": loss.item(), "side_accuracy": side_accuracy(x, true_x)})
             print(
                 f"policy step {step:5d}  loss {loss.item():.4f}  held-out side accuracy "
