@@ -48,13 +48,23 @@ class VisionConfig:
     history: int = 1  # frames per camera: k > 1 reads the last k frames stacked on channels (CatFrames)
     dino_path: str | None = None  # a local DINOv2 HF checkpoint instead
     siglip_path: str | None = None  # a local SigLIP HF checkpoint instead
+    # scale and shift each tower's stem features by a projection of the instruction's words
+    # (FiLM, as RT-1's instruction-conditioned image tower), zero-initialised: the towers can
+    # pick out what the instruction names before pooling mixes it with the rest of the patch
+    instruction_film: bool = False
+    film_width: int = 32  # the instruction's bag-of-words embedding (encoders.vlc.InstructionWords)
 
     def __post_init__(self) -> None:
         if isinstance(self.cameras, list):  # from YAML / JSON
             self.cameras = tuple(self.cameras)
         check_types(self, "vision.")
         names = ("image_size", "patch_size", "dino_width", "siglip_width", "depth", "heads")
-        _at_least(self, "vision", 1, *names, "stem_channels", "history")
+        _at_least(self, "vision", 1, *names, "stem_channels", "history", "film_width")
+        if self.instruction_film and (self.dino_path or self.siglip_path):
+            raise ValueError(
+                "vision.instruction_film conditions the from-scratch towers' stems: "
+                "drop vision.dino_path / vision.siglip_path or set vision.instruction_film=false"
+            )
         if not self.cameras:
             raise ValueError("vision.cameras is empty: name at least one image key under 'observation'")
 

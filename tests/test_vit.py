@@ -83,3 +83,44 @@ def test_instruction_film_starts_as_the_plain_tokens_and_then_reads_the_instruct
         frames = torch.randint(0, 256, (4, 3, 32, 32), dtype=torch.uint8)
         p, c = stacked.encoder([frames], ["touch the red cube", "touch the blue cube"], frames=2)
     assert p.shape == (4, 16, 16) and c.shape == (2, 32)
+
+
+def test_vision_instruction_film_conditions_the_towers_on_the_instructions_words():
+    images = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8)
+    red, blue = ["touch the red cube"] * 2, ["touch the blue cube"] * 2
+    for stem in ("patch", "conv"):
+        torch.manual_seed(0)
+        plain = MemoryVLAPolicy(tiny_config(vision={"stem": stem})).eval()
+        torch.manual_seed(0)
+        film = MemoryVLAPolicy(tiny_config(vision={"stem": stem, "instruction_film": True})).eval()
+        film.load_state_dict(plain.state_dict(), strict=False)  # the same towers; the FiLM at zero
+        with torch.no_grad():
+            torch.testing.assert_close(
+                film.encoder([images], red), plain.encoder([images], red), rtol=0, atol=0
+            )
+            for layer in film.encoder.tower_films:
+                layer.weight.normal_(std=0.5)  # as training moves it off zero
+            p_red, _ = film.encoder([images], red)
+            p_blue, _ = film.encoder([images], blue)
+            p_again, _ = film.encoder([images], ["Touch the red cube."] * 2)  # case and punctuation ignored
+        assert (p_red - p_blue).abs().max() > 1e-3
+        torch.testing.assert_close(p_again, p_red, rtol=0, atol=0)
+    # a frame stack encodes each distinct (frame, instruction) once, exactly as frame by frame:
+    # two rows share their frames but not their instructions
+    stacked = MemoryVLAPolicy(tiny_config(vision={"instruction_film": True, "history": 2})).eval()
+    with torch.no_grad():
+        for layer in stacked.encoder.tower_films:
+            layer.weight.normal_(std=0.5)
+        frames = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8).repeat(2, 1, 1, 1)
+        p, _ = stacked.encoder([frames], ["touch the red cube", "touch the blue cube"], frames=2)
+        one = [
+            stacked.encoder([frames[i : i + 1]], [t])[0]
+            for i, t in enumerate(["touch the red cube"] * 2 + ["touch the blue cube"] * 2)
+        ]
+    torch.testing.assert_close(p, torch.cat(one), rtol=1e-5, atol=1e-6)
+    assert (p[0] - p[2]).abs().max() > 1e-3  # the same frame under two instructions
+
+
+def test_vision_instruction_film_refuses_pretrained_towers():
+    with pytest.raises(ValueError, match="vision.instruction_film conditions the from-scratch towers"):
+        tiny_config(vision={"instruction_film": True, "dino_path": "/some/dino"})

@@ -29,15 +29,26 @@ class ConvStem(nn.Module):
         self.pool = nn.MaxPool2d(patch_size)
         self.project = nn.Conv2d(channels, width, 1)
 
-    def forward(self, x: Tensor) -> Tensor:
-        return self.project(self.pool(self.local(x)))
+    def forward(self, x: Tensor, film: Tensor | None = None) -> Tensor:
+        """``film [B, 2 * channels]``: scale and shift of the local features before pooling."""
+        return self.project(self.pool(_film(self.local(x), film)))
+
+
+def _film(h: Tensor, film: Tensor | None) -> Tensor:
+    """``h [B, C, H, W]`` scaled by ``1 + scale`` and shifted per channel, ``film = [scale; shift]``."""
+    if film is None:
+        return h
+    scale, shift = film[:, :, None, None].chunk(2, 1)
+    return h * (1 + scale) + shift
 
 
 class PatchViT(nn.Module):
     """Image [B, 3, H, W] float in [0, 1] -> patch tokens [B, (H/P) * (W/P), width].
 
     ``stem``: ``patch`` (the ViT's linear patch embedding) or ``conv`` (``ConvStem`` with
-    ``stem_channels`` local features)."""
+    ``stem_channels`` local features). ``forward(images, film)``: ``film [B, 2 *
+    film_channels]`` scales and shifts the stem's features per channel (FiLM, as RT-1
+    conditions its image tower on the instruction), before the blocks mix the patches."""
 
     def __init__(
         self,
@@ -59,6 +70,7 @@ class PatchViT(nn.Module):
             self.patch = ConvStem(patch_size, width, stem_channels)
         else:
             raise ValueError(f"unknown vision stem {stem!r}: use one of {get_args(Stem)}")
+        self.film_channels = width if stem == "patch" else stem_channels
         self.pos = nn.Parameter(torch.randn(1, self.grid * self.grid, width) * 0.02)
         layer = nn.TransformerEncoderLayer(
             width, heads, 4 * width, dropout=0.0, activation="gelu", batch_first=True, norm_first=True
@@ -67,6 +79,7 @@ class PatchViT(nn.Module):
         self.norm = nn.LayerNorm(width)
         self.width = width
 
-    def forward(self, images: Tensor) -> Tensor:
-        x = self.patch(images * 2.0 - 1.0).flatten(2).transpose(1, 2)
-        return self.norm(self.blocks(x + self.pos))
+    def forward(self, images: Tensor, film: Tensor | None = None) -> Tensor:
+        x = images * 2.0 - 1.0
+        x = self.patch(x, film) if isinstance(self.patch, ConvStem) else _film(self.patch(x), film)
+        return self.norm(self.blocks(x.flatten(2).transpose(1, 2) + self.pos))

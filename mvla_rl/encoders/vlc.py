@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 import math
+import zlib
 
 import torch
 import torch.nn.functional as F
@@ -23,6 +25,8 @@ class VisionLanguageCognition(nn.Module):
     along channels, then the SE bottleneck. c [B, d_c]: the LM's EOS hidden state over
     [projected visual tokens of every view; "What action should the robot take to ...?"].
     ``perception.instruction_film``: p scaled and shifted by a projection of c.
+    ``vision.instruction_film``: each from-scratch tower's stem features scaled and shifted
+    by a projection of the instruction's words (``InstructionWords``), before the towers.
     """
 
     def __init__(self, cfg: PolicyConfig, tokenizer: PromptTokenizer | None = None):
@@ -52,14 +56,21 @@ class VisionLanguageCognition(nn.Module):
         self.tokens_per_view = self.grid * self.grid
         self.perceptual_width = pc.width
         self.cognitive_width = self.cognition.width
-        self.film = nn.Linear(self.cognitive_width, 2 * pc.width) if pc.instruction_film else None
-        if self.film is not None:
-            nn.init.zeros_(self.film.weight)
-            nn.init.zeros_(self.film.bias)
+        self.film = _zero_linear(self.cognitive_width, 2 * pc.width) if pc.instruction_film else None
+        self.words = InstructionWords(v.film_width) if v.instruction_film else None
+        if self.words is not None:  # config validation: only from-scratch towers take a FiLM
+            self.tower_films = nn.ModuleList(
+                _zero_linear(v.film_width, 2 * t.film_channels) for t in (self.dino, self.siglip)
+            )
 
-    def _raw(self, image: Tensor) -> Tensor:
+    def _raw(self, image: Tensor, words: Tensor | None = None) -> Tensor:
+        """``words [B, film_width]``: each image's instruction embedding (``vision.instruction_film``)."""
         x = image.float() / 255.0
-        a, b = self.dino(x), self.siglip(x)
+        if words is None:
+            a, b = self.dino(x), self.siglip(x)
+        else:
+            films = (f(words) for f in self.tower_films)
+            a, b = (tower(x, f) for tower, f in zip((self.dino, self.siglip), films, strict=True))
         if a.shape[1] != b.shape[1]:  # HF towers with different patch grids: match the DINO grid
             b = _resize_grid(b, self.grid)
         return torch.cat([a, b], -1)
@@ -72,11 +83,12 @@ class VisionLanguageCognition(nn.Module):
         [B * frames, ...], c [B, d_c] of the newest only, so the LM (most of the encoder's
         arithmetic) runs once per row, not once per frame, and the towers once per
         distinct frame (see ``_distinct``). ``instructions``: B strings."""
+        words = None if self.words is None else self.words(instructions, images[0].device)
         if frames == 1:
-            raws = [self._raw(img) for img in images]
+            raws = [self._raw(img, words) for img in images]
             p = torch.cat([self.perception(r, self.grid) for r in raws], 1)
         else:
-            ps, raws = zip(*(self._distinct(img, frames) for img in images), strict=True)
+            ps, raws = zip(*(self._distinct(img, frames, words) for img in images), strict=True)
             p = torch.cat(ps, 1)
         visual = torch.cat([_resize_grid(r, self.pool) if self.pool != self.grid else r for r in raws], 1)
         c = self.cognition(visual, [self.prompt.format(instruction=s) for s in instructions])
@@ -85,16 +97,55 @@ class VisionLanguageCognition(nn.Module):
             p = p * (1 + scale) + shift
         return p, c
 
-    def _distinct(self, image: Tensor, frames: int) -> tuple[Tensor, Tensor]:
+    def _distinct(self, image: Tensor, frames: int, words: Tensor | None) -> tuple[Tensor, Tensor]:
         """p of every frame of a stacked camera batch ``image`` [B * frames, 3, H, W] and the
         raw tokens of each row's newest frame (for the LM), each distinct frame encoded
         once. The rows of a frame stack share most of their frames (in a training window
         row t holds frames t-k+1..t; at reset all k are the first), so a batch of B * k
         frames holds about B + k distinct ones. Exact: the towers and the bottleneck read
-        each frame alone (no batch statistics)."""
-        distinct, inverse = torch.unique(image.flatten(1), dim=0, return_inverse=True)
-        raw = self._raw(distinct.view(-1, *image.shape[1:]))
+        each frame alone (no batch statistics). With ``words [B, film_width]`` (the towers
+        read the instruction) a frame is distinct per row's instruction."""
+        key = image.flatten(1)
+        if words is not None:  # the row's index joins the frame's bytes
+            row = torch.arange(words.shape[0], device=image.device).repeat_interleave(frames)
+            key = torch.cat([key.long(), row[:, None]], 1)
+        distinct, inverse = torch.unique(key, dim=0, return_inverse=True)
+        pixels = distinct[:, : image[0].numel()].to(image.dtype).view(-1, *image.shape[1:])
+        raw = self._raw(pixels, None if words is None else words[distinct[:, -1]])
         return self.perception(raw, self.grid)[inverse], raw[inverse.view(-1, frames)[:, -1]]
+
+
+class InstructionWords(nn.Module):
+    """Instructions (B strings) -> [B, width]: the mean of a learned embedding of each word,
+    words hashed into ``buckets`` slots (CRC-32 of the lower-cased word, so the same slot in
+    every process and checkpoint, any word welcome). A bag of words: what the instruction
+    names, for conditioning the image towers before the LM has seen the image."""
+
+    def __init__(self, width: int, buckets: int = 1024):
+        super().__init__()
+        self.buckets = buckets
+        self.embed = nn.EmbeddingBag(buckets + 1, width, mode="mean", padding_idx=buckets)
+
+    def forward(self, instructions: list[str], device: torch.device) -> Tensor:
+        rows = [_word_ids(t, self.buckets) for t in instructions]
+        ids = torch.full((len(rows), max(map(len, rows))), self.buckets, dtype=torch.long)
+        for i, r in enumerate(rows):
+            ids[i, : len(r)] = torch.tensor(r)
+        return self.embed(ids.to(device))
+
+
+@functools.lru_cache(maxsize=1024)
+def _word_ids(text: str, buckets: int) -> tuple[int, ...]:
+    words = text.lower().replace(",", " ").replace(".", " ").split() or [""]
+    return tuple(zlib.crc32(w.encode()) % buckets for w in words)
+
+
+def _zero_linear(width_in: int, width_out: int) -> nn.Linear:
+    """A linear layer whose output starts at zero (a FiLM that starts as the identity)."""
+    layer = nn.Linear(width_in, width_out)
+    nn.init.zeros_(layer.weight)
+    nn.init.zeros_(layer.bias)
+    return layer
 
 
 def _resize_grid(tokens: Tensor, grid: int) -> Tensor:
