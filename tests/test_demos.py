@@ -109,3 +109,25 @@ def test_a_worker_that_dies_is_an_error_that_names_the_fix_not_a_hang(tmp_path):
     assert out.returncode != 0
     assert "a demo-collection worker process died" in out.stderr
     assert "if __name__ == '__main__':" in out.stderr
+
+
+def test_noise_injection_records_the_experts_action_at_the_states_the_noise_visits(tmp_path):
+    import envs
+    from envs.experts import ExpertPolicy
+
+    clean = DemoDataset(collect_demos(_cfg(tmp_path, "clean", tasks=["ShellGameTouch"]), progress=False))
+    noisy_cfg = _cfg(tmp_path, "noisy", tasks=["ShellGameTouch"], action_noise=0.5, noise_correlation=0.8)
+    noisy = DemoDataset(collect_demos(noisy_cfg, progress=False))
+    expert = ExpertPolicy(envs.task_class("ShellGameTouch"))
+    a, b = clean.episode(0), noisy.episode(0)
+    assert torch.equal(a["observation", "image"][0], b["observation", "image"][0])  # the same layout
+    # the noise moved the tool off the expert's path ...
+    n = min(len(a), len(b))
+    assert (a["privileged"][1:n] - b["privileged"][1:n]).abs().max() > 1e-3
+    # ... and every recorded action is the expert's own at the state it was recorded in
+    for ep in (a, b):
+        torch.testing.assert_close(ep["action"], expert(ep["privileged"]), rtol=0, atol=1e-6)
+    assert "action_noise" not in clean.card and noisy.card["action_noise"] == 0.5
+    assert noisy.content_hash() == DemoDataset(collect_demos(noisy_cfg, progress=False)).content_hash()
+    with pytest.raises(ValueError, match="noise_correlation=1.0 in"):
+        DemoConfig(action_noise=0.5, noise_correlation=1.0)

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict
+from torch import Tensor
 from torchrl.data import TensorDictReplayBuffer, TensorStorage
 from tqdm import tqdm
 
@@ -67,6 +68,12 @@ class DemoConfig:
     out_dir: str = "data/demos"
     memoryless: bool = False
     oracle_dir: str | None = None  # dm-control tasks: <oracle_dir>/<task>.zip (recipes/dmc_oracle_demos.py)
+    # DART-style noise injection (Laskey et al., 2017): the executed translation (the first 3
+    # action dimensions) gets Gaussian noise of this standard deviation (action units, the
+    # expert's range is [-1, 1]) while the recorded action is the expert's own, so the demos
+    # show how to come back from the drift a policy's errors cause. 0: the expert's actions
+    action_noise: float = 0.0
+    noise_correlation: float = 0.0  # step-to-step correlation of the noise (AR(1), in [0, 1))
 
     def __post_init__(self) -> None:
         if isinstance(self.tasks, str):
@@ -78,11 +85,21 @@ class DemoConfig:
         for name, low in {"episodes": 1, "workers": 1}.items():
             if getattr(self, name) < low:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= {low}")
+        if self.action_noise < 0 or not 0 <= self.noise_correlation < 1:
+            raise ValueError(
+                f"action_noise={self.action_noise} must be >= 0 and noise_correlation="
+                f"{self.noise_correlation} in [0, 1)"
+            )
         import envs
         from envs.scene import check_image_size
 
         for task in self.tasks:
             envs.max_steps(task)  # an unknown task is a KeyError naming the known ones
+            if self.action_noise and envs.is_dmc(task):
+                raise ValueError(
+                    f"action_noise perturbs the suite's tool translation; {task} is a dm-control task: "
+                    "collect it with action_noise=0"
+                )
         check_image_size(self.image_size)
 
     def identity(self) -> dict:
@@ -90,6 +107,9 @@ class DemoConfig:
         d = asdict(self)
         d.pop("workers")
         d.pop("out_dir")
+        if d["action_noise"] == 0:  # the expert's own actions: the identity datasets had before the option
+            d.pop("action_noise")
+            d.pop("noise_correlation")
         if d["oracle_dir"] is None:  # the suite's scripted experts made the actions
             from envs.experts import EXPERT_VERSION
 
@@ -136,12 +156,22 @@ def check_task_versions(path: Path, card: dict) -> None:
             )
 
 
-def record_episode(env, expert, seed: int, max_steps: int) -> TensorDict:
-    """Roll the expert out for one episode of ``env`` (batch []) with a given seed."""
+def record_episode(
+    env, expert, seed: int, max_steps: int, action_noise: float = 0.0, noise_correlation: float = 0.0
+) -> TensorDict:
+    """Roll the expert out for one episode of ``env`` (batch []) with a given seed. With
+    ``action_noise`` the executed translation is perturbed (``translation_noise``, drawn
+    from ``seed``) and the recorded ``"action"`` is the expert's."""
     from envs import SEED_KEY
 
     start = env.reset(TensorDict({SEED_KEY: torch.tensor(seed)}, []))
-    traj = env.rollout(max_steps, expert, auto_reset=False, tensordict=start, break_when_any_done=True)
+    policy = expert
+    if action_noise > 0:
+        noise = translation_noise(seed, max_steps, action_noise, noise_correlation)
+        policy = _Perturbed(expert, noise)
+    traj = env.rollout(max_steps, policy, auto_reset=False, tensordict=start, break_when_any_done=True)
+    if action_noise > 0:
+        traj.set("action", traj.pop(EXPERT_ACTION))
     nxt = traj.get("next")
     frames = traj.exclude("next", SEED_KEY, *NEXT_KEYS)
     for key in NEXT_KEYS:
@@ -150,6 +180,40 @@ def record_episode(env, expert, seed: int, max_steps: int) -> TensorDict:
     frames.set("step", steps)
     frames.set("is_init", (steps == 0).unsqueeze(-1))
     return frames
+
+
+EXPERT_ACTION = "expert_action"  # the expert's action where a perturbed one was executed
+
+
+def translation_noise(seed: int, steps: int, std: float, correlation: float) -> Tensor:
+    """[steps, 3] AR(1) noise, n_t = r n_{t-1} + sqrt(1 - r^2) std e_t (stationary standard
+    deviation ``std``), the same for the same ``seed``."""
+    gen = torch.Generator().manual_seed(seed)
+    e = torch.randn(steps, 3, generator=gen) * std
+    scale = (1 - correlation**2) ** 0.5
+    noise = torch.empty_like(e)
+    noise[0] = e[0]
+    for t in range(1, steps):  # a short loop, once per demo episode
+        noise[t] = correlation * noise[t - 1] + scale * e[t]
+    return noise
+
+
+class _Perturbed:
+    """The expert, its action kept as ``EXPERT_ACTION`` and the executed ``"action"``'s
+    translation perturbed by the next row of ``noise`` (one episode's)."""
+
+    def __init__(self, expert, noise: Tensor):
+        self.expert, self.noise, self.step = expert, noise, 0
+
+    def __call__(self, td: TensorDict) -> TensorDict:
+        td = self.expert(td)
+        action = td.get("action")
+        td.set(EXPERT_ACTION, action)
+        shift = torch.zeros_like(action)
+        shift[..., :3] = self.noise[self.step]
+        self.step += 1
+        td.set("action", (action + shift).clamp(-1, 1))
+        return td
 
 
 _ENVS: dict = {}
@@ -176,7 +240,8 @@ def _collect_one(job: tuple) -> dict:
             env = envs.make(task, image_size=cfg["image_size"], wrist_camera=cfg["wrist_camera"])
             _ENVS[key] = (env, envs.make_expert(task, memoryless=cfg["memoryless"]))
         env, expert = _ENVS[key]
-    frames = record_episode(env, expert, seed, envs.max_steps(task))
+    noise = cfg.get("action_noise", 0.0), cfg.get("noise_correlation", 0.0)
+    frames = record_episode(env, expert, seed, envs.max_steps(task), *noise)
     n = frames.shape[0]
     frames.set("task_id", torch.full((n,), task_id, dtype=torch.int64))
     write_memmap(frames, Path(path))
