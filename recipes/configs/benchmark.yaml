@@ -341,6 +341,11 @@ presets:
           reactive: {policy: reactive}
           # the action expert told where each perceptual token sits (action.perceptual_position)
           reactive_position: {policy: reactive, overrides: {action: {perceptual_position: true}}}
+          # and the towers conditioned on the instruction's words at their conv stems
+          # (vision.instruction_film, vision.stem=conv): the named cube picked out before pooling
+          reactive_grounded:
+            policy: reactive
+            overrides: {action: {perceptual_position: true}, vision: {stem: conv, instruction_film: true}}
       imagination_5000:      # table imagination's rows on its demos with twice its steps (as main_5000)
         tasks: [InterceptMedium, ConveyorPickMid]
         demos_of: imagination
