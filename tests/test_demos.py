@@ -124,6 +124,11 @@ def test_noise_injection_records_the_experts_action_at_the_states_the_noise_visi
     # the noise moved the tool off the expert's path ...
     n = min(len(a), len(b))
     assert (a["privileged"][1:n] - b["privileged"][1:n]).abs().max() > 1e-3
+    # ... where it moved: while it holds for the cue, the scene is the clean one's
+    first_move = int((a["action"][:, :3].abs().amax(-1) > 0).nonzero()[0])
+    assert first_move > 0 and torch.equal(
+        a["privileged"][: first_move + 1], b["privileged"][: first_move + 1]
+    )
     # ... and every recorded action is the expert's own at the state it was recorded in
     for ep in (a, b):
         torch.testing.assert_close(ep["action"], expert(ep["privileged"]), rtol=0, atol=1e-6)

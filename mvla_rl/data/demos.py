@@ -68,10 +68,11 @@ class DemoConfig:
     out_dir: str = "data/demos"
     memoryless: bool = False
     oracle_dir: str | None = None  # dm-control tasks: <oracle_dir>/<task>.zip (recipes/dmc_oracle_demos.py)
-    # DART-style noise injection (Laskey et al., 2017): the executed translation (the first 3
-    # action dimensions) gets Gaussian noise of this standard deviation (action units, the
-    # expert's range is [-1, 1]) while the recorded action is the expert's own, so the demos
-    # show how to come back from the drift a policy's errors cause. 0: the expert's actions
+    # DART-style noise injection (Laskey et al., 2017): where the expert moves, the executed
+    # translation (the first 3 action dimensions) gets Gaussian noise of this standard
+    # deviation (action units, the expert's range is [-1, 1]) while the recorded action is the
+    # expert's own, so the demos show how to come back from the drift a policy's errors cause.
+    # 0: the expert's actions
     action_noise: float = 0.0
     noise_correlation: float = 0.0  # step-to-step correlation of the noise (AR(1), in [0, 1))
 
@@ -200,7 +201,9 @@ def translation_noise(seed: int, steps: int, std: float, correlation: float) -> 
 
 class _Perturbed:
     """The expert, its action kept as ``EXPERT_ACTION`` and the executed ``"action"``'s
-    translation perturbed by the next row of ``noise`` (one episode's)."""
+    translation perturbed by the next row of ``noise`` (one episode's) where the expert
+    moves: where it holds still (waiting for a cue) it does not correct a drift, so
+    noise there would only move the scene's start away from where a policy starts."""
 
     def __init__(self, expert, noise: Tensor):
         self.expert, self.noise, self.step = expert, noise, 0
@@ -210,7 +213,8 @@ class _Perturbed:
         action = td.get("action")
         td.set(EXPERT_ACTION, action)
         shift = torch.zeros_like(action)
-        shift[..., :3] = self.noise[self.step]
+        moving = action[..., :3].abs().amax(-1, keepdim=True) > 0  # a hold stays a hold (no drift to correct)
+        shift[..., :3] = self.noise[self.step] * moving
         self.step += 1
         td.set("action", (action + shift).clamp(-1, 1))
         return td
