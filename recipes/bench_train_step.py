@@ -58,9 +58,12 @@ from mvla_rl.training.imitation import compile_for_training, policy_config
 from mvla_rl.training.optim import adamw
 
 
-def every_frame(self: VisionLanguageCognition, image: Tensor, frames: int) -> tuple[Tensor, Tensor]:
-    """The reference: the towers and the bottleneck on every frame of ``image``."""
-    raw = self._raw(image)
+def every_frame(
+    self: VisionLanguageCognition, image: Tensor, frames: int, words: Tensor | None
+) -> tuple[Tensor, Tensor]:
+    """The reference: the towers and the bottleneck on every frame of ``image`` (``words``:
+    each row's instruction embedding, repeated for its frames)."""
+    raw = self._raw(image, None if words is None else words.repeat_interleave(frames, 0))
     return self.perception(raw, self.grid), raw.view(-1, frames, *raw.shape[1:])[:, -1]
 
 
