@@ -343,9 +343,11 @@ presets:
           reactive_position: {policy: reactive, overrides: {action: {perceptual_position: true}}}
           # and the towers conditioned on the instruction's words at their conv stems
           # (vision.instruction_film, vision.stem=conv): the named cube picked out before pooling
-          reactive_grounded:
+          reactive_grounded: &static_grounded
             policy: reactive
             overrides: {action: {perceptual_position: true}, vision: {stem: conv, instruction_film: true}}
+          reactive_grounded_seed1: {<<: *static_grounded, seed: 1}
+          reactive_grounded_seed2: {<<: *static_grounded, seed: 2}
       imagination_5000:      # table imagination's rows on its demos with twice its steps (as main_5000)
         tasks: [InterceptMedium, ConveyorPickMid]
         demos_of: imagination
