@@ -284,8 +284,34 @@ def by_seed(results: dict, tasks: list[str]) -> dict:
     return {"commit": results["commit"], "tasks": tasks, "methods": methods}
 
 
+def with_controls(view: dict, controls: dict, results_dirs: list[Path]) -> dict:
+    """``view`` with the rows of other tables added, grouped by seed as ``by_seed`` groups
+    them: a control trained on other tasks (a static task beside the dynamic ones), read
+    from the first of ``results_dirs`` that holds its table. ``controls``: ``{TABLE: [ROW,
+    ...]}``; the view's ``tasks`` gain the controls' tasks."""
+    for table, rows in controls.items():
+        found = [
+            d / f"benchmark_{table}.json" for d in results_dirs if (d / f"benchmark_{table}.json").exists()
+        ]
+        if not found:
+            raise FileNotFoundError(
+                f"control table {table!r}: no benchmark_{table}.json in {', '.join(map(str, results_dirs))}; "
+                f"run `python recipes/benchmark.py table={table}` first"
+            )
+        results = json.loads(found[0].read_text())
+        missing = sorted(set(rows) - set(results["methods"]))
+        if missing:
+            raise KeyError(f"control table {table!r} ({found[0]}) has no rows {missing}; train them first")
+        picked = {**results, "methods": {n: results["methods"][n] for n in rows}}
+        grouped = by_seed(picked, list(next(iter(picked["methods"].values()))["tasks"]))
+        view["methods"].update(grouped["methods"])
+        view["tasks"] = view["tasks"] + [t for t in grouped["tasks"] if t not in view["tasks"]]
+    return view
+
+
 def seed_markdown(view: dict) -> str:
-    """Per method and task: each seed's success, then their mean."""
+    """Per method and task: each seed's success, then their mean (— : a seed not trained,
+    or a task the method was not trained on)."""
     tasks = view["tasks"]
     seeds = sorted({s for m in view["methods"].values() for s in m["seeds"]}, key=int)
     lines = [
@@ -295,8 +321,16 @@ def seed_markdown(view: dict) -> str:
     for name, m in view["methods"].items():
         cells, means = [], []
         for t in tasks:
-            rates = [100 * m["seeds"][s]["tasks"][t]["success"] if s in m["seeds"] else None for s in seeds]
+            rates = [
+                100 * m["seeds"][s]["tasks"][t]["success"]
+                if t in m["seeds"].get(s, {}).get("tasks", {})
+                else None
+                for s in seeds
+            ]
             got = [r for r in rates if r is not None]
+            if not got:
+                cells.append("—")
+                continue
             means.append(sum(got) / len(got))
             cells.append(
                 " / ".join("—" if r is None else f"{r:.0f}" for r in rates) + f" (mean {means[-1]:.1f})"
@@ -627,6 +661,8 @@ def main(cfg: DictConfig) -> None:
     if table.get("by_seed"):  # the rows again, grouped by method over their seeds
         view_json = Path(cfg.results_dir) / f"benchmark_{table.by_seed}.json"
         view = by_seed(results, tasks)
+        controls = OmegaConf.to_container(table.get("controls") or {}, resolve=True)
+        view = with_controls(view, controls, [Path(cfg.results_dir), RECORD])
         write_json(view_json, view)
         view_json.with_suffix(".md").write_text(seed_markdown(view))
         written += [view_json, view_json.with_suffix(".md")]

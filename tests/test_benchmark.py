@@ -9,6 +9,8 @@ import json
 import re
 import shutil
 
+import pytest
+
 from tests.recipe_runner import ROOT, run_recipe
 
 spec = importlib.util.spec_from_file_location("benchmark", ROOT / "recipes/benchmark.py")
@@ -267,3 +269,46 @@ def test_a_run_writes_outside_the_record_and_publish_copies_its_table_there(tmp_
         "benchmark_x.md",
         "benchmark_x.png",
     ]
+
+
+def _row(seed: int | None, tasks: dict[str, float]) -> dict:
+    recipe = {"policy": "reactive"} | ({} if seed is None else {"seed": seed})
+    cells = {
+        t: {"success": s, "ci95": [max(0.0, s - 0.1), min(1.0, s + 0.1)], "episodes": 100}
+        for t, s in tasks.items()
+    }
+    return {"recipe": recipe, "train_minutes": 1.0, "tasks": cells}
+
+
+def test_the_seed_view_takes_its_controls_from_another_tables_results(tmp_path):
+    dynamic = {
+        "commit": "abc",
+        "methods": {
+            "memoryvla": _row(None, {"A": 0.3, "B": 0.1}),
+            "memoryvla_seed1": _row(1, {"A": 0.5, "B": 0.3}),
+        },
+    }
+    view = benchmark.by_seed(dynamic, ["A", "B"])
+    static = {
+        "commit": "def",
+        "methods": {
+            "reactive_grounded": _row(None, {"P": 0.2}),
+            "reactive_grounded_seed1": _row(1, {"P": 0.4}),
+            "other": _row(None, {"P": 0.9}),
+        },
+    }
+    (tmp_path / "benchmark_static.json").write_text(json.dumps(static))
+    missing = tmp_path / "nowhere"
+    view = benchmark.with_controls(
+        view, {"static": ["reactive_grounded", "reactive_grounded_seed1"]}, [missing, tmp_path]
+    )
+    assert view["tasks"] == ["A", "B", "P"]
+    assert set(view["methods"]) == {"memoryvla", "reactive_grounded"}  # "other" was not asked for
+    assert view["methods"]["reactive_grounded"]["seeds"]["1"]["tasks"]["P"]["success"] == 0.4
+    table = benchmark.seed_markdown(view)
+    assert "| memoryvla | 30 / 50 (mean 40.0) | 10 / 30 (mean 20.0) | — | 30.0 |" in table
+    assert "| reactive_grounded | — | — | 20 / 40 (mean 30.0) | 30.0 |" in table
+    with pytest.raises(KeyError, match="no rows"):
+        benchmark.with_controls(benchmark.by_seed(dynamic, ["A", "B"]), {"static": ["reactive"]}, [tmp_path])
+    with pytest.raises(FileNotFoundError, match="table=ghost"):
+        benchmark.with_controls(benchmark.by_seed(dynamic, ["A", "B"]), {"ghost": ["x"]}, [tmp_path])

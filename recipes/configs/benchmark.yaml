@@ -348,6 +348,21 @@ presets:
             overrides: {action: {perceptual_position: true}, vision: {stem: conv, instruction_film: true}}
           reactive_grounded_seed1: {<<: *static_grounded, seed: 1}
           reactive_grounded_seed2: {<<: *static_grounded, seed: 2}
+      imagination_seeds:     # table imagination from 3 seeds (results/benchmark_imagination_seeds.json), both
+        tasks: [InterceptMedium, ConveyorPickMid]   # methods grounded as table static's reactive_grounded:
+        demos_of: imagination                       # a moving cube must first be found to be picked
+        train: *dynamic_train
+        by_seed: imagination_seeds
+        controls: {static: [reactive_grounded, reactive_grounded_seed1, reactive_grounded_seed2]}
+        methods:
+          memoryvla: &grounded_memoryvla
+            policy: memoryvla
+            overrides: {action: {perceptual_position: true}, vision: {stem: conv, instruction_film: true}}
+          memoryvla_pp: &grounded_memoryvla_pp {<<: *grounded_memoryvla, policy: memoryvla_pp}
+          memoryvla_seed1: {<<: *grounded_memoryvla, seed: 1}
+          memoryvla_pp_seed1: {<<: *grounded_memoryvla_pp, seed: 1}
+          memoryvla_seed2: {<<: *grounded_memoryvla, seed: 2}
+          memoryvla_pp_seed2: {<<: *grounded_memoryvla_pp, seed: 2}
       imagination_5000:      # table imagination's rows on its demos with twice its steps (as main_5000)
         tasks: [InterceptMedium, ConveyorPickMid]
         demos_of: imagination
