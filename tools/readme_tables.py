@@ -47,6 +47,13 @@ TABLES = {
     "remember": ("benchmark_remember.json", None, "python recipes/benchmark.py table=remember"),
     "imagination": ("benchmark_imagination.json", None, "python recipes/benchmark.py table=imagination"),
 }
+# name: (results file of a table's seed view, the command that reproduces it)
+SEED_TABLES = {
+    "imagination_seeds": (
+        "benchmark_imagination_seeds.json",
+        "python recipes/benchmark.py table=imagination_seeds",
+    ),
+}
 COST = ("bench_cost.json", "python recipes/bench_cost.py")
 COST_ROWS = {
     "reactive": "reactive",
@@ -103,6 +110,15 @@ def benchmark_table(name: str) -> str:
     return "\n".join(lines)
 
 
+def seed_table(name: str) -> str:
+    """A table's seed view (``by_seed``): each method's success per task and seed, then the means."""
+    from recipes.benchmark import seed_markdown
+
+    file, command = SEED_TABLES[name]
+    view = json.loads((ROOT / "results" / file).read_text())
+    return seed_markdown(view).rstrip("\n") + f" `{command}` (results/{file})."
+
+
 def speed_table() -> str:
     file, command = COST
     d = json.loads((ROOT / "results" / file).read_text())
@@ -153,6 +169,8 @@ def demo_table() -> str:
 def table(name: str) -> str:
     if name == "speed":
         return speed_table()
+    if name in SEED_TABLES:
+        return seed_table(name)
     return demo_table() if name == "demo" else benchmark_table(name)
 
 
