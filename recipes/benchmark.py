@@ -544,6 +544,11 @@ def main(cfg: DictConfig) -> None:
     unknown = sorted(set(only) - set(specs))
     if unknown:
         raise ValueError(f"only={unknown}: not methods of table {cfg.table!r} ({sorted(specs)})")
+    if table.get("by_seed") == cfg.table:
+        raise ValueError(
+            f"table {cfg.table!r}: by_seed={table.by_seed!r} would overwrite the table's own results "
+            f"(benchmark_{cfg.table}.json); name the seed view otherwise"
+        )
     demos_of = table.get("demos_of") or cfg.table
     if demos_of not in p.tables:
         raise ValueError(f"table {cfg.table!r}: demos_of={demos_of!r} is not a table ({sorted(p.tables)})")

@@ -312,3 +312,12 @@ def test_the_seed_view_takes_its_controls_from_another_tables_results(tmp_path):
         benchmark.with_controls(benchmark.by_seed(dynamic, ["A", "B"]), {"static": ["reactive"]}, [tmp_path])
     with pytest.raises(FileNotFoundError, match="table=ghost"):
         benchmark.with_controls(benchmark.by_seed(dynamic, ["A", "B"]), {"ghost": ["x"]}, [tmp_path])
+
+
+def test_no_tables_seed_view_shares_its_results_file():
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(ROOT / "recipes/configs/benchmark.yaml")
+    for preset in cfg.presets.values():
+        for name, table in preset.tables.items():
+            assert table.get("by_seed") != name, name  # the view would overwrite benchmark_<name>.json

@@ -51,7 +51,7 @@ TABLES = {
 SEED_TABLES = {
     "imagination_seeds": (
         "benchmark_imagination_seeds.json",
-        "python recipes/benchmark.py table=imagination_seeds",
+        "python recipes/benchmark.py table=imagination_grounded",
     ),
 }
 COST = ("bench_cost.json", "python recipes/bench_cost.py")

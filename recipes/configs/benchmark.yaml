@@ -348,7 +348,7 @@ presets:
             overrides: {action: {perceptual_position: true}, vision: {stem: conv, instruction_film: true}}
           reactive_grounded_seed1: {<<: *static_grounded, seed: 1}
           reactive_grounded_seed2: {<<: *static_grounded, seed: 2}
-      imagination_seeds:     # table imagination from 3 seeds (results/benchmark_imagination_seeds.json), both
+      imagination_grounded:  # table imagination from 3 seeds (results/benchmark_imagination_seeds.json), both
         tasks: [InterceptMedium, ConveyorPickMid]   # methods grounded as table static's reactive_grounded:
         demos_of: imagination                       # a moving cube must first be found to be picked
         train: *dynamic_train
