@@ -666,7 +666,7 @@ def main(cfg: DictConfig) -> None:
     if table.get("by_seed"):  # the rows again, grouped by method over their seeds
         view_json = Path(cfg.results_dir) / f"benchmark_{table.by_seed}.json"
         view = by_seed(results, tasks)
-        controls = OmegaConf.to_container(table.get("controls") or {}, resolve=True)
+        controls = OmegaConf.to_container(table.controls, resolve=True) if table.get("controls") else {}
         view = with_controls(view, controls, [Path(cfg.results_dir), RECORD])
         write_json(view_json, view)
         view_json.with_suffix(".md").write_text(seed_markdown(view))
