@@ -7,6 +7,7 @@ import dataclasses
 import json
 import os
 
+import numpy as np
 import pytest
 import torch
 import torch.multiprocessing as mp
@@ -16,7 +17,12 @@ from mvla_rl.data import DemoConfig, DemoDataset, collect_demos
 from mvla_rl.data.sampling import history_indices
 from mvla_rl.imagination.metrics import future_clips
 from mvla_rl.imagination.world_model import LatentVideoWorldModel
-from mvla_rl.training.world_model import WorldModelTrainConfig, adapt_world_model, evaluate_world_model
+from mvla_rl.training.world_model import (
+    WorldModelTrainConfig,
+    adapt_world_model,
+    clips_per_task,
+    evaluate_world_model,
+)
 from tests.recipe_runner import run_recipe
 from tests.test_distributed import _port
 
@@ -135,3 +141,28 @@ def test_the_autoencoder_is_frozen_once_the_unet_trains(moving, tmp_path):
     for k in vae:
         torch.testing.assert_close(b[k], a[k], rtol=0, atol=0, msg=k)
     assert sum(not torch.equal(a[k], b[k]) for k in unet) > 10  # stage 2 trained the UNet alone
+
+
+def test_held_out_clips_are_drawn_per_task():
+    task = np.array([1] * 200 + [0] * 5)  # one task of long episodes, one of short ones
+    pick = clips_per_task(task, 4, seed=0)
+    assert np.bincount(task[pick]).tolist() == [4, 4]  # each task its own 4, not 8 of the long one's
+    assert len(set(pick.tolist())) == 8
+    assert np.bincount(task[clips_per_task(task, 10, seed=0)]).tolist() == [5, 10]  # all of a short task
+    assert len(clips_per_task(np.zeros(0, dtype=np.int64), 4, seed=0)) == 0
+
+
+def test_bench_world_model_reports_each_task_beside_copying(tmp_path):
+    out = tmp_path / "bench.json"
+    args = ["tasks=[InterceptMedium,ConveyorPickMid]", "image_sizes=[32]", "episodes=6", f"out={out}"]
+    args += [f"out_dir={tmp_path / 'work'}", "adapt.steps=3", "adapt.vae_steps=1", "adapt.batch=2"]
+    stdout = run_recipe("bench_world_model.py", [*args, "adapt.eval_clips=2"])
+    report = json.loads(out.read_text())
+    size = report["sizes"]["32"]
+    assert size["past_frames"] == 2 and size["held_out_clips"] == 4  # 2 clips of each task
+    assert set(size["tasks"]) == {"InterceptMedium", "ConveyorPickMid"}
+    for task, m in size["tasks"].items():
+        names = {"world_model_1_step", "world_model_full", "copy_current_frame", "true_future_latents"}
+        assert set(m) == names
+        assert 0 < m["copy_current_frame"]["psnr"] < 100 and m["copy_current_frame"]["epe"] >= 0
+        assert f"| 32 | {task} |" in stdout

@@ -54,7 +54,7 @@ class WorldModelTrainConfig:
     lr: float = 1e-3
     seed: int = 0
     held_out_every: int = 5  # episodes whose id % held_out_every == 0 are held out for the metrics
-    eval_clips: int = 24
+    eval_clips: int = 24  # held-out clips per task (a task of short episodes is not crowded out)
     eval_steps_full: int = 10  # "full" denoising for the metrics and figure (1 step is the policy's)
     checkpoint_every: int = 100
     resume: bool = True
@@ -167,6 +167,17 @@ def evaluate_world_model(
     return summary, np.concatenate(rows, 0)
 
 
+def clips_per_task(task: np.ndarray, per_task: int, seed: int) -> np.ndarray:
+    """Indices into the held-out clips (``task [M]``, each clip's task id): up to ``per_task``
+    of each task, drawn at random, in task order. Drawn from all clips at once, a task of
+    short episodes (InterceptMedium's 7 frames against ConveyorPickMid's 160) would get none."""
+    rng = np.random.default_rng(seed)
+    return np.concatenate(
+        [rng.permutation(np.flatnonzero(task == t))[:per_task] for t in np.unique(task)]
+        or [np.zeros(0, dtype=np.int64)]
+    )
+
+
 def adapt_world_model(cfg: WorldModelTrainConfig) -> dict[str, Any]:
     """Train (or resume) on ``cfg.dataset``; write ``checkpoint.pt``, ``metrics.json`` and
     ``imagined_futures.png`` to ``cfg.out_dir``; return the metrics (rank 0)."""
@@ -187,7 +198,8 @@ def adapt_world_model(cfg: WorldModelTrainConfig) -> dict[str, Any]:
     held = episode[current] % cfg.held_out_every == 0
     mine = ~held & (episode[current] % size == rank)  # this rank's training episodes
     train_cur, train_fut = torch.as_tensor(current[mine]), torch.as_tensor(future[mine])
-    pick = np.random.default_rng(cfg.seed).permutation(held.sum())[: cfg.eval_clips]
+    task_id = ds.frames["task_id"].numpy()
+    pick = clips_per_task(task_id[current[held]], cfg.eval_clips, cfg.seed)
     eval_cur, eval_fut = current[held][pick], future[held][pick]
     if len(train_cur) == 0 or len(eval_cur) == 0:
         raise ValueError(

@@ -23,7 +23,7 @@ batch: 16               # per rank
 lr: 1e-3
 seed: 0
 held_out_every: 5       # episodes whose id % held_out_every == 0 are held out for the metrics
-eval_clips: 24
+eval_clips: 24          # held-out clips per task
 eval_steps_full: 10     # "full" denoising for the figure and metrics (1 step is the policy's)
 checkpoint_every: 100
 resume: true
