@@ -27,6 +27,21 @@ def test_ridge_probe_reads_a_linear_quantity_and_not_noise(features):
     assert 0.9 * spread < missing < 1.6 * spread
 
 
+@pytest.mark.parametrize("features", [6, 150])  # the Gram path, and the dual one (more features than rows)
+def test_ridge_probe_is_the_ridge_fit_on_standardised_features(features):
+    torch.manual_seed(1)
+    x = (torch.randn(120, features) * torch.linspace(0.1, 10, features) + 50.0).double()  # offset, scaled
+    y = torch.randn(120, 2, dtype=torch.float64)
+    a = (x[:100] - x[:100].mean(0)) / (x[:100].std(0) + 1e-6)
+    w = torch.linalg.solve(
+        a.T @ a + 3.0 * torch.eye(features, dtype=a.dtype), a.T @ (y[:100] - y[:100].mean(0))
+    )
+    pred = ((x[100:] - x[:100].mean(0)) / (x[:100].std(0) + 1e-6)) @ w + y[:100].mean(0)
+    expected = float((pred - y[100:]).norm(dim=-1).mean())
+    found = ridge_probe(x, y, 100, penalties=(3.0,))
+    assert found["penalty"] == 3.0 and found["error"] == pytest.approx(expected, rel=1e-9)
+
+
 def test_ridge_probe_refuses_a_split_with_an_empty_side():
     with pytest.raises(ValueError, match="n_train"):
         ridge_probe(torch.randn(10, 3), torch.randn(10, 2), 10)

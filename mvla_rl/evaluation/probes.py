@@ -131,23 +131,33 @@ def ridge_probe(
     distance between read-out and truth. The penalty is chosen from ``penalties`` on the
     last ``val_fraction`` of the training rows, then refitted on all of them. Rows are
     taken in order, so a caller that sorts them by episode splits by episode. Solved in
-    the dual (an N x N system) when there are more features than rows."""
+    the dual (an N x N system) when there are more features than rows; otherwise from the
+    features' Gram matrix, summed once over the rows and shared by every penalty (the
+    dominant cost: N x D^2)."""
     if not 0 < n_train < len(y):
         raise ValueError(f"n_train must leave rows on both sides: {n_train} of {len(y)}")
     n_fit = int(round((1.0 - val_fraction) * n_train))
     if not 0 < n_fit < n_train:
         raise ValueError(f"val_fraction={val_fraction} leaves no rows to fit or to choose the penalty on")
     x, y = x.flatten(1).double(), y.double()
+    x = x - x[:n_fit].mean(0)  # a shift the standardisation removes; it keeps the Gram sums well conditioned
+    primal = x.shape[1] <= n_fit
+    if primal:  # raw sums over the first n_fit rows, then over the first n_train
+        gram_fit = x[:n_fit].T @ x[:n_fit]
+        gram = {n_fit: gram_fit, n_train: gram_fit + x[n_fit:n_train].T @ x[n_fit:n_train]}
 
     def fit(rows: int, penalty: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         mean, std = x[:rows].mean(0), x[:rows].std(0) + 1e-6
         y_mean = y[:rows].mean(0)
-        a = (x[:rows] - mean) / std
-        eye = torch.eye(min(a.shape), dtype=a.dtype)
-        if a.shape[1] > a.shape[0]:  # dual: w = A^T (A A^T + l I)^-1 y
+        if primal:  # A = (X - mean) / std: A^T A = (X^T X - rows mean mean^T) / (std std^T)
+            ata = (gram[rows] - rows * torch.outer(mean, mean)) / torch.outer(std, std)
+            aty = (x[:rows].T @ (y[:rows] - y_mean)) / std[:, None]
+            eye = torch.eye(len(ata), dtype=ata.dtype)
+            w = torch.linalg.solve(ata + penalty * eye, aty)
+        else:  # dual: w = A^T (A A^T + l I)^-1 y
+            a = (x[:rows] - mean) / std
+            eye = torch.eye(rows, dtype=a.dtype)
             w = a.T @ torch.linalg.solve(a @ a.T + penalty * eye, y[:rows] - y_mean)
-        else:
-            w = torch.linalg.solve(a.T @ a + penalty * eye, a.T @ (y[:rows] - y_mean))
         return mean, std, w, y_mean
 
     def error(params: tuple[Tensor, Tensor, Tensor, Tensor], rows: slice) -> float:
