@@ -1,4 +1,4 @@
-# The demonstration of memory at work (about 12 minutes on 2 cores): python recipes/demo.py (make demo)
+# The demonstration of memory at work (about 10 minutes on 2 cores): python recipes/demo.py (make demo)
 defaults:
   - _self_
   - override hydra/job_logging: disabled
@@ -12,7 +12,7 @@ eval_envs: 10
 jobs: 2                   # the two policies trained side by side, one core each
 out_dir: outputs/demo
 train:                    # TrainConfig fields (both methods)
-  steps: 1500              # the memory emerges after about 1,000 steps (benchmark table shell)
+  steps: 1250              # the memory emerges after about 1,000 steps (benchmark table shell)
   batch: 4
   window: 16               # a window holds the cue and the decision, 9-13 frames later
   lr: 5e-4
@@ -24,12 +24,14 @@ train:                    # TrainConfig fields (both methods)
   # keep their gradient, and two training-only heads on the tokens' mean, standardised: one
   # regresses each frame's chunk, one (weighted 4x) the coming decision's chunk; one noise
   # draw per window (half the step's time, some of its learning). The reactive policy gets
-  # the same (its memory fields unused)
+  # the same (its memory fields unused). Both see through convolutional stems (vision.stem=conv):
+  # they validated higher than the patch embedding at this budget (docs/findings.md)
   decision_windows: true
   noise_bias: all
   overrides:
     action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true, repeat: 1}
     memory: {length: 4, backprop_writes: true}
+    vision: {stem: conv}
 
 hydra:
   run:
