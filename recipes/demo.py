@@ -1,4 +1,4 @@
-"""The demonstration: a policy with memory against one without, on a memory task (~12 minutes on 2 cores).
+"""The demonstration: a policy with memory against one without, on a memory task (~9 minutes on 2 cores).
 
     python recipes/demo.py        # make demo
 
