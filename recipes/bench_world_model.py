@@ -24,10 +24,8 @@ from omegaconf import DictConfig, OmegaConf
 from mvla_rl.config import WorldModelConfig
 from mvla_rl.data import DemoConfig, collect_demos
 from mvla_rl.data.atomic import write_json
-from mvla_rl.training.world_model import WorldModelTrainConfig, adapt_world_model
+from mvla_rl.training.world_model import PREDICTORS, WorldModelTrainConfig, adapt_world_model
 from recipes.benchmark import commit
-
-PREDICTORS = ("world_model_1_step", "world_model_full", "copy_current_frame", "true_future_latents")
 
 
 def rows(metrics: dict) -> dict[str, dict[str, dict[str, float]]]:

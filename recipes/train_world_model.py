@@ -17,7 +17,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from mvla_rl.config import WorldModelConfig
-from mvla_rl.training.world_model import WorldModelTrainConfig, adapt_world_model
+from mvla_rl.training.world_model import PREDICTORS, WorldModelTrainConfig, adapt_world_model
 
 
 def to_config(cfg: DictConfig) -> WorldModelTrainConfig:
@@ -30,10 +30,9 @@ def main(cfg: DictConfig) -> None:
     metrics = adapt_world_model(to_config(cfg))
     if "rank" in metrics:
         return
-    names = ("world_model_1_step", "world_model_full", "copy_current_frame", "true_future_latents")
     for task, values in [("all tasks", metrics), *metrics["per_task"].items()]:
         print(task)
-        for name in names:
+        for name in PREDICTORS:
             m = values[name]
             print(f"  {name:20s} PSNR {m['psnr']:6.2f}  SSIM {m['ssim']:.3f}  flow EPE {m['epe']:.3f} px")
     print(

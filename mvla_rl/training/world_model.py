@@ -116,6 +116,11 @@ def _hwc(x: Tensor) -> np.ndarray:
     return x.movedim(-3, -1).numpy()
 
 
+# what evaluate_world_model scores, each against the true future: the policy's one denoising
+# step, full denoising, copying the current frame, and the true future's latents decoded
+PREDICTORS = ("world_model_1_step", "world_model_full", "copy_current_frame", "true_future_latents")
+
+
 @torch.no_grad()
 def evaluate_world_model(
     wm: LatentVideoWorldModel,
@@ -133,8 +138,7 @@ def evaluate_world_model(
     frame, and for the true future's latents decoded as an imagined change (the limit the
     autoencoder sets); with ``tasks`` (each clip's task), the same per task under
     ``"per_task"``; and a figure (rows true / 1 step / full, for the first two clips)."""
-    names = ("world_model_1_step", "world_model_full", "copy_current_frame", "true_future_latents")
-    buckets: dict[str, dict[str, list[float]]] = {name: {"mse": [], "ssim": [], "epe": []} for name in names}
+    buckets: dict[str, dict[str, list[float]]] = {n: {"mse": [], "ssim": [], "epe": []} for n in PREDICTORS}
     gen = torch.Generator().manual_seed(seed)
     rows = []
     wm.eval()
@@ -252,7 +256,7 @@ def adapt_world_model(cfg: WorldModelTrainConfig) -> dict[str, Any]:
     distributed.cleanup()
     if rank > 0:
         return {"rank": rank, "steps": cfg.steps}
-    task_of = [ds.tasks[int(i)] for i in ds.frames["task_id"][torch.as_tensor(eval_cur)].tolist()]
+    task_of = [ds.tasks[int(i)] for i in task_id[eval_cur]]
     metrics, figure = evaluate_world_model(
         wm, images, history, texts, eval_cur, eval_fut, cfg.eval_steps_full, cfg.seed, task_of
     )
