@@ -302,6 +302,12 @@ class ActionConfig:
     # In a memory task the frames of the cue and of the delay then carry a target that the
     # cue decides, so the cue must be written legibly and carried forward; used in training only
     foresight_weight: float = 0.0
+    # the foresight head also reads the decision frame's own perceptual tokens (their mean,
+    # as the encoder gives them, before any memory) where that frame is in the window: the
+    # decision may depend on what only the decision frame shows (RememberColor: where the
+    # cue's colour lies), so the earlier frames' target is answerable from the cue and the
+    # decision's scene together, and what they must carry is the cue; training only
+    foresight_context: bool = False
     # the read-out heads (aux, foresight) standardise what they read per feature (BatchNorm):
     # the tokens vary little across episodes beside their common part (a ball a few pixels
     # wide), and unstandardised a head learns that part slowly from a few windows a step
@@ -312,6 +318,10 @@ class ActionConfig:
         names = ("action_dim", "chunk", "width", "depth", "heads", "train_steps", "inference_steps", "repeat")
         _at_least(self, "action", 1, *names)
         _at_least(self, "action", 0, "aux_weight", "foresight_weight")
+        if self.foresight_context and not self.foresight_weight:
+            raise ValueError(
+                "action.foresight_context=true is read by the foresight head: set action.foresight_weight > 0"
+            )
         if self.inference_steps > self.train_steps:
             raise ValueError(
                 f"action.inference_steps={self.inference_steps} must be <= train_steps={self.train_steps}"

@@ -11,6 +11,9 @@ CHUNK_KEY = ("vla_action", "chunk")  # the action chunk a call planned [*B, T, A
 # and its padding [B, T, chunk] (all True for frames with no decision ahead)
 FORESIGHT_KEY = ("vla_action", "foresight")
 FORESIGHT_PAD_KEY = ("vla_action", "foresight_is_pad")
+# where in its window each frame's next decision frame is [B, T] (-1: not in the window),
+# for the foresight head's context (``action.foresight_context``)
+FORESIGHT_AT_KEY = ("vla_action", "foresight_at")
 ATTENTION_KEY = (FEATURES, "memory_attention")  # {stream: [*B, L], stream_time, stream_valid}
 IMAGINATION_FEATURES_KEY = "imagination_features"  # cached world-model features of a dataset frame
 IMAGINATION_FRAMES_KEY = "imagination_frames"  # a frame's last P+1 frames, what the world model reads

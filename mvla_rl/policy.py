@@ -43,6 +43,7 @@ from mvla_rl.imagination.module import LatentImagination
 from mvla_rl.keys import (
     ATTENTION_KEY,
     CHUNK_KEY,
+    FORESIGHT_AT_KEY,
     FORESIGHT_KEY,
     FORESIGHT_PAD_KEY,
     IMAGINATION_FEATURES_KEY,
@@ -149,19 +150,21 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         )
         ac = config.action
         # training only: [perceptual tokens (their mean, or all); cognitive token] -> a clean
-        # chunk, the frame's own (aux) or its next decision's (foresight)
+        # chunk, the frame's own (aux) or its next decision's (foresight; with
+        # foresight_context it also reads the decision frame's encoder tokens' mean)
         reads = (pw if ac.aux_tokens == "mean" else n_tokens * pw) + cw
 
-        def readout_head(weight: float) -> nn.Module | None:
+        def readout_head(weight: float, extra: int = 0) -> nn.Module | None:
             if weight == 0:
                 return None
-            norm = [nn.BatchNorm1d(reads)] if ac.readout_norm else []
+            width = reads + extra
+            norm = [nn.BatchNorm1d(width)] if ac.readout_norm else []
             return nn.Sequential(
-                *norm, nn.Linear(reads, cw), nn.GELU(), nn.Linear(cw, ac.chunk * ac.action_dim)
+                *norm, nn.Linear(width, cw), nn.GELU(), nn.Linear(cw, ac.chunk * ac.action_dim)
             )
 
         self.aux_head = readout_head(ac.aux_weight)
-        self.foresight_head = readout_head(ac.foresight_weight)
+        self.foresight_head = readout_head(ac.foresight_weight, pw if ac.foresight_context else 0)
         self.normalizer = ActionNormalizer(config.action.action_dim)
         self.executor = ChunkExecutor(config.execution, config.action.chunk, config.action.action_dim)
         self.image_keys = [("observation", cam) for cam in config.vision.cameras]
@@ -253,6 +256,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         write: bool = False,
         start: TensorDictBase | None = None,
         sequence: bool = False,
+        encoded: tuple[Tensor, Tensor] | None = None,
     ) -> tuple[Tensor, Tensor, dict[str, TensorDictBase]]:
         """The tokens that condition the expert (p_bar [B*, N, d_p], c~ [B*, d_c]): encoder,
         memory, imagination, LSTM and robot state, in that order, in one of two modes (as
@@ -263,12 +267,14 @@ class MemoryVLAPolicy(TensorDictModuleBase):
           where ``need``: open loop writes per chunk);
         - ``sequence`` mode (training): ``tensordict`` [B, T] in time order from ``start``
           [B] (None: empty), ``is_init`` [B, T]. Returns the final states too (detached).
+
+        ``encoded``: the encoder's (p, c) of these inputs where the caller has them.
         """
         batch = tuple(tensordict.batch_size)
         flat = int(torch.Size(batch).numel())
         device = is_init.device
         images, texts = self.inputs(tensordict)
-        p, c = self._encode(images, texts)
+        p, c = self._encode(images, texts) if encoded is None else encoded
         final: dict[str, TensorDictBase] = {}
         if self.memory is not None:
             if sequence:
@@ -488,7 +494,9 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             raise ValueError(f"loss expects a [B, T] TensorDict, got batch {tuple(batch.batch_size)}")
         b, t = batch.batch_size
         is_init = batch.get("is_init", torch.zeros(b, t, 1, dtype=torch.bool)).reshape(b, t)
-        p, c, final = self._temporal(batch, is_init, start=state, sequence=True)
+        ac = self.config.action
+        encoded = self._encode(*self.inputs(batch)) if ac.foresight_context else None
+        p, c, final = self._temporal(batch, is_init, start=state, sequence=True, encoded=encoded)
         target = self.normalizer.normalize(batch.get(CHUNK_KEY)).flatten(0, 1)
         pad = batch.get("action_is_pad", None)
         pad = pad.flatten(0, 1) if pad is not None else None
@@ -499,7 +507,6 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         weight = weight.flatten(0, 1) if weight is not None else None
         carry = TensorDict(final, batch_size=[b]) if final else None
         loss = self.expert.loss(p, c, target, pad, noise, tau, weight)
-        ac = self.config.action
         if self.aux_head is not None:
             loss = loss + ac.aux_weight * self.readout_loss(self.aux_head, p, c, target, pad, weight)
         if self.foresight_head is not None:
@@ -511,17 +518,48 @@ class MemoryVLAPolicy(TensorDictModuleBase):
                 )
             ahead_pad = batch.get(FORESIGHT_PAD_KEY).flatten(0, 1)
             ahead = self.normalizer.normalize(ahead).flatten(0, 1)
-            loss = loss + ac.foresight_weight * self.readout_loss(self.foresight_head, p, c, ahead, ahead_pad)
+            context = None
+            if ac.foresight_context:
+                at = batch.get(FORESIGHT_AT_KEY, None)
+                if at is None:
+                    raise ValueError(
+                        f"action.foresight_context=true needs the batch's {FORESIGHT_AT_KEY} "
+                        "(mvla_rl.training.imitation.BatchBuilder writes it)"
+                    )
+                context = self.decision_context(encoded[0].view(b, t, *encoded[0].shape[1:]), at)
+                ahead_pad = ahead_pad | (at < 0).flatten()[:, None]
+            loss = loss + ac.foresight_weight * self.readout_loss(
+                self.foresight_head, p, c, ahead, ahead_pad, context=context
+            )
         return loss, carry
 
-    def aux_chunk(self, p: Tensor, c: Tensor, head: nn.Module | None = None) -> Tensor:
+    @staticmethod
+    def decision_context(encoded: Tensor, at: Tensor) -> Tensor:
+        """The foresight head's context [B*T, d_p]: for each frame of a window, the mean of
+        the encoder's perceptual tokens ``encoded`` [B, T, N, d_p] at the window position
+        ``at`` [B, T] of its next decision (zeros where -1: not in the window)."""
+        mean = encoded.mean(2)  # [B, T, d_p]
+        ctx = torch.gather(mean, 1, at.clamp(min=0)[..., None].expand(-1, -1, mean.shape[-1]))
+        return (ctx * (at >= 0)[..., None].to(ctx.dtype)).flatten(0, 1)
+
+    def aux_chunk(
+        self, p: Tensor, c: Tensor, head: nn.Module | None = None, context: Tensor | None = None
+    ) -> Tensor:
         """A read-out head's normalised chunk [B*, chunk, A] (the auxiliary head's unless
         ``head``) from the tokens the DiT reads: p [B*, N, d_p] (their mean, or all
-        flattened: ``action.aux_tokens``), c [B*, d_c]."""
+        flattened: ``action.aux_tokens``), c [B*, d_c], and for the foresight head with
+        ``action.foresight_context`` its ``context`` [B*, d_p] (``decision_context``)."""
         ac = self.config.action
         seen = p.mean(1) if ac.aux_tokens == "mean" else p.flatten(1)
         head = self.aux_head if head is None else head
-        return head(torch.cat([seen, c], -1)).view(len(c), ac.chunk, ac.action_dim)
+        wants = head is self.foresight_head and ac.foresight_context
+        if wants != (context is not None):
+            raise ValueError(
+                "the foresight head with action.foresight_context reads a context (decision_context), "
+                "and no other head does"
+            )
+        parts = [seen, c] + ([context] if context is not None else [])
+        return head(torch.cat(parts, -1)).view(len(c), ac.chunk, ac.action_dim)
 
     def readout_loss(
         self,
@@ -531,11 +569,12 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         target: Tensor,
         pad: Tensor | None,
         weight: Tensor | None = None,
+        context: Tensor | None = None,
     ) -> Tensor:
-        """A read-out head's masked MSE: ``aux_chunk(p, c, head)`` regresses the normalised
-        clean chunk ``target`` [B*, chunk, A]; ``pad`` [B*, chunk] and ``weight`` [B*] as in
-        the diffusion loss (0 where every step is padded)."""
-        pred = self.aux_chunk(p, c, head)
+        """A read-out head's masked MSE: ``aux_chunk(p, c, head, context)`` regresses the
+        normalised clean chunk ``target`` [B*, chunk, A]; ``pad`` [B*, chunk] and ``weight``
+        [B*] as in the diffusion loss (0 where every step is padded)."""
+        pred = self.aux_chunk(p, c, head, context)
         err = (pred - target).pow(2).mean(-1)
         keep = torch.ones_like(err) if pad is None else (~pad).to(err.dtype)
         if weight is not None:

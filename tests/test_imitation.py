@@ -25,6 +25,7 @@ from mvla_rl.training.imitation import (
     lr_lambda,
     policy_config,
     policy_for,
+    policy_inputs,
     train,
 )
 from tests.policy_utils import tiny_config, tiny_policy
@@ -257,6 +258,26 @@ def test_foresight_targets_are_the_next_decisions_chunk_and_padded_after_it(demo
             torch.testing.assert_close(ahead[frame], chunk[d])
             assert torch.equal(pad[frame], batch["action_is_pad"][0, d])
         assert pad[d].all() and pad[d + 1].all()  # at and after the decision: no target
+    assert ("vla_action", "foresight_at") not in batch.keys(True)
+
+
+def test_foresight_context_points_at_the_next_decision_in_the_window(demos):
+    table = FrameTable([demos])
+    n = table.episode.shape[0]
+    action = {**TINY["action"], "foresight_weight": 1.0, "foresight_context": True}
+    build = BatchBuilder(table, policy_config("memoryvla", {**TINY, "action": action}), None)
+    decision = torch.nonzero(decision_frames(table.action, table.episode)).squeeze(-1)
+    d = int(decision[0])
+    start = int(torch.nonzero(table.episode == table.episode[d])[0])
+    whole = torch.arange(start, min(d + 3, n))[None]  # the episode's start to past its decision
+    at = build(whole, torch.zeros_like(whole, dtype=torch.bool))["vla_action", "foresight_at"][0]
+    assert at[: d - start].eq(d - start).all()  # every frame before it: the decision's position
+    assert at[d - start :].eq(-1).all()  # at and after it: none ahead
+    cut = torch.arange(start, d)[None]  # a window that stops before its decision
+    at = build(cut, torch.zeros_like(cut, dtype=torch.bool))["vla_action", "foresight_at"][0]
+    assert at.eq(-1).all()
+    with pytest.raises(ValueError, match="foresight_context=true is read by the foresight head"):
+        policy_config("memoryvla", {**TINY, "action": {**TINY["action"], "foresight_context": True}})
 
 
 def test_decision_switches_are_checked_and_train(demos, tmp_path):
@@ -332,6 +353,25 @@ def test_the_memory_probe_measures_known_values_on_a_hand_made_policy(demos):
     rows = MemoryProbe(BatchBuilder(table, ahead.config, None), ids)(ahead)
     for name in ("first", "last"):
         assert abs(rows[f"foresight_error_{name}"] - float((true - middle).abs().mean())) < 1e-5
+    # with a context, the head reads the decision frame's encoder tokens at every frame: a
+    # head that reads only the context answers the same at the cue's frame and before it
+    action = {**TINY["action"], "foresight_weight": 1.0, "foresight_context": True}
+    ctx = policy_for(table, "memoryvla", {**TINY, "action": action}).eval()
+    build = BatchBuilder(table, ctx.config, None)
+    probe = MemoryProbe(build, ids)
+    first = ctx.foresight_head[0]
+    with torch.no_grad():
+        frames = probe.decision[:, None]
+        decision = policy_inputs(build(frames, torch.ones_like(frames, dtype=torch.bool))[:, 0])
+        enc = ctx._encode(*ctx.inputs(decision))[0].mean(1)  # [n, d_p]
+        first.weight[:, : -enc.shape[-1]] = 0.0  # the head reads only the context
+        rows = probe(ctx)
+        seen = torch.cat([torch.zeros(len(enc), first.in_features - enc.shape[-1]), enc], -1)
+        chunk = ctx.foresight_head(seen).view(len(enc), ctx.config.action.chunk, -1)
+        direct = ctx.normalizer.unnormalize(chunk)[:, 0, 0]
+    expected = float((direct - true).abs().mean())
+    for name in ("first", "last"):
+        assert abs(rows[f"foresight_error_{name}"] - expected) < 1e-5
 
 
 def test_training_with_the_probe_holds_its_episodes_out_and_writes_probes_json(demos, tmp_path):

@@ -134,3 +134,34 @@ def test_readout_norm_makes_the_heads_blind_to_what_every_frame_shares():
     assert not torch.allclose(plain.aux_chunk(*shifted), plain.aux_chunk(p, c), atol=1e-2)
     scaled = normed.aux_chunk(p * 0.1, c * 0.1)  # and a small variation is read as a large one
     torch.testing.assert_close(scaled, normed.aux_chunk(p, c), atol=1e-2, rtol=1e-2)
+
+
+def test_the_foresight_context_is_the_decision_frames_encoder_tokens():
+    action = {"cfg_dropout": 0.0, "foresight_weight": 0.5, "foresight_context": True}
+    policy = tiny_policy(True, action=action).train()
+    policy.normalizer.low.fill_(-1.0)
+    policy.normalizer.high.fill_(1.0)
+    batch = _batch()
+    b, t = batch.batch_size
+    ahead = torch.rand(b, t, *batch["vla_action", "chunk"].shape[2:]) * 2 - 1
+    pad = torch.zeros(b, t, ahead.shape[2], dtype=torch.bool)
+    batch["vla_action", "foresight"], batch["vla_action", "foresight_is_pad"] = ahead, pad
+    with pytest.raises(ValueError, match="foresight_context=true needs the batch's"):
+        policy.loss(batch)
+    at = torch.full((b, t), -1, dtype=torch.long)
+    at[:, 0] = t - 1  # the first frame's decision is the window's last frame; no other frame has one
+    batch["vla_action", "foresight_at"] = at
+    with_foresight = policy.loss(batch)[0]
+    head, policy.foresight_head = policy.foresight_head, None
+    diffusion = policy.loss(batch)[0]
+    policy.foresight_head = head
+    with torch.no_grad():
+        p, c, _ = policy._temporal(batch, batch["is_init"].reshape(b, t), start=None, sequence=True)
+        encoded = policy._encode(*policy.inputs(batch))[0].view(b, t, -1, p.shape[-1])
+        context = encoded[:, t - 1].mean(1)  # the decision frame's encoder tokens' mean
+        first = p.view(b, t, *p.shape[1:])[:, 0].mean(1), c.view(b, t, -1)[:, 0]
+        pred = head(torch.cat([*first, context], -1))
+        expected = 0.5 * (pred.view(b, *ahead.shape[2:]) - ahead[:, 0]).pow(2).mean()
+    torch.testing.assert_close(with_foresight - diffusion, expected)
+    with pytest.raises(ValueError, match="reads a context"):
+        policy.aux_chunk(p, c, head)

@@ -44,6 +44,7 @@ from mvla_rl.data.sampling import (
 from mvla_rl.evaluation.selection import validation_success
 from mvla_rl.keys import (
     CHUNK_KEY,
+    FORESIGHT_AT_KEY,
     FORESIGHT_KEY,
     FORESIGHT_PAD_KEY,
     IMAGINATION_FEATURES_KEY,
@@ -258,6 +259,7 @@ class BatchBuilder:
         self.chunk, self.pad = chunk_indices(table.episode, config.action.chunk)
         # per frame: its episode's decision frame if that is still ahead, else -1
         self.ahead = next_decisions(self.decision, table.episode) if config.action.foresight_weight else None
+        self.context = config.action.foresight_context
         k = config.vision.history
         self.history = history_indices(table.episode, k) if k > 1 else None
         im = config.imagination
@@ -292,6 +294,9 @@ class BatchBuilder:
             at = ahead.clamp(min=0)
             td.set(FORESIGHT_KEY, t_.action[self.chunk[at]])
             td.set(FORESIGHT_PAD_KEY, self.pad[at] | (ahead < 0)[..., None])
+            if self.context:  # where in the window that decision is (-1: not in it)
+                match = (idx[:, None, :] == ahead[:, :, None]) & (ahead >= 0)[..., None]  # [B, T, T]
+                td.set(FORESIGHT_AT_KEY, torch.where(match.any(-1), match.long().argmax(-1), -1))
         if self.noise_bias != "none":
             td.set(("vla_action", "tau"), self.timesteps(idx))
         if t_.features is not None:

@@ -106,6 +106,12 @@ class MemoryProbe:
         has_aux = policy.aux_head is not None
         has_foresight = policy.foresight_head is not None
         ahead_first, ahead_last = torch.empty(n, 3), torch.empty(n, 3)
+        context = None  # the decision frame's encoder tokens' mean, for a head that reads it
+        if has_foresight and policy.config.action.foresight_context:
+            decision = policy_inputs(rows[:, span - 1]).to(device)  # idx stops at each decision
+            context = policy.decision_context(
+                policy._encode(*policy.inputs(decision))[0][:, None], torch.zeros(n, 1, dtype=torch.long)
+            ).to(device)
         streams = list(policy.memory.streams) if has_memory else []
         first = {s: torch.zeros(n) for s in streams}
         entropy = {s: torch.zeros(n) for s in streams}
@@ -120,10 +126,12 @@ class MemoryProbe:
                 aux[at] = self._aux_action(policy, td[at.to(device)]).cpu()
             last = (self.starts + t + 1 == self.decision).cpu()
             if has_foresight and t == 0:  # the cue's frame, every episode's first
-                ahead_first = self._aux_action(policy, td, policy.foresight_head).cpu()
+                ahead_first = self._aux_action(policy, td, policy.foresight_head, context).cpu()
                 ahead_last[last] = ahead_first[last]
             elif has_foresight and last.any():  # the frame before the decision, where it is
-                ahead_last[last] = self._aux_action(policy, td[last.to(device)], policy.foresight_head).cpu()
+                rows_last = last.to(device)
+                ctx = context[rows_last] if context is not None else None
+                ahead_last[last] = self._aux_action(policy, td[rows_last], policy.foresight_head, ctx).cpu()
             out = policy(td)
             state = out["next"].select(*state.keys())
             if not at.any():
@@ -158,12 +166,12 @@ class MemoryProbe:
         return out
 
     @staticmethod
-    def _aux_action(policy: MemoryVLAPolicy, td, head=None) -> Tensor:
+    def _aux_action(policy: MemoryVLAPolicy, td, head=None, context: Tensor | None = None) -> Tensor:
         """A read-out head's (the auxiliary one unless ``head``) first action (position
         dims, raw units) [n, 3] from the tokens of ``td`` and its stored state, as the
-        policy call computes them."""
+        policy call computes them (``context``: the foresight head's, where it reads one)."""
         p, c = policy.temporal_tokens(td)
-        return policy.normalizer.unnormalize(policy.aux_chunk(p, c, head))[:, 0, :3].float()
+        return policy.normalizer.unnormalize(policy.aux_chunk(p, c, head, context))[:, 0, :3].float()
 
 
 def emerged(rows: list[dict], fraction: float) -> int | None:
