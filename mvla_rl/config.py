@@ -302,13 +302,20 @@ class ActionConfig:
     # In a memory task the frames of the cue and of the delay then carry a target that the
     # cue decides, so the cue must be written legibly and carried forward; used in training only
     foresight_weight: float = 0.0
-    # the foresight head also reads the decision frame's own perceptual tokens (their mean,
-    # as the encoder gives them, before any memory) where that frame is in the window: the
-    # decision may depend on what only the decision frame shows (RememberColor: where the
-    # cue's colour lies), so the earlier frames' target is answerable from the cue and the
-    # decision's scene together, and what they must carry is the cue; training only
-    foresight_context: bool = False
-    # the read-out heads (aux, foresight) standardise what they read per feature (BatchNorm):
+    # the foresight head also reads the decision frame's own perceptual tokens ("mean": their
+    # mean, "all": all of them flattened, each token's place kept; as the encoder gives them,
+    # before any memory) where that frame is in the window: the decision may depend on what
+    # only the decision frame shows (RememberColor: where the cue's colour lies), so the
+    # earlier frames' target is answerable from the cue and the decision's scene together,
+    # and what they must carry is the cue; training only
+    foresight_context: Literal["none", "mean", "all"] = "none"
+    # a recall loss (a departure from the paper, 0: none): a third head on the tokens the DiT
+    # reads regresses, at every later frame of the window, the episode's first frame's encoder
+    # tokens' mean (no gradient into that target, standardised per feature over the batch).
+    # The suite's memory tasks show their cue first: the retrieval gets a target
+    # at every frame from the start, not only once the answer is learned; training only
+    recall_weight: float = 0.0
+    # the read-out heads (aux, foresight, recall) standardise what they read per feature (BatchNorm):
     # the tokens vary little across episodes beside their common part (a ball a few pixels
     # wide), and unstandardised a head learns that part slowly from a few windows a step
     readout_norm: bool = False
@@ -317,10 +324,11 @@ class ActionConfig:
         check_types(self, "action.")
         names = ("action_dim", "chunk", "width", "depth", "heads", "train_steps", "inference_steps", "repeat")
         _at_least(self, "action", 1, *names)
-        _at_least(self, "action", 0, "aux_weight", "foresight_weight")
-        if self.foresight_context and not self.foresight_weight:
+        _at_least(self, "action", 0, "aux_weight", "foresight_weight", "recall_weight")
+        if self.foresight_context != "none" and not self.foresight_weight:
             raise ValueError(
-                "action.foresight_context=true is read by the foresight head: set action.foresight_weight > 0"
+                f"action.foresight_context={self.foresight_context} is read by the foresight head: "
+                "set action.foresight_weight > 0"
             )
         if self.inference_steps > self.train_steps:
             raise ValueError(

@@ -151,20 +151,21 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         ac = config.action
         # training only: [perceptual tokens (their mean, or all); cognitive token] -> a clean
         # chunk, the frame's own (aux) or its next decision's (foresight; with
-        # foresight_context it also reads the decision frame's encoder tokens' mean)
+        # foresight_context it also reads the decision frame's encoder tokens)
         reads = (pw if ac.aux_tokens == "mean" else n_tokens * pw) + cw
 
-        def readout_head(weight: float, extra: int = 0) -> nn.Module | None:
+        def readout_head(weight: float, extra: int = 0, out: int | None = None) -> nn.Module | None:
             if weight == 0:
                 return None
             width = reads + extra
             norm = [nn.BatchNorm1d(width)] if ac.readout_norm else []
-            return nn.Sequential(
-                *norm, nn.Linear(width, cw), nn.GELU(), nn.Linear(cw, ac.chunk * ac.action_dim)
-            )
+            out = ac.chunk * ac.action_dim if out is None else out
+            return nn.Sequential(*norm, nn.Linear(width, cw), nn.GELU(), nn.Linear(cw, out))
 
         self.aux_head = readout_head(ac.aux_weight)
-        self.foresight_head = readout_head(ac.foresight_weight, pw if ac.foresight_context else 0)
+        context = {"none": 0, "mean": pw, "all": n_tokens * pw}[ac.foresight_context]
+        self.foresight_head = readout_head(ac.foresight_weight, context)
+        self.recall_head = readout_head(ac.recall_weight, out=pw)
         self.normalizer = ActionNormalizer(config.action.action_dim)
         self.executor = ChunkExecutor(config.execution, config.action.chunk, config.action.action_dim)
         self.image_keys = [("observation", cam) for cam in config.vision.cameras]
@@ -475,7 +476,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
     ) -> tuple[Tensor, TensorDict | None]:
         """Diffusion BC loss on a [B, T] batch in time order (memory in sequence mode), plus
         ``action.aux_weight`` times the auxiliary head's and ``action.foresight_weight`` times
-        the foresight head's read-out loss (``readout_loss``) where it has them.
+        the foresight head's read-out loss (``readout_loss``) and ``action.recall_weight``
+        times the recall head's (``recall_loss``) where it has them.
 
         Reads images, instructions, ``is_init``, ``("vla_action", "chunk")`` [B, T, chunk, A]
         (raw actions) and optionally ``action_is_pad`` [B, T, chunk], ``step`` [B, T] (the
@@ -495,7 +497,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         b, t = batch.batch_size
         is_init = batch.get("is_init", torch.zeros(b, t, 1, dtype=torch.bool)).reshape(b, t)
         ac = self.config.action
-        encoded = self._encode(*self.inputs(batch)) if ac.foresight_context else None
+        needs_encoded = ac.foresight_context != "none" or self.recall_head is not None
+        encoded = self._encode(*self.inputs(batch)) if needs_encoded else None
         p, c, final = self._temporal(batch, is_init, start=state, sequence=True, encoded=encoded)
         target = self.normalizer.normalize(batch.get(CHUNK_KEY)).flatten(0, 1)
         pad = batch.get("action_is_pad", None)
@@ -519,27 +522,49 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             ahead_pad = batch.get(FORESIGHT_PAD_KEY).flatten(0, 1)
             ahead = self.normalizer.normalize(ahead).flatten(0, 1)
             context = None
-            if ac.foresight_context:
+            if ac.foresight_context != "none":
                 at = batch.get(FORESIGHT_AT_KEY, None)
                 if at is None:
                     raise ValueError(
-                        f"action.foresight_context=true needs the batch's {FORESIGHT_AT_KEY} "
-                        "(mvla_rl.training.imitation.BatchBuilder writes it)"
+                        f"action.foresight_context={ac.foresight_context} needs the batch's "
+                        f"{FORESIGHT_AT_KEY} (mvla_rl.training.imitation.BatchBuilder writes it)"
                     )
                 context = self.decision_context(encoded[0].view(b, t, *encoded[0].shape[1:]), at)
                 ahead_pad = ahead_pad | (at < 0).flatten()[:, None]
             loss = loss + ac.foresight_weight * self.readout_loss(
                 self.foresight_head, p, c, ahead, ahead_pad, context=context
             )
+        if self.recall_head is not None:
+            loss = loss + ac.recall_weight * self.recall_loss(p, c, encoded[0], is_init)
         return loss, carry
 
-    @staticmethod
-    def decision_context(encoded: Tensor, at: Tensor) -> Tensor:
-        """The foresight head's context [B*T, d_p]: for each frame of a window, the mean of
-        the encoder's perceptual tokens ``encoded`` [B, T, N, d_p] at the window position
-        ``at`` [B, T] of its next decision (zeros where -1: not in the window)."""
-        mean = encoded.mean(2)  # [B, T, d_p]
-        ctx = torch.gather(mean, 1, at.clamp(min=0)[..., None].expand(-1, -1, mean.shape[-1]))
+    def recall_loss(self, p: Tensor, c: Tensor, encoded: Tensor, is_init: Tensor) -> Tensor:
+        """The recall head's MSE: from the tokens the DiT reads (p [B*T, N, d_p], c [B*T,
+        d_c]) at each frame after its episode's first frame in the window (``is_init`` [B,
+        T] marks first frames), that first frame's encoder tokens' mean (``encoded`` [B*T,
+        N, d_p]), detached and standardised per feature over the batch (the cue is a small
+        variation on a common part); 0 where no frame has one."""
+        b, t = is_init.shape
+        pos = torch.arange(t, device=is_init.device).expand(b, t)
+        first = torch.where(is_init, pos, torch.full_like(pos, -1)).cummax(1).values  # [B, T]
+        keep = ((first >= 0) & (first < pos)).flatten()
+        if not keep.any():
+            return p.sum() * 0.0
+        mean = encoded.detach().mean(1).view(b, t, -1)
+        target = torch.gather(mean, 1, first.clamp(min=0)[..., None].expand(-1, -1, mean.shape[-1]))
+        target = target.flatten(0, 1)[keep]
+        target = (target - target.mean(0)) / (target.std(0, correction=0) + 1e-5)
+        seen = p.mean(1) if self.config.action.aux_tokens == "mean" else p.flatten(1)
+        pred = self.recall_head(torch.cat([seen, c], -1)[keep])
+        return (pred - target).pow(2).mean()
+
+    def decision_context(self, encoded: Tensor, at: Tensor) -> Tensor:
+        """The foresight head's context [B*T, d_p] (``foresight_context=mean``: the tokens'
+        mean) or [B*T, N * d_p] (``all``): for each frame of a window, the encoder's
+        perceptual tokens ``encoded`` [B, T, N, d_p] at the window position ``at`` [B, T] of
+        its next decision (zeros where -1: not in the window)."""
+        seen = encoded.mean(2) if self.config.action.foresight_context == "mean" else encoded.flatten(2)
+        ctx = torch.gather(seen, 1, at.clamp(min=0)[..., None].expand(-1, -1, seen.shape[-1]))
         return (ctx * (at >= 0)[..., None].to(ctx.dtype)).flatten(0, 1)
 
     def aux_chunk(
@@ -548,11 +573,11 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         """A read-out head's normalised chunk [B*, chunk, A] (the auxiliary head's unless
         ``head``) from the tokens the DiT reads: p [B*, N, d_p] (their mean, or all
         flattened: ``action.aux_tokens``), c [B*, d_c], and for the foresight head with
-        ``action.foresight_context`` its ``context`` [B*, d_p] (``decision_context``)."""
+        ``action.foresight_context`` its ``context`` (``decision_context``)."""
         ac = self.config.action
         seen = p.mean(1) if ac.aux_tokens == "mean" else p.flatten(1)
         head = self.aux_head if head is None else head
-        wants = head is self.foresight_head and ac.foresight_context
+        wants = head is self.foresight_head and ac.foresight_context != "none"
         if wants != (context is not None):
             raise ValueError(
                 "the foresight head with action.foresight_context reads a context (decision_context), "

@@ -264,7 +264,7 @@ def test_foresight_targets_are_the_next_decisions_chunk_and_padded_after_it(demo
 def test_foresight_context_points_at_the_next_decision_in_the_window(demos):
     table = FrameTable([demos])
     n = table.episode.shape[0]
-    action = {**TINY["action"], "foresight_weight": 1.0, "foresight_context": True}
+    action = {**TINY["action"], "foresight_weight": 1.0, "foresight_context": "mean"}
     build = BatchBuilder(table, policy_config("memoryvla", {**TINY, "action": action}), None)
     decision = torch.nonzero(decision_frames(table.action, table.episode)).squeeze(-1)
     d = int(decision[0])
@@ -276,8 +276,8 @@ def test_foresight_context_points_at_the_next_decision_in_the_window(demos):
     cut = torch.arange(start, d)[None]  # a window that stops before its decision
     at = build(cut, torch.zeros_like(cut, dtype=torch.bool))["vla_action", "foresight_at"][0]
     assert at.eq(-1).all()
-    with pytest.raises(ValueError, match="foresight_context=true is read by the foresight head"):
-        policy_config("memoryvla", {**TINY, "action": {**TINY["action"], "foresight_context": True}})
+    with pytest.raises(ValueError, match="foresight_context=mean is read by the foresight head"):
+        policy_config("memoryvla", {**TINY, "action": {**TINY["action"], "foresight_context": "mean"}})
 
 
 def test_decision_switches_are_checked_and_train(demos, tmp_path):
@@ -355,7 +355,7 @@ def test_the_memory_probe_measures_known_values_on_a_hand_made_policy(demos):
         assert abs(rows[f"foresight_error_{name}"] - float((true - middle).abs().mean())) < 1e-5
     # with a context, the head reads the decision frame's encoder tokens at every frame: a
     # head that reads only the context answers the same at the cue's frame and before it
-    action = {**TINY["action"], "foresight_weight": 1.0, "foresight_context": True}
+    action = {**TINY["action"], "foresight_weight": 1.0, "foresight_context": "mean"}
     ctx = policy_for(table, "memoryvla", {**TINY, "action": action}).eval()
     build = BatchBuilder(table, ctx.config, None)
     probe = MemoryProbe(build, ids)

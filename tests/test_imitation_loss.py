@@ -136,8 +136,9 @@ def test_readout_norm_makes_the_heads_blind_to_what_every_frame_shares():
     torch.testing.assert_close(scaled, normed.aux_chunk(p, c), atol=1e-2, rtol=1e-2)
 
 
-def test_the_foresight_context_is_the_decision_frames_encoder_tokens():
-    action = {"cfg_dropout": 0.0, "foresight_weight": 0.5, "foresight_context": True}
+@pytest.mark.parametrize("context", ["mean", "all"])
+def test_the_foresight_context_is_the_decision_frames_encoder_tokens(context):
+    action = {"cfg_dropout": 0.0, "foresight_weight": 0.5, "foresight_context": context}
     policy = tiny_policy(True, action=action).train()
     policy.normalizer.low.fill_(-1.0)
     policy.normalizer.high.fill_(1.0)
@@ -146,7 +147,7 @@ def test_the_foresight_context_is_the_decision_frames_encoder_tokens():
     ahead = torch.rand(b, t, *batch["vla_action", "chunk"].shape[2:]) * 2 - 1
     pad = torch.zeros(b, t, ahead.shape[2], dtype=torch.bool)
     batch["vla_action", "foresight"], batch["vla_action", "foresight_is_pad"] = ahead, pad
-    with pytest.raises(ValueError, match="foresight_context=true needs the batch's"):
+    with pytest.raises(ValueError, match=f"foresight_context={context} needs the batch's"):
         policy.loss(batch)
     at = torch.full((b, t), -1, dtype=torch.long)
     at[:, 0] = t - 1  # the first frame's decision is the window's last frame; no other frame has one
@@ -158,10 +159,43 @@ def test_the_foresight_context_is_the_decision_frames_encoder_tokens():
     with torch.no_grad():
         p, c, _ = policy._temporal(batch, batch["is_init"].reshape(b, t), start=None, sequence=True)
         encoded = policy._encode(*policy.inputs(batch))[0].view(b, t, -1, p.shape[-1])
-        context = encoded[:, t - 1].mean(1)  # the decision frame's encoder tokens' mean
+        seen = encoded[:, t - 1]  # the decision frame's encoder tokens: their mean, or all
+        seen = seen.mean(1) if context == "mean" else seen.flatten(1)
         first = p.view(b, t, *p.shape[1:])[:, 0].mean(1), c.view(b, t, -1)[:, 0]
-        pred = head(torch.cat([*first, context], -1))
+        pred = head(torch.cat([*first, seen], -1))
         expected = 0.5 * (pred.view(b, *ahead.shape[2:]) - ahead[:, 0]).pow(2).mean()
     torch.testing.assert_close(with_foresight - diffusion, expected)
     with pytest.raises(ValueError, match="reads a context"):
         policy.aux_chunk(p, c, head)
+
+
+def test_the_recall_head_regresses_the_episodes_first_frame_from_the_frames_after_it():
+    policy = tiny_policy(True, action={"cfg_dropout": 0.0, "recall_weight": 2.0}).train()
+    policy.normalizer.low.fill_(-1.0)
+    policy.normalizer.high.fill_(1.0)
+    batch = _batch()
+    b, t = batch.batch_size
+    batch["is_init"][1] = False  # window 1 starts mid-episode: no first frame, no target
+    batch["is_init"][2, 1] = True  # window 2: a new episode starts at its second frame
+    with_recall = policy.loss(batch)[0]
+    head, policy.recall_head = policy.recall_head, None
+    diffusion = policy.loss(batch)[0]
+    policy.recall_head = head
+    with torch.no_grad():
+        p, c, _ = policy._temporal(batch, batch["is_init"].reshape(b, t), start=None, sequence=True)
+        mean = policy._encode(*policy.inputs(batch))[0].mean(1).view(b, t, -1)
+        # (window, frame, its first frame): the frames after an episode's first in the window
+        rows = [(0, 1, 0), (0, 2, 0), (2, 2, 1), (3, 1, 0), (3, 2, 0)]
+        target = torch.stack([mean[w, f] for w, _, f in rows])
+        target = (target - target.mean(0)) / (target.std(0, correction=0) + 1e-5)
+        p, c = p.view(b, t, *p.shape[1:]), c.view(b, t, -1)
+        pred = head(torch.stack([torch.cat([p[w, s].mean(0), c[w, s]]) for w, s, _ in rows]))
+        expected = 2.0 * (pred - target).pow(2).mean()
+    torch.testing.assert_close(with_recall - diffusion, expected)
+    policy.zero_grad()
+    (with_recall - diffusion).backward()  # reaches the memory; the target takes no gradient
+    grads = {n: q.grad for n, q in policy.named_parameters()}
+    memory = [g for n, g in grads.items() if n.startswith("memory.") and g is not None]
+    assert memory and sum(float(g.abs().sum()) for g in memory) > 0
+    with pytest.raises(ValueError, match="recall_weight=-1.0 must be >= 0"):
+        tiny_policy(True, action={"recall_weight": -1.0})

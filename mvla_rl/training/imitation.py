@@ -259,7 +259,7 @@ class BatchBuilder:
         self.chunk, self.pad = chunk_indices(table.episode, config.action.chunk)
         # per frame: its episode's decision frame if that is still ahead, else -1
         self.ahead = next_decisions(self.decision, table.episode) if config.action.foresight_weight else None
-        self.context = config.action.foresight_context
+        self.context = config.action.foresight_context != "none"
         k = config.vision.history
         self.history = history_indices(table.episode, k) if k > 1 else None
         im = config.imagination

@@ -107,7 +107,7 @@ class MemoryProbe:
         has_foresight = policy.foresight_head is not None
         ahead_first, ahead_last = torch.empty(n, 3), torch.empty(n, 3)
         context = None  # the decision frame's encoder tokens' mean, for a head that reads it
-        if has_foresight and policy.config.action.foresight_context:
+        if has_foresight and policy.config.action.foresight_context != "none":
             decision = policy_inputs(rows[:, span - 1]).to(device)  # idx stops at each decision
             context = policy.decision_context(
                 policy._encode(*policy.inputs(decision))[0][:, None], torch.zeros(n, 1, dtype=torch.long)
