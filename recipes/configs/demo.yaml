@@ -22,14 +22,16 @@ train:                    # TrainConfig fields (both methods)
   # the memory arm (benchmark table shell; departures from the paper's recipe, docs/findings.md):
   # windows with a decision hold the cue, diffusion noise toward high, a bank of 4 whose writes
   # keep their gradient, and two training-only heads on the tokens' mean, standardised: one
-  # regresses each frame's chunk, one (weighted 4x) the coming decision's chunk; one noise
-  # draw per window (half the step's time, some of its learning). The reactive policy gets
-  # the same (its memory fields unused). Both see through convolutional stems (vision.stem=conv):
-  # they validated higher than the patch embedding at this budget (docs/findings.md)
+  # regresses each frame's chunk, one (weighted 4x) the coming decision's chunk; a third
+  # regresses the episode's first frame from every later one (recall: the retrieval is asked
+  # for the cue from the start); one noise draw per window (half the step's time, some of its
+  # learning). The reactive policy gets the same (its memory fields unused). Both see through
+  # convolutional stems (vision.stem=conv). Stems and recall validated higher than without
+  # at this budget (docs/findings.md)
   decision_windows: true
   noise_bias: all
   overrides:
-    action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true, repeat: 1}
+    action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true, repeat: 1, recall_weight: 1.0}
     memory: {length: 4, backprop_writes: true}
     vision: {stem: conv}
 
