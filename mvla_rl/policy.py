@@ -92,6 +92,11 @@ def instructions_of(td: TensorDictBase, n: int) -> list[str]:
     return flat
 
 
+def _at_positions(x: Tensor, pos: Tensor) -> Tensor:
+    """``x`` [B, T, D] read at window positions ``pos`` [B, T] (-1 reads position 0)."""
+    return torch.gather(x, 1, pos.clamp(min=0)[..., None].expand(-1, -1, x.shape[-1]))
+
+
 class MemoryVLAPolicy(TensorDictModuleBase):
     """MemoryVLA (memory on) or the reactive baseline (memory off), per ``config``."""
 
@@ -550,12 +555,9 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         keep = ((first >= 0) & (first < pos)).flatten()
         if not keep.any():
             return p.sum() * 0.0
-        mean = encoded.detach().mean(1).view(b, t, -1)
-        target = torch.gather(mean, 1, first.clamp(min=0)[..., None].expand(-1, -1, mean.shape[-1]))
-        target = target.flatten(0, 1)[keep]
+        target = _at_positions(encoded.detach().mean(1).view(b, t, -1), first).flatten(0, 1)[keep]
         target = (target - target.mean(0)) / (target.std(0, correction=0) + 1e-5)
-        seen = p.mean(1) if self.config.action.aux_tokens == "mean" else p.flatten(1)
-        pred = self.recall_head(torch.cat([seen, c], -1)[keep])
+        pred = self.recall_head(self._readout_input(p, c)[keep])
         return (pred - target).pow(2).mean()
 
     def decision_context(self, encoded: Tensor, at: Tensor) -> Tensor:
@@ -564,8 +566,13 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         perceptual tokens ``encoded`` [B, T, N, d_p] at the window position ``at`` [B, T] of
         its next decision (zeros where -1: not in the window)."""
         seen = encoded.mean(2) if self.config.action.foresight_context == "mean" else encoded.flatten(2)
-        ctx = torch.gather(seen, 1, at.clamp(min=0)[..., None].expand(-1, -1, seen.shape[-1]))
-        return (ctx * (at >= 0)[..., None].to(ctx.dtype)).flatten(0, 1)
+        return (_at_positions(seen, at) * (at >= 0)[..., None].to(seen.dtype)).flatten(0, 1)
+
+    def _readout_input(self, p: Tensor, c: Tensor, context: Tensor | None = None) -> Tensor:
+        """What a read-out head reads [B*, F]: the perceptual tokens p [B*, N, d_p] (their
+        mean, or all flattened: ``action.aux_tokens``), c [B*, d_c] and ``context``, if any."""
+        seen = p.mean(1) if self.config.action.aux_tokens == "mean" else p.flatten(1)
+        return torch.cat([seen, c] + ([context] if context is not None else []), -1)
 
     def aux_chunk(
         self, p: Tensor, c: Tensor, head: nn.Module | None = None, context: Tensor | None = None
@@ -575,7 +582,6 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         flattened: ``action.aux_tokens``), c [B*, d_c], and for the foresight head with
         ``action.foresight_context`` its ``context`` (``decision_context``)."""
         ac = self.config.action
-        seen = p.mean(1) if ac.aux_tokens == "mean" else p.flatten(1)
         head = self.aux_head if head is None else head
         wants = head is self.foresight_head and ac.foresight_context != "none"
         if wants != (context is not None):
@@ -583,8 +589,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
                 "the foresight head with action.foresight_context reads a context (decision_context), "
                 "and no other head does"
             )
-        parts = [seen, c] + ([context] if context is not None else [])
-        return head(torch.cat(parts, -1)).view(len(c), ac.chunk, ac.action_dim)
+        return head(self._readout_input(p, c, context)).view(len(c), ac.chunk, ac.action_dim)
 
     def readout_loss(
         self,

@@ -90,11 +90,26 @@ def test_the_auxiliary_head_is_not_used_at_inference_and_round_trips(tmp_path):
     torch.testing.assert_close(loaded.aux_head[0].weight, policy.aux_head[0].weight)
 
 
-def test_the_foresight_head_regresses_the_next_decisions_chunk_from_the_frames_before_it():
-    action = {"cfg_dropout": 0.0, "foresight_weight": 0.5}
-    policy = tiny_policy(True, action=action).train()
+def _unit_policy(**action):
+    """A tiny MemoryVLA in training mode whose normaliser is the identity on [-1, 1]."""
+    policy = tiny_policy(True, action={"cfg_dropout": 0.0, **action}).train()
     policy.normalizer.low.fill_(-1.0)
     policy.normalizer.high.fill_(1.0)
+    return policy
+
+
+def _with_and_without(policy, batch, head: str):
+    """The loss of ``batch`` with the policy's read-out head ``head`` and without it."""
+    with_head = policy.loss(batch)[0]
+    kept = getattr(policy, head)
+    setattr(policy, head, None)
+    without = policy.loss(batch)[0]
+    setattr(policy, head, kept)
+    return with_head, without
+
+
+def test_the_foresight_head_regresses_the_next_decisions_chunk_from_the_frames_before_it():
+    policy = _unit_policy(foresight_weight=0.5)
     batch = _batch()
     b, t = batch.batch_size
     with pytest.raises(ValueError, match="foresight_weight=0.5 needs the batch's"):
@@ -103,10 +118,8 @@ def test_the_foresight_head_regresses_the_next_decisions_chunk_from_the_frames_b
     pad = torch.ones(b, t, ahead.shape[2], dtype=torch.bool)
     pad[:, 0] = False  # only the first frame of each window has a decision ahead
     batch["vla_action", "foresight"], batch["vla_action", "foresight_is_pad"] = ahead, pad
-    with_foresight = policy.loss(batch)[0]
-    head, policy.foresight_head = policy.foresight_head, None
-    diffusion = policy.loss(batch)[0]
-    policy.foresight_head = head
+    with_foresight, diffusion = _with_and_without(policy, batch, "foresight_head")
+    head = policy.foresight_head
     term = with_foresight - diffusion
     # the term is the head's MSE on the first frames alone
     with torch.no_grad():
@@ -138,10 +151,7 @@ def test_readout_norm_makes_the_heads_blind_to_what_every_frame_shares():
 
 @pytest.mark.parametrize("context", ["mean", "all"])
 def test_the_foresight_context_is_the_decision_frames_encoder_tokens(context):
-    action = {"cfg_dropout": 0.0, "foresight_weight": 0.5, "foresight_context": context}
-    policy = tiny_policy(True, action=action).train()
-    policy.normalizer.low.fill_(-1.0)
-    policy.normalizer.high.fill_(1.0)
+    policy = _unit_policy(foresight_weight=0.5, foresight_context=context)
     batch = _batch()
     b, t = batch.batch_size
     ahead = torch.rand(b, t, *batch["vla_action", "chunk"].shape[2:]) * 2 - 1
@@ -152,10 +162,8 @@ def test_the_foresight_context_is_the_decision_frames_encoder_tokens(context):
     at = torch.full((b, t), -1, dtype=torch.long)
     at[:, 0] = t - 1  # the first frame's decision is the window's last frame; no other frame has one
     batch["vla_action", "foresight_at"] = at
-    with_foresight = policy.loss(batch)[0]
-    head, policy.foresight_head = policy.foresight_head, None
-    diffusion = policy.loss(batch)[0]
-    policy.foresight_head = head
+    with_foresight, diffusion = _with_and_without(policy, batch, "foresight_head")
+    head = policy.foresight_head
     with torch.no_grad():
         p, c, _ = policy._temporal(batch, batch["is_init"].reshape(b, t), start=None, sequence=True)
         encoded = policy._encode(*policy.inputs(batch))[0].view(b, t, -1, p.shape[-1])
@@ -170,17 +178,13 @@ def test_the_foresight_context_is_the_decision_frames_encoder_tokens(context):
 
 
 def test_the_recall_head_regresses_the_episodes_first_frame_from_the_frames_after_it():
-    policy = tiny_policy(True, action={"cfg_dropout": 0.0, "recall_weight": 2.0}).train()
-    policy.normalizer.low.fill_(-1.0)
-    policy.normalizer.high.fill_(1.0)
+    policy = _unit_policy(recall_weight=2.0)
     batch = _batch()
     b, t = batch.batch_size
     batch["is_init"][1] = False  # window 1 starts mid-episode: no first frame, no target
     batch["is_init"][2, 1] = True  # window 2: a new episode starts at its second frame
-    with_recall = policy.loss(batch)[0]
-    head, policy.recall_head = policy.recall_head, None
-    diffusion = policy.loss(batch)[0]
-    policy.recall_head = head
+    with_recall, diffusion = _with_and_without(policy, batch, "recall_head")
+    head = policy.recall_head
     with torch.no_grad():
         p, c, _ = policy._temporal(batch, batch["is_init"].reshape(b, t), start=None, sequence=True)
         mean = policy._encode(*policy.inputs(batch))[0].mean(1).view(b, t, -1)

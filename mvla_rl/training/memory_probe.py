@@ -106,7 +106,7 @@ class MemoryProbe:
         has_aux = policy.aux_head is not None
         has_foresight = policy.foresight_head is not None
         ahead_first, ahead_last = torch.empty(n, 3), torch.empty(n, 3)
-        context = None  # the decision frame's encoder tokens' mean, for a head that reads it
+        context = None  # the decision frame's encoder tokens, for a foresight head that reads them
         if has_foresight and policy.config.action.foresight_context != "none":
             decision = policy_inputs(rows[:, span - 1]).to(device)  # idx stops at each decision
             context = policy.decision_context(
