@@ -56,6 +56,25 @@ def test_the_vit_matchers_differ_only_in_their_stem_and_a_bad_net_is_refused():
         dm.matcher(32, 3, "mlp")
 
 
+def test_the_memory_matcher_is_the_policys_path_and_reads_the_cue_through_its_bank():
+    net = dm.matcher(
+        32, 3, "memory", {"memory": {"key_init": "query"}, "vision": {"stem": "conv"}}, "attention"
+    )
+    w = net.memory.layers[0].attn.in_proj_weight
+    assert torch.equal(w[:64], w[64:128])  # the policy's memory fields reach its stream
+    assert isinstance(net.encoder.dino.patch, ConvStem)  # and its vision fields its towers
+    x = torch.rand(2, 6, 32, 32, requires_grad=True)
+    logits = net(x)
+    assert logits.shape == (2, 3)
+    (grad,) = torch.autograd.grad(logits[0].sum(), x)
+    assert grad[0, :3].abs().sum() > 0  # the cue frame reaches the logits (through the bank)
+    assert grad[1].abs().sum() == 0  # and each pair is read alone
+    for readout in ("mean", "flat"):
+        assert dm.matcher(32, 3, "memory", {}, readout)(x.detach()).shape == (2, 3)
+    with pytest.raises(ValueError, match="unknown readout 'max'"):
+        dm.matcher(32, 3, "memory", {}, "max")
+
+
 def test_diagnose_matching_writes_its_report(tmp_path):
     out = tmp_path / "m.json"
     args = ["sizes=[4,8]", "test_episodes=6", "updates=[1,2]", "batch=4", f"out={out}"]
@@ -68,6 +87,12 @@ def test_diagnose_matching_writes_its_report(tmp_path):
         hits = r["test_accuracy"] * 6  # a count of the 6 test layouts
         assert 0 <= r["train_accuracy"] <= 1 and abs(hits - round(hits)) < 1e-5
     assert "cue frame blanked" in printed
+    args = ["net=memory", "readout=mean", "+policy.memory.qk_norm=true", "sizes=[4]", "updates=[1]"]
+    run_recipe(
+        "tools/diagnose_matching.py", [*args, "test_episodes=2", "batch=2", "without_cue=false", f"out={out}"]
+    )
+    report = json.loads(out.read_text())
+    assert report["policy"] == {"memory": {"qk_norm": True}} and report["readout"] == "mean"
 
 
 def test_diagnose_matching_refuses_a_task_without_a_colour_cue(tmp_path):

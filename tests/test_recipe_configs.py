@@ -156,12 +156,14 @@ def test_the_memory_preset_is_the_benchmark_arm_that_learned_the_memory_from_eve
     rate and steps, the row's own fields): the preset and the benchmark cannot drift apart."""
     bench = OmegaConf.load(CONFIGS.parents[0] / "benchmark.yaml").presets.cpu
     methods = bench.tables.shell.methods
-    row = OmegaConf.to_container(methods.memoryvla_dense16_length4_foresight4_mean_norm_seed1)
+    row = OmegaConf.to_container(methods.memoryvla_dense16_length4_foresight4_mean_norm_b16w4_seed1)
     cfg = to_train_config(_compose("preset=memory"))
     assert cfg.policy == row["policy"] == "memoryvla"
     assert (cfg.decision_windows, cfg.noise_bias) == (row["decision_windows"], row["noise_bias"])
+    assert (cfg.batch, cfg.window) == (row["batch"], row["window"]) == (16, 4)
     train = bench.train
-    assert (cfg.steps, cfg.lr, cfg.warmup, cfg.window) == (train.steps, train.lr, train.warmup, train.window)
+    assert (cfg.steps, cfg.lr, cfg.warmup) == (train.steps, train.lr, train.warmup)
+    assert cfg.batch * cfg.window == train.batch * train.window  # the benchmark's frames a step
     pcfg = policy_config(cfg.policy, cfg.overrides)
     assert pcfg == policy_config(row["policy"], row["overrides"])
     assert (pcfg.memory.length, pcfg.memory.backprop_writes, pcfg.action.foresight_weight) == (4, True, 4.0)

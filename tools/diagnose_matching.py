@@ -14,7 +14,10 @@ any memory. ``without_cue``: the largest size and updates again with the cue fra
 blanked (it should sit at chance). ``net``: ``cnn`` (three convolutions and a head), or
 the policy's own ViT reading each frame, with its linear patch embedding
 (``vit_patch``) or its pooled-convolution stem (``vit_conv``; ``vision.stem``), and a
-transformer layer over both frames' tokens to compare them. Writes ``out`` (JSON).
+transformer layer over both frames' tokens to compare them; or the policy's own path
+from the cue to the decision (``memory``: ``MemoryPathMatcher``), with ``policy`` its
+fields (``{vision: {stem: conv}, memory: {key_init: query}}``) and ``readout`` how the
+fused tokens are read. Writes ``out`` (JSON).
 
     python tools/diagnose_matching.py net=vit_conv "sizes=[250,500,1000,2000]" \
       "updates=[200,400,1000]" without_cue=false out=outputs/diagnose_matching_vit_conv.json
@@ -27,19 +30,23 @@ import time
 import hydra
 import numpy as np
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from torch import Tensor, nn
 
 from envs.base import TaskEnv
 from envs.registry import task_class
 from envs.robot import ACTION_DIM
 from envs.tasks.touch import RememberColor
+from mvla_rl.config import PolicyConfig
 from mvla_rl.data.atomic import write_json
 from mvla_rl.encoders.vit import PatchViT
+from mvla_rl.encoders.vlc import VisionLanguageCognition
+from mvla_rl.memory.retrieval import MemoryStream
 
 TRAIN_SEED, TEST_SEED = 10_000_000, 20_000_000  # layout seeds: disjoint ranges, not demo seeds
 HOLD = np.zeros(ACTION_DIM)  # the arm stays where it is
-NETS = ("cnn", "vit_patch", "vit_conv")
+NETS = ("cnn", "vit_patch", "vit_conv", "memory")
+READOUTS = ("attention", "mean", "flat")
 
 
 def matching_pairs(task: str, seeds: range, image_size: int) -> tuple[Tensor, Tensor]:
@@ -83,15 +90,87 @@ class TokenMatcher(nn.Module):
         return self.head(joint[:, 1].flatten(1))
 
 
+class MemoryPathMatcher(nn.Module):
+    """The policy's own path from a cue to a decision, as a classifier: the perceptual
+    encoder of ``PolicyConfig.memoryvla(**policy)`` (both ViTs and the SE bottleneck)
+    tokenises each frame; the choice frame's tokens retrieve from a one-entry bank, the
+    cue frame's tokens written 8 steps before, through the policy's perceptual
+    ``MemoryStream`` (its retrieval layers, timestep encoding and fusion); the fused tokens
+    are read by a learned query's cross-attention and an MLP, pre-LN residuals
+    (``attention``: as a DiT block's action token reads them), by their mean (``mean``: as
+    the training heads do) or all of them flattened (``flat``: ``TokenMatcher``'s head); a
+    linear layer names the slot.
+    [N, 6, H, W] -> logits [N, choices]."""
+
+    def __init__(self, image_size: int, choices: int, policy: dict, readout: str, width: int = 64):
+        super().__init__()
+        if readout not in READOUTS:
+            raise ValueError(f"unknown readout {readout!r}: use one of {READOUTS}")
+        cfg = PolicyConfig.memoryvla(**policy)
+        cfg.vision.image_size = image_size
+        self.encoder = VisionLanguageCognition(cfg)
+        m, d = cfg.memory, cfg.perception.width
+        n = self.encoder.tokens_per_view
+        self.memory = MemoryStream(
+            d,
+            m.layers,
+            m.heads,
+            m.fusion,
+            m.timestep_encoding,
+            m.shared_qk,
+            m.key_init,
+            m.qk_norm,
+            m.gate_bias,
+            token_positions=n if m.token_position else 0,
+        )
+        self.readout = readout
+        if readout == "attention":
+            self.query = nn.Parameter(torch.randn(1, 1, width) * 0.02)
+            self.norm = nn.LayerNorm(width)
+            self.attn = nn.MultiheadAttention(width, 4, kdim=d, vdim=d, batch_first=True)
+            self.mlp = nn.Sequential(
+                nn.LayerNorm(width), nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width)
+            )
+            self.head = nn.Sequential(nn.LayerNorm(width), nn.Linear(width, choices))
+        else:
+            inputs = d if readout == "mean" else n * d
+            self.head = nn.Sequential(nn.LayerNorm(inputs), nn.Linear(inputs, choices))
+
+    def tokens(self, x: Tensor) -> Tensor:
+        """Frames [B, 3, H, W] in [0, 1] -> the policy's perceptual tokens [B, N, d_p]."""
+        raw = self.encoder._raw(x * 255)  # its towers read the frame / 255
+        return self.encoder.perception(raw, self.encoder.grid)
+
+    def forward(self, x: Tensor) -> Tensor:
+        b, _, h, w = x.shape
+        p = self.tokens(x.reshape(b * 2, 3, h, w)).view(b, 2, -1, self.encoder.perceptual_width)
+        cue, current = p[:, :1], p[:, 1]
+        times = torch.full((b, 1), 8.0)
+        fused, _ = self.memory(current, cue, times, torch.ones(b, 1, dtype=torch.bool))
+        if self.readout == "mean":
+            return self.head(fused.mean(1))
+        if self.readout == "flat":
+            return self.head(fused.flatten(1))
+        q = self.query.expand(b, -1, -1)  # a DiT block's perception attention and MLP, pre-LN residuals
+        h = q + self.attn(self.norm(q), fused, fused, need_weights=False)[0]
+        h = h + self.mlp(h)
+        return self.head(h[:, 0])
+
+
 def check_net(net: str) -> None:
     if net not in NETS:
         raise ValueError(f"unknown net {net!r}: use one of {NETS}")
 
 
-def matcher(image_size: int, choices: int, net: str) -> nn.Module:
+def matcher(
+    image_size: int, choices: int, net: str, policy: dict | None = None, readout: str = "attention"
+) -> nn.Module:
     """``cnn``: three 3x3 convolutions (two with stride 2) and a two-layer head;
-    ``vit_patch`` / ``vit_conv``: a ``TokenMatcher`` with that stem. [N, 6, H, W] -> logits."""
+    ``vit_patch`` / ``vit_conv``: a ``TokenMatcher`` with that stem; ``memory``: a
+    ``MemoryPathMatcher``. [N, 6, H, W] -> logits."""
     check_net(net)
+    if net == "memory":
+        return MemoryPathMatcher(image_size, choices, policy or {}, readout)
     if net != "cnn":
         return TokenMatcher(image_size, choices, stem=net.removeprefix("vit_"))
     side = image_size // 4
@@ -115,7 +194,8 @@ def fit_and_score(
     """Train a fresh ``matcher`` on (x, y) for ``updates`` steps; its accuracy on the
     training and the test pairs."""
     torch.manual_seed(cfg.seed)
-    net = matcher(x.shape[-1], choices, cfg.net)
+    policy = OmegaConf.to_container(cfg.policy, resolve=True) if cfg.get("policy") else {}
+    net = matcher(x.shape[-1], choices, cfg.net, policy, cfg.get("readout", "attention"))
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     x, x_test = x.float() / 255, x_test.float() / 255
     for _ in range(updates):
@@ -143,6 +223,8 @@ def main(cfg: DictConfig) -> None:
     report = {
         "task": cfg.task,
         "net": cfg.net,
+        "policy": OmegaConf.to_container(cfg.policy, resolve=True) if cfg.net == "memory" else None,
+        "readout": cfg.readout if cfg.net == "memory" else None,
         "image_size": cfg.image_size,
         "test_episodes": cfg.test_episodes,
         "batch": cfg.batch,

@@ -243,6 +243,14 @@ presets:
           memoryvla_dense16_length4_foresight4_mean_norm_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
           memoryvla_dense16_length4_foresight4_mean_norm_seed3: {<<: *foresight4, seed: 3}
           memoryvla_dense16_length4_foresight4_mean_norm_seed3_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_seed3, overrides: {memory: {length: 1, consolidation: fifo}}}
+          # the same arm, its 64 frames a step as 16 windows of 4 (each with a decision holds the cue):
+          # 16 decisions a step where 4 windows of 16 hold 4 (preset=memory)
+          memoryvla_dense16_length4_foresight4_mean_norm_b16w4_seed1: &foresight4_b16w4 {<<: *foresight4, seed: 1, batch: 16, window: 4}
+          memoryvla_dense16_length4_foresight4_mean_norm_b16w4_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_b16w4_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_foresight4_mean_norm_b16w4_seed2: {<<: *foresight4_b16w4, seed: 2}
+          memoryvla_dense16_length4_foresight4_mean_norm_b16w4_seed2_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_b16w4_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
+          memoryvla_dense16_length4_foresight4_mean_norm_b16w4_seed3: {<<: *foresight4_b16w4, seed: 3}
+          memoryvla_dense16_length4_foresight4_mean_norm_b16w4_seed3_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_b16w4_seed3, overrides: {memory: {length: 1, consolidation: fifo}}}
           memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed1: {<<: *dense16_length4_foresight_mean_norm, overrides: {action: {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true, repeat: 1}, memory: {backprop_writes: true, length: 4}}}
           memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed1_one_entry: {kind: counterfactual, of: memoryvla_dense16_length4_foresight4_mean_norm_repeat1_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
           # the mean-reading arm without the foresight head: is foresight the lever, or the heads' reading?
