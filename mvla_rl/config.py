@@ -319,9 +319,17 @@ class ActionConfig:
     # the tokens vary little across episodes beside their common part (a ball a few pixels
     # wide), and unstandardised a head learns that part slowly from a few windows a step
     readout_norm: bool = False
+    # the action read-out heads (aux, foresight) classify each normalised action value into
+    # this many bins evenly over [-1, 1] (cross-entropy, RT-1's discretisation; their chunk is
+    # the bins' expected value); 0: they regress it (MSE). Where the answer is one of a few
+    # places (which cup, which cube), a regression of the place learns slowly what a
+    # classification of it learns at once (docs/findings.md); training only
+    readout_bins: int = 0
 
     def __post_init__(self) -> None:
         check_types(self, "action.")
+        if self.readout_bins == 1 or self.readout_bins < 0:
+            raise ValueError(f"action.readout_bins={self.readout_bins}: use 0 (regression) or >= 2 bins")
         names = ("action_dim", "chunk", "width", "depth", "heads", "train_steps", "inference_steps", "repeat")
         _at_least(self, "action", 1, *names)
         _at_least(self, "action", 0, "aux_weight", "foresight_weight", "recall_weight")

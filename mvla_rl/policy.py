@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from safetensors import SafetensorError
 from safetensors.torch import load_model, save_model
 from tensordict import TensorDict, TensorDictBase
@@ -164,7 +165,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
                 return None
             width = reads + extra
             norm = [nn.BatchNorm1d(width)] if ac.readout_norm else []
-            out = ac.chunk * ac.action_dim if out is None else out
+            out = ac.chunk * ac.action_dim * max(ac.readout_bins, 1) if out is None else out
             return nn.Sequential(*norm, nn.Linear(width, cw), nn.GELU(), nn.Linear(cw, out))
 
         self.aux_head = readout_head(ac.aux_weight)
@@ -581,15 +582,22 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         ``head``) from the tokens the DiT reads: p [B*, N, d_p] (their mean, or all
         flattened: ``action.aux_tokens``), c [B*, d_c], and for the foresight head with
         ``action.foresight_context`` its ``context`` (``decision_context``)."""
+        bins = self.config.action.readout_bins
+        out = self._readout(p, c, self.aux_head if head is None else head, context)
+        return out.softmax(-1) @ torch.linspace(-1, 1, bins, device=out.device) if bins else out
+
+    def _readout(self, p: Tensor, c: Tensor, head: nn.Module, context: Tensor | None) -> Tensor:
+        """An action read-out head's output: the chunk [B*, chunk, A], or with
+        ``action.readout_bins`` K its logits over the bins [B*, chunk, A, K]."""
         ac = self.config.action
-        head = self.aux_head if head is None else head
         wants = head is self.foresight_head and ac.foresight_context != "none"
         if wants != (context is not None):
             raise ValueError(
                 "the foresight head with action.foresight_context reads a context (decision_context), "
                 "and no other head does"
             )
-        return head(self._readout_input(p, c, context)).view(len(c), ac.chunk, ac.action_dim)
+        shape = (len(c), ac.chunk, ac.action_dim) + ((ac.readout_bins,) if ac.readout_bins else ())
+        return head(self._readout_input(p, c, context)).view(shape)
 
     def readout_loss(
         self,
@@ -602,10 +610,18 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         context: Tensor | None = None,
     ) -> Tensor:
         """A read-out head's masked MSE: ``aux_chunk(p, c, head, context)`` regresses the
-        normalised clean chunk ``target`` [B*, chunk, A]; ``pad`` [B*, chunk] and ``weight``
-        [B*] as in the diffusion loss (0 where every step is padded)."""
-        pred = self.aux_chunk(p, c, head, context)
-        err = (pred - target).pow(2).mean(-1)
+        normalised clean chunk ``target`` [B*, chunk, A]; with ``action.readout_bins`` K, the
+        cross-entropy of its logits against each target value's nearest of K bins over
+        [-1, 1]. ``pad`` [B*, chunk] and ``weight`` [B*] as in the diffusion loss (0 where
+        every step is padded)."""
+        bins = self.config.action.readout_bins
+        if bins:
+            logits = self._readout(p, c, head, context)
+            label = ((target.clamp(-1, 1) + 1) * (bins - 1) / 2).round().long()
+            err = F.cross_entropy(logits.flatten(0, -2), label.flatten(), reduction="none")
+            err = err.view(target.shape).mean(-1)
+        else:
+            err = (self.aux_chunk(p, c, head, context) - target).pow(2).mean(-1)
         keep = torch.ones_like(err) if pad is None else (~pad).to(err.dtype)
         if weight is not None:
             keep = keep * weight.to(err.dtype)[:, None]

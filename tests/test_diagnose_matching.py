@@ -87,12 +87,32 @@ def test_diagnose_matching_writes_its_report(tmp_path):
         hits = r["test_accuracy"] * 6  # a count of the 6 test layouts
         assert 0 <= r["train_accuracy"] <= 1 and abs(hits - round(hits)) < 1e-5
     assert "cue frame blanked" in printed
-    args = ["net=memory", "readout=mean", "+policy.memory.qk_norm=true", "sizes=[4]", "updates=[1]"]
+    args = [
+        "net=memory",
+        "readout=mean",
+        "+policy.memory.qk_norm=true",
+        "sizes=[4]",
+        "updates=[1]",
+        "loss=mse",
+    ]
     run_recipe(
         "tools/diagnose_matching.py", [*args, "test_episodes=2", "batch=2", "without_cue=false", f"out={out}"]
     )
     report = json.loads(out.read_text())
     assert report["policy"] == {"memory": {"qk_norm": True}} and report["readout"] == "mean"
+    assert report["loss"] == "mse" and all(0 <= f["test_accuracy"] <= 1 for f in report["fits"])
+
+
+def test_a_regressed_place_names_the_slot_nearest_it_and_a_bad_loss_is_refused():
+    x = torch.zeros(3, 6, 32, 32, dtype=torch.uint8)
+    y = torch.tensor([0, 1, 2])
+    cfg = OmegaConf.create(
+        {"seed": 0, "lr": 0.0, "weight_decay": 0.0, "batch": 3, "net": "cnn", "loss": "mse"}
+    )
+    r = dm.fit_and_score(x, y, x, y, cfg, 3, updates=1)  # one output for all: one slot named of three
+    assert abs(r["test_accuracy"] - 1 / 3) < 1e-6
+    with pytest.raises(ValueError, match="unknown loss 'hinge'"):
+        dm.fit_and_score(x, y, x, y, OmegaConf.merge(cfg, {"loss": "hinge"}), 3, updates=1)
 
 
 def test_diagnose_matching_refuses_a_task_without_a_colour_cue(tmp_path):

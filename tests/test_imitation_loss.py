@@ -203,3 +203,23 @@ def test_the_recall_head_regresses_the_episodes_first_frame_from_the_frames_afte
     assert memory and sum(float(g.abs().sum()) for g in memory) > 0
     with pytest.raises(ValueError, match="recall_weight=-1.0 must be >= 0"):
         tiny_policy(True, action={"recall_weight": -1.0})
+
+
+def test_binned_read_out_heads_classify_each_action_value_and_read_back_its_expected_value():
+    policy = _unit_policy(aux_weight=1.0, readout_bins=5)
+    batch = _batch()
+    with_head, without = _with_and_without(policy, batch, "aux_head")
+    p, c = torch.randn(3, 16, 16), torch.randn(3, 32)
+    logits = policy._readout(p, c, policy.aux_head, None)
+    ac = policy.config.action
+    assert logits.shape == (3, ac.chunk, ac.action_dim, 5)
+    centres = torch.linspace(-1, 1, 5)
+    torch.testing.assert_close(policy.aux_chunk(p, c), logits.softmax(-1) @ centres)
+    target = torch.rand(3, ac.chunk, ac.action_dim) * 2.4 - 1.2  # some past the bounds: the end bins
+    label = (target.clamp(-1, 1)[..., None] - centres).abs().argmin(-1)  # each value's nearest bin
+    by_hand = -logits.log_softmax(-1).gather(-1, label[..., None]).squeeze(-1).mean()
+    torch.testing.assert_close(policy.readout_loss(policy.aux_head, p, c, target, None), by_hand)
+    assert float(with_head - without) > 0
+    for bad in (1, -2):
+        with pytest.raises(ValueError, match=f"readout_bins={bad}: use 0"):
+            _unit_policy(readout_bins=bad)

@@ -17,7 +17,8 @@ the policy's own ViT reading each frame, with its linear patch embedding
 transformer layer over both frames' tokens to compare them; or the policy's own path
 from the cue to the decision (``memory``: ``MemoryPathMatcher``), with ``policy`` its
 fields (``{vision: {stem: conv}, memory: {key_init: query}}``) and ``readout`` how the
-fused tokens are read. Writes ``out`` (JSON).
+fused tokens are read. ``loss=mse``: the slot's place regressed, not the slot classified.
+Writes ``out`` (JSON).
 
     python tools/diagnose_matching.py net=vit_conv "sizes=[250,500,1000,2000]" \
       "updates=[200,400,1000]" without_cue=false out=outputs/diagnose_matching_vit_conv.json
@@ -47,6 +48,7 @@ TRAIN_SEED, TEST_SEED = 10_000_000, 20_000_000  # layout seeds: disjoint ranges,
 HOLD = np.zeros(ACTION_DIM)  # the arm stays where it is
 NETS = ("cnn", "vit_patch", "vit_conv", "memory")
 READOUTS = ("attention", "mean", "flat")
+LOSSES = ("ce", "mse")
 
 
 def matching_pairs(task: str, seeds: range, image_size: int) -> tuple[Tensor, Tensor]:
@@ -192,7 +194,18 @@ def fit_and_score(
     x: Tensor, y: Tensor, x_test: Tensor, y_test: Tensor, cfg: DictConfig, choices: int, updates: int
 ) -> dict[str, float]:
     """Train a fresh ``matcher`` on (x, y) for ``updates`` steps; its accuracy on the
-    training and the test pairs."""
+    training and the test pairs. ``cfg.loss``: ``ce`` classifies the slot; ``mse`` regresses
+    its place (the slots evenly over [-1, 1], as a policy regresses where to move) from the
+    net's first output, and a pair counts as named when the nearest place is the slot's."""
+    if cfg.get("loss", "ce") not in LOSSES:
+        raise ValueError(f"unknown loss {cfg.loss!r}: use one of {LOSSES}")
+    places = torch.linspace(-1, 1, choices)
+    regress = cfg.get("loss", "ce") == "mse"
+
+    def named(inputs: Tensor) -> Tensor:
+        out = net(inputs)
+        return (out[:, :1] - places).abs().argmin(1) if regress else out.argmax(1)
+
     torch.manual_seed(cfg.seed)
     policy = OmegaConf.to_container(cfg.policy, resolve=True) if cfg.get("policy") else {}
     net = matcher(x.shape[-1], choices, cfg.net, policy, cfg.get("readout", "attention"))
@@ -200,13 +213,14 @@ def fit_and_score(
     x, x_test = x.float() / 255, x_test.float() / 255
     for _ in range(updates):
         j = torch.randint(0, len(x), (cfg.batch,))
-        loss = nn.functional.cross_entropy(net(x[j]), y[j])
+        out = net(x[j])
+        loss = (out[:, 0] - places[y[j]]).pow(2).mean() if regress else nn.functional.cross_entropy(out, y[j])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
     with torch.no_grad():
-        train_acc = (net(x).argmax(1) == y).float().mean().item()
-        test_acc = (net(x_test).argmax(1) == y_test).float().mean().item()
+        train_acc = (named(x) == y).float().mean().item()
+        test_acc = (named(x_test) == y_test).float().mean().item()
     return {"train_accuracy": train_acc, "test_accuracy": test_acc}
 
 
@@ -225,6 +239,7 @@ def main(cfg: DictConfig) -> None:
         "net": cfg.net,
         "policy": OmegaConf.to_container(cfg.policy, resolve=True) if cfg.net == "memory" else None,
         "readout": cfg.readout if cfg.net == "memory" else None,
+        "loss": cfg.loss,
         "image_size": cfg.image_size,
         "test_episodes": cfg.test_episodes,
         "batch": cfg.batch,

@@ -15,6 +15,7 @@ weight_decay: 0.05
 without_cue: true          # the largest size and updates again with the cue frame blanked
 net: cnn                   # cnn | vit_patch | vit_conv (the policy's ViT with that vision.stem) | memory
 policy: {}                 # net=memory: PolicyConfig fields, e.g. {vision: {stem: conv}, memory: {key_init: query}}
+loss: ce                   # ce: classify the slot | mse: regress its place (slots evenly over [-1, 1])
 readout: attention         # net=memory: attention (a learned query, as the DiT) | mean (the heads') | flat
 seed: 0
 out: outputs/diagnose_matching.json
