@@ -42,7 +42,7 @@ from mvla_rl.config import PolicyConfig
 from mvla_rl.data.atomic import write_json
 from mvla_rl.encoders.vit import PatchViT
 from mvla_rl.encoders.vlc import VisionLanguageCognition
-from mvla_rl.memory.retrieval import MemoryStream
+from mvla_rl.memory.module import PerceptualCognitiveMemory
 
 TRAIN_SEED, TEST_SEED = 10_000_000, 20_000_000  # layout seeds: disjoint ranges, not demo seeds
 HOLD = np.zeros(ACTION_DIM)  # the arm stays where it is
@@ -111,20 +111,11 @@ class MemoryPathMatcher(nn.Module):
         cfg = PolicyConfig.memoryvla(**policy)
         cfg.vision.image_size = image_size
         self.encoder = VisionLanguageCognition(cfg)
-        m, d = cfg.memory, cfg.perception.width
-        n = self.encoder.tokens_per_view
-        self.memory = MemoryStream(
-            d,
-            m.layers,
-            m.heads,
-            m.fusion,
-            m.timestep_encoding,
-            m.shared_qk,
-            m.key_init,
-            m.qk_norm,
-            m.gate_bias,
-            token_positions=n if m.token_position else 0,
-        )
+        d, n = cfg.perception.width, self.encoder.tokens_per_view
+        cfg.memory.streams = "perceptual"  # the stream the policy builds for its perceptual bank
+        self.memory = PerceptualCognitiveMemory(cfg.memory, n, d, self.encoder.cognitive_width).stream[
+            "perceptual"
+        ]
         self.readout = readout
         if readout == "attention":
             self.query = nn.Parameter(torch.randn(1, 1, width) * 0.02)
@@ -197,10 +188,11 @@ def fit_and_score(
     training and the test pairs. ``cfg.loss``: ``ce`` classifies the slot; ``mse`` regresses
     its place (the slots evenly over [-1, 1], as a policy regresses where to move) from the
     net's first output, and a pair counts as named when the nearest place is the slot's."""
-    if cfg.get("loss", "ce") not in LOSSES:
-        raise ValueError(f"unknown loss {cfg.loss!r}: use one of {LOSSES}")
+    loss_name = cfg.get("loss", "ce")
+    if loss_name not in LOSSES:
+        raise ValueError(f"unknown loss {loss_name!r}: use one of {LOSSES}")
     places = torch.linspace(-1, 1, choices)
-    regress = cfg.get("loss", "ce") == "mse"
+    regress = loss_name == "mse"
 
     def named(inputs: Tensor) -> Tensor:
         out = net(inputs)
