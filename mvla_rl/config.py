@@ -325,6 +325,14 @@ class ActionConfig:
     # places (which cup, which cube), a regression of the place learns slowly what a
     # classification of it learns at once (docs/findings.md); training only
     readout_bins: int = 0
+    # a choice loss (a departure from the paper, 0: none): a head on the tokens the DiT reads
+    # classifies, at each decision frame only, which of ``choice_classes`` places the decision
+    # moves to (``data.sampling.decision_choices``: the demos' decision moves clustered, from
+    # the actions alone), with cross-entropy averaged over the decision frames. The memory's
+    # answer gets a loss of its own, neither spread over a chunk's values nor over frames that
+    # need no memory; training only
+    choice_weight: float = 0.0
+    choice_classes: int = 3
 
     def __post_init__(self) -> None:
         check_types(self, "action.")
@@ -332,7 +340,9 @@ class ActionConfig:
             raise ValueError(f"action.readout_bins={self.readout_bins}: use 0 (regression) or >= 2 bins")
         names = ("action_dim", "chunk", "width", "depth", "heads", "train_steps", "inference_steps", "repeat")
         _at_least(self, "action", 1, *names)
-        _at_least(self, "action", 0, "aux_weight", "foresight_weight", "recall_weight")
+        _at_least(self, "action", 0, "aux_weight", "foresight_weight", "recall_weight", "choice_weight")
+        if self.choice_classes < 2:
+            raise ValueError(f"action.choice_classes={self.choice_classes}: a choice needs >= 2 places")
         if self.foresight_context != "none" and not self.foresight_weight:
             raise ValueError(
                 f"action.foresight_context={self.foresight_context} is read by the foresight head: "

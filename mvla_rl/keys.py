@@ -14,6 +14,9 @@ FORESIGHT_PAD_KEY = ("vla_action", "foresight_is_pad")
 # where in its window each frame's next decision frame is [B, T] (-1: not in the window),
 # for the foresight head's context (``action.foresight_context``)
 FORESIGHT_AT_KEY = ("vla_action", "foresight_at")
+# which of ``action.choice_classes`` places each decision frame moves to [B, T] (-1: not a
+# decision frame; ``data.sampling.decision_choices``), the choice head's target
+CHOICE_KEY = ("vla_action", "choice")
 ATTENTION_KEY = (FEATURES, "memory_attention")  # {stream: [*B, L], stream_time, stream_valid}
 IMAGINATION_FEATURES_KEY = "imagination_features"  # cached world-model features of a dataset frame
 IMAGINATION_FRAMES_KEY = "imagination_frames"  # a frame's last P+1 frames, what the world model reads

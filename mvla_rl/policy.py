@@ -43,6 +43,7 @@ from mvla_rl.encoders.tokenizer import BPETokenizer, PromptTokenizer
 from mvla_rl.imagination.module import LatentImagination
 from mvla_rl.keys import (
     ATTENTION_KEY,
+    CHOICE_KEY,
     CHUNK_KEY,
     FORESIGHT_AT_KEY,
     FORESIGHT_KEY,
@@ -172,6 +173,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         context = {"none": 0, "mean": pw, "all": n_tokens * pw}[ac.foresight_context]
         self.foresight_head = readout_head(ac.foresight_weight, context)
         self.recall_head = readout_head(ac.recall_weight, out=pw)
+        self.choice_head = readout_head(ac.choice_weight, out=ac.choice_classes)
         self.normalizer = ActionNormalizer(config.action.action_dim)
         self.executor = ChunkExecutor(config.execution, config.action.chunk, config.action.action_dim)
         self.image_keys = [("observation", cam) for cam in config.vision.cameras]
@@ -542,7 +544,28 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             )
         if self.recall_head is not None:
             loss = loss + ac.recall_weight * self.recall_loss(p, c, encoded[0], is_init)
+        if self.choice_head is not None:
+            choice = batch.get(CHOICE_KEY, None)
+            if choice is None:
+                raise ValueError(
+                    f"action.choice_weight={ac.choice_weight} needs the batch's {CHOICE_KEY} "
+                    "(mvla_rl.training.imitation.BatchBuilder writes it)"
+                )
+            loss = loss + ac.choice_weight * self.choice_loss(p, c, choice.flatten(0, 1))
         return loss, carry
+
+    def choice_logits(self, p: Tensor, c: Tensor) -> Tensor:
+        """The choice head's logits [B*, choice_classes] over the decision's places, from the
+        tokens the DiT reads (p [B*, N, d_p], c [B*, d_c])."""
+        return self.choice_head(self._readout_input(p, c))
+
+    def choice_loss(self, p: Tensor, c: Tensor, choice: Tensor) -> Tensor:
+        """The choice head's cross-entropy, averaged over the frames whose ``choice`` [B*] is a
+        place (>= 0: decision frames); 0 where none is."""
+        keep = choice >= 0
+        if not keep.any():
+            return p.sum() * 0.0
+        return F.cross_entropy(self.choice_logits(p[keep], c[keep]), choice[keep])
 
     def recall_loss(self, p: Tensor, c: Tensor, encoded: Tensor, is_init: Tensor) -> Tensor:
         """The recall head's MSE: from the tokens the DiT reads (p [B*T, N, d_p], c [B*T,

@@ -423,3 +423,27 @@ def test_validation_runs_every_eval_every_steps_and_at_the_end(demos, tmp_path, 
     rows = (tmp_path / "imitation" / "scalars" / "val_success.csv").read_text().split()
     assert [int(r.split(",")[0]) + 1 for r in rows] == validated_at
     assert (tmp_path / "best").is_dir() or summary["best_val_success"] == 0.0
+
+
+def test_choice_targets_reach_the_batch_and_the_probe_scores_the_choice_head(demos):
+    from mvla_rl.data.sampling import decision_choices
+    from mvla_rl.training.memory_probe import MemoryProbe, held_out_episodes
+
+    table = FrameTable([demos])
+    idx = torch.arange(table.episode.shape[0])[None]
+    is_init = torch.zeros_like(idx, dtype=torch.bool)
+    action = {**TINY["action"], "choice_weight": 1.0, "choice_classes": 2}
+    policy = policy_for(table, "memoryvla", {**TINY, "memory": {"length": 4, "heads": 2}, "action": action})
+    build = BatchBuilder(table, policy.config, None)
+    expected = decision_choices(table.action, table.episode, policy.config.action.chunk, 2)
+    assert torch.equal(build(idx, is_init)["vla_action", "choice"][0], expected)
+    assert ("vla_action", "choice") not in policy_inputs(build(idx, is_init)).keys(True)
+    ids = held_out_episodes(table.action, table.episode, 4)
+    probe = MemoryProbe(build, ids)
+    labels = expected[probe.decision]
+    assert set(labels.tolist()) == {0, 1}
+    # a head that always answers place 1 is right on the decisions that move there
+    torch.nn.init.zeros_(policy.choice_head[-1].weight)
+    with torch.no_grad():
+        policy.choice_head[-1].bias.copy_(torch.tensor([0.0, 1.0]))
+    assert abs(probe(policy)["choice_accuracy"] - float((labels == 1).float().mean())) < 1e-6

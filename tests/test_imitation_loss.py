@@ -223,3 +223,32 @@ def test_binned_read_out_heads_classify_each_action_value_and_read_back_its_expe
     for bad in (1, -2):
         with pytest.raises(ValueError, match=f"readout_bins={bad}: use 0"):
             _unit_policy(readout_bins=bad)
+
+
+def test_the_choice_head_classifies_the_decision_frames_place_and_no_other_frame():
+    policy = _unit_policy(choice_weight=2.0, choice_classes=3)
+    batch = _batch()
+    b, t = batch.batch_size
+    with pytest.raises(ValueError, match="choice_weight=2.0 needs the batch's"):
+        policy.loss(batch)
+    choice = torch.full((b, t), -1, dtype=torch.long)
+    choice[0, 1], choice[2, 2] = 2, 0  # two decision frames in the batch
+    batch["vla_action", "choice"] = choice
+    with_choice, diffusion = _with_and_without(policy, batch, "choice_head")
+    with torch.no_grad():
+        p, c, _ = policy._temporal(batch, batch["is_init"].reshape(b, t), start=None, sequence=True)
+        p, c = p.view(b, t, *p.shape[1:]), c.view(b, t, -1)
+        rows = [(0, 1, 2), (2, 2, 0)]
+        logits = policy.choice_head(torch.stack([torch.cat([p[w, f].mean(0), c[w, f]]) for w, f, _ in rows]))
+        by_hand = -logits.log_softmax(-1)[[0, 1], [2, 0]].mean()  # the mean over decision frames
+    torch.testing.assert_close(with_choice - diffusion, 2.0 * by_hand)
+    policy.zero_grad()
+    (with_choice - diffusion).backward()  # reaches the memory, not the DiT
+    grads = {n: q.grad for n, q in policy.named_parameters()}
+    assert all(g is None or float(g.abs().sum()) == 0 for n, g in grads.items() if n.startswith("expert."))
+    memory = [g for n, g in grads.items() if n.startswith("memory.") and g is not None]
+    assert memory and sum(float(g.abs().sum()) for g in memory) > 0
+    batch["vla_action", "choice"] = torch.full((b, t), -1, dtype=torch.long)  # no decision: no term
+    torch.testing.assert_close(policy.loss(batch)[0], diffusion)
+    with pytest.raises(ValueError, match="choice_classes=1: a choice needs >= 2 places"):
+        _unit_policy(choice_weight=1.0, choice_classes=1)

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from mvla_rl.data.sampling import (
     GroupSampler,
     StreamSampler,
     chunk_indices,
+    decision_choices,
     decision_frames,
     history_indices,
     keyframe_weights,
@@ -50,6 +52,30 @@ def test_decision_frames_are_the_first_move_after_an_opening_hold():
     action[7, 6] = 1.0  # ... and later only its gripper changes: not a move
     action[9, 2] = -1.0  # episode 2 holds one frame, then moves
     assert torch.nonzero(decision_frames(action, EPISODE)).squeeze(-1).tolist() == [2, 9]
+
+
+def test_decision_choices_cluster_the_decisions_by_where_they_move():
+    # 30 episodes of 6 frames: a hold of 2, then 4 moves toward one of three places
+    torch.manual_seed(0)
+    episode = torch.arange(30).repeat_interleave(6)
+    place = torch.arange(30) % 3  # the answer: left, centre, right
+    action = torch.zeros(180, 7)
+    for e in range(30):
+        moves = action[e * 6 + 2 : e * 6 + 6]
+        moves[:, 0] = (place[e] - 1).float() + 0.1 * torch.randn(4)  # lateral: the place
+        moves[:, 1] = 1.0 + 0.2 * torch.randn(4)  # forward: the same for every place
+    choice = decision_choices(action, episode, chunk=4, classes=3)
+    decision = decision_frames(action, episode)
+    assert (choice[~decision] == -1).all() and (choice[decision] >= 0).all()
+    # one label per place, ordered along the lateral axis where the places lie apart
+    assert choice[decision].tolist() == place.tolist()
+    with pytest.raises(ValueError, match="choice_classes=40, but the demos have 30 decision frames"):
+        decision_choices(action, episode, chunk=4, classes=40)
+    flat = action.clone()
+    flat[:, 0] = torch.where(flat[:, 1] != 0, 0.5, 0.0)  # every decision moves to one place
+    flat[:, 1] = torch.where(flat[:, 1] != 0, 1.0, 0.0)
+    with pytest.raises(ValueError, match="move to only 1 distinct places"):
+        decision_choices(flat, episode, chunk=4, classes=3)
 
 
 def test_next_decisions_point_the_frames_before_a_decision_at_it():

@@ -36,6 +36,7 @@ from mvla_rl.data.sampling import (
     SAMPLERS,
     GroupSampler,
     chunk_indices,
+    decision_choices,
     decision_frames,
     history_indices,
     keyframe_weights,
@@ -43,6 +44,7 @@ from mvla_rl.data.sampling import (
 )
 from mvla_rl.evaluation.selection import validation_success
 from mvla_rl.keys import (
+    CHOICE_KEY,
     CHUNK_KEY,
     FORESIGHT_AT_KEY,
     FORESIGHT_KEY,
@@ -260,6 +262,13 @@ class BatchBuilder:
         # per frame: its episode's decision frame if that is still ahead, else -1
         self.ahead = next_decisions(self.decision, table.episode) if config.action.foresight_weight else None
         self.context = config.action.foresight_context != "none"
+        ac = config.action
+        # per frame: which place its decision moves to (-1: not a decision frame)
+        self.choice = (
+            decision_choices(table.action, table.episode, ac.chunk, ac.choice_classes)
+            if ac.choice_weight
+            else None
+        )
         k = config.vision.history
         self.history = history_indices(table.episode, k) if k > 1 else None
         im = config.imagination
@@ -297,6 +306,8 @@ class BatchBuilder:
             if self.context:  # where in the window that decision is (-1: not in it)
                 match = (idx[:, None, :] == ahead[:, :, None]) & (ahead >= 0)[..., None]  # [B, T, T]
                 td.set(FORESIGHT_AT_KEY, torch.where(match.any(-1), match.long().argmax(-1), -1))
+        if self.choice is not None:
+            td.set(CHOICE_KEY, self.choice[idx])
         if self.noise_bias != "none":
             td.set(("vla_action", "tau"), self.timesteps(idx))
         if t_.features is not None:

@@ -17,6 +17,8 @@ step mode, the policy's state carried as in a rollout, and reports at the decisi
   the error of the head's first action, read from the tokens the DiT is given at the
   decision. It says whether the retrieval brings the cue into those tokens, apart from
   whether the DiT reads it;
+- for a policy with the choice head (``action.choice_weight``), ``choice_accuracy``: the
+  fraction of decisions whose place the head classifies right from those tokens;
 - for a policy with the foresight head (``action.foresight_weight``),
   ``foresight_error_first`` and ``foresight_error_last``: the error of that head's first
   action against the decision's, read at the episode's first frame (is the cue written
@@ -104,6 +106,8 @@ class MemoryProbe:
         state = policy.initial_state((n,)).to(device)
         pred, aux = torch.empty(n, 3), torch.empty(n, 3)
         has_aux = policy.aux_head is not None
+        has_choice = policy.choice_head is not None and getattr(self.build, "choice", None) is not None
+        chosen = torch.full((n,), -1, dtype=torch.long)
         has_foresight = policy.foresight_head is not None
         ahead_first, ahead_last = torch.empty(n, 3), torch.empty(n, 3)
         context = None  # the decision frame's encoder tokens, for a foresight head that reads them
@@ -124,6 +128,8 @@ class MemoryProbe:
             at = (self.starts + t == self.decision).cpu()
             if has_aux and at.any():  # the tokens the call below conditions the DiT on
                 aux[at] = self._aux_action(policy, td[at.to(device)]).cpu()
+            if has_choice and at.any():
+                chosen[at] = policy.choice_logits(*policy.temporal_tokens(td[at.to(device)])).argmax(-1).cpu()
             last = (self.starts + t + 1 == self.decision).cpu()
             if has_foresight and t == 0:  # the cue's frame, every episode's first
                 ahead_first = self._aux_action(policy, td, policy.foresight_head, context).cpu()
@@ -155,6 +161,8 @@ class MemoryProbe:
         }
         if has_aux:
             out["aux_decision_error"] = float((aux - self.true)[:, self.lateral].abs().mean())
+        if has_choice:
+            out["choice_accuracy"] = float((chosen == self.build.choice[self.decision]).float().mean())
         if has_foresight:
             for name, ahead in (("first", ahead_first), ("last", ahead_last)):
                 out[f"foresight_error_{name}"] = float((ahead - self.true)[:, self.lateral].abs().mean())
