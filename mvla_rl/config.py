@@ -333,6 +333,11 @@ class ActionConfig:
     # need no memory; training only
     choice_weight: float = 0.0
     choice_classes: int = 3
+    # the DiT's condition token also carries the choice head's probabilities (detached,
+    # embedded by a zero-initialised linear map; a departure from the paper). The head reads
+    # the tokens standardised (``readout_norm``), where the DiT reads them raw and learns the
+    # cue's small variation slowly; the head then runs at inference too
+    choice_condition: bool = False
 
     def __post_init__(self) -> None:
         check_types(self, "action.")
@@ -341,6 +346,8 @@ class ActionConfig:
         names = ("action_dim", "chunk", "width", "depth", "heads", "train_steps", "inference_steps", "repeat")
         _at_least(self, "action", 1, *names)
         _at_least(self, "action", 0, "aux_weight", "foresight_weight", "recall_weight", "choice_weight")
+        if self.choice_condition and not self.choice_weight:
+            raise ValueError("action.choice_condition reads the choice head: set action.choice_weight > 0")
         if self.choice_classes < 2:
             raise ValueError(f"action.choice_classes={self.choice_classes}: a choice needs >= 2 places")
         if self.foresight_context != "none" and not self.foresight_weight:

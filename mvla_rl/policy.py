@@ -174,6 +174,10 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         self.foresight_head = readout_head(ac.foresight_weight, context)
         self.recall_head = readout_head(ac.recall_weight, out=pw)
         self.choice_head = readout_head(ac.choice_weight, out=ac.choice_classes)
+        self.choice_embed = nn.Linear(ac.choice_classes, cw) if ac.choice_condition else None
+        if self.choice_embed is not None:  # starts as the paper's condition
+            nn.init.zeros_(self.choice_embed.weight)
+            nn.init.zeros_(self.choice_embed.bias)
         self.normalizer = ActionNormalizer(config.action.action_dim)
         self.executor = ChunkExecutor(config.execution, config.action.chunk, config.action.action_dim)
         self.image_keys = [("observation", cam) for cam in config.vision.cameras]
@@ -438,6 +442,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         exec_state = exec_state.reshape(flat)
         need = self.executor.needs_chunk(exec_state, is_init)
         p, c, _ = self._temporal(tensordict, is_init, need, write=True)
+        c = self.expert_condition(p, c)
         if sampler is None:
             normalised = self.expert.sample(p, c, self._generator(p.device))
         else:
@@ -517,7 +522,8 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         weight = batch.get("loss_weight", None)
         weight = weight.flatten(0, 1) if weight is not None else None
         carry = TensorDict(final, batch_size=[b]) if final else None
-        loss = self.expert.loss(p, c, target, pad, noise, tau, weight)
+        logits = self.choice_logits(p, c) if self.choice_head is not None else None
+        loss = self.expert.loss(p, self.expert_condition(p, c, logits), target, pad, noise, tau, weight)
         if self.aux_head is not None:
             loss = loss + ac.aux_weight * self.readout_loss(self.aux_head, p, c, target, pad, weight)
         if self.foresight_head is not None:
@@ -551,7 +557,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
                     f"action.choice_weight={ac.choice_weight} needs the batch's {CHOICE_KEY} "
                     "(mvla_rl.training.imitation.BatchBuilder writes it)"
                 )
-            loss = loss + ac.choice_weight * self.choice_loss(p, c, choice.flatten(0, 1))
+            loss = loss + ac.choice_weight * self.choice_loss(logits, choice.flatten(0, 1))
         return loss, carry
 
     def choice_logits(self, p: Tensor, c: Tensor) -> Tensor:
@@ -559,13 +565,23 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         tokens the DiT reads (p [B*, N, d_p], c [B*, d_c])."""
         return self.choice_head(self._readout_input(p, c))
 
-    def choice_loss(self, p: Tensor, c: Tensor, choice: Tensor) -> Tensor:
-        """The choice head's cross-entropy, averaged over the frames whose ``choice`` [B*] is a
-        place (>= 0: decision frames); 0 where none is."""
+    def choice_loss(self, logits: Tensor, choice: Tensor) -> Tensor:
+        """The choice head's cross-entropy: its ``logits`` [B*, K] of every frame (its
+        standardisation is over them all, as at inference) against ``choice`` [B*], averaged
+        over the frames whose choice is a place (>= 0: decision frames); 0 where none is."""
         keep = choice >= 0
         if not keep.any():
-            return p.sum() * 0.0
-        return F.cross_entropy(self.choice_logits(p[keep], c[keep]), choice[keep])
+            return logits.sum() * 0.0
+        return F.cross_entropy(logits[keep], choice[keep])
+
+    def expert_condition(self, p: Tensor, c: Tensor, logits: Tensor | None = None) -> Tensor:
+        """The cognitive token the DiT reads [B*, d_c]: c, plus with ``action.choice_condition``
+        the choice head's probabilities (of ``logits`` where given, else computed from p, c;
+        detached: the head stays a classifier of the choice) embedded."""
+        if self.choice_embed is None:
+            return c
+        logits = self.choice_logits(p, c) if logits is None else logits
+        return c + self.choice_embed(logits.detach().softmax(-1))
 
     def recall_loss(self, p: Tensor, c: Tensor, encoded: Tensor, is_init: Tensor) -> Tensor:
         """The recall head's MSE: from the tokens the DiT reads (p [B*T, N, d_p], c [B*T,

@@ -252,3 +252,35 @@ def test_the_choice_head_classifies_the_decision_frames_place_and_no_other_frame
     torch.testing.assert_close(policy.loss(batch)[0], diffusion)
     with pytest.raises(ValueError, match="choice_classes=1: a choice needs >= 2 places"):
         _unit_policy(choice_weight=1.0, choice_classes=1)
+
+
+def test_the_choice_condition_gives_the_dit_the_heads_probabilities_and_starts_as_the_paper():
+    policy = _unit_policy(choice_weight=1.0, choice_classes=3, choice_condition=True)
+    batch = _batch()
+    b, t = batch.batch_size
+    batch["vla_action", "choice"] = torch.full((b, t), -1, dtype=torch.long)  # no choice term
+    p, c = torch.randn(5, 16, 16), torch.randn(5, 32)
+    fresh = type(policy)(policy.config)  # the embedding is zero-initialised: the paper's condition
+    assert float(fresh.choice_embed.weight.abs().sum() + fresh.choice_embed.bias.abs().sum()) == 0
+    with torch.no_grad():
+        policy.choice_embed.load_state_dict(fresh.choice_embed.state_dict())
+    torch.testing.assert_close(policy.expert_condition(p, c), c)
+    with torch.no_grad():
+        policy.choice_embed.weight.normal_()
+    probs = policy.choice_logits(p, c).softmax(-1)
+    expected = c + probs @ policy.choice_embed.weight.T + policy.choice_embed.bias
+    torch.testing.assert_close(policy.expert_condition(p, c), expected)
+    policy.zero_grad()
+    policy.loss(batch)[0].backward()  # the diffusion loss trains the embedding, not the head
+    assert float(policy.choice_embed.weight.grad.abs().sum()) > 0
+    assert all(q.grad is None or float(q.grad.abs().sum()) == 0 for q in policy.choice_head.parameters())
+    # the policy call conditions the DiT on it: another embedding, another chunk
+    policy.eval()
+    td = _batch()[:, 0].exclude("vla_action")
+    td.update(policy.initial_state((b,)))
+    first = policy(td.clone())["vla_action", "chunk"]
+    with torch.no_grad():
+        policy.choice_embed.weight.mul_(5.0)
+    assert not torch.allclose(policy(td.clone())["vla_action", "chunk"], first)
+    with pytest.raises(ValueError, match="choice_condition reads the choice head"):
+        _unit_policy(choice_condition=True)

@@ -197,14 +197,16 @@ class DPPOLoss(LossModule):
         self.policy, self.critic, self.cfg = policy, critic, cfg
 
     def tokens(self, td: TensorDictBase) -> tuple[Tensor, Tensor]:
-        """p_bar, c~ of a flat batch from its stored recurrent state (no episode replay), or
+        """p_bar, c~ of a flat batch from its stored recurrent state (no episode replay; c~ as
+        the DiT reads it, ``policy.expert_condition``), or
         the tokens stored under ``"dppo_tokens"`` (``p``, ``c``): with the encoder and the
         memory frozen they cannot change within an iteration, so a recipe computes them once
         instead of once per minibatch and epoch."""
         cached = td.get(DPPO_TOKENS_KEY, None)
         if cached is not None:
             return cached["p"], cached["c"]
-        return self.policy.temporal_tokens(td)
+        p, c = self.policy.temporal_tokens(td)
+        return p, self.policy.expert_condition(p, c)
 
     def value(self, td: TensorDictBase) -> Tensor:
         p, c = self.tokens(td)
