@@ -332,7 +332,7 @@ class ActionConfig:
     # answer gets a loss of its own, neither spread over a chunk's values nor over frames that
     # need no memory; training only
     choice_weight: float = 0.0
-    choice_classes: int = 3
+    choice_classes: int = 3  # how many places a decision chooses among (the choice head's classes)
     # the DiT's condition token also carries the choice head's probabilities (detached,
     # embedded by a zero-initialised linear map; a departure from the paper). The head reads
     # the tokens standardised (``readout_norm``), where the DiT reads them raw and learns the
