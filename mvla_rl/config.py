@@ -327,7 +327,7 @@ class ActionConfig:
     readout_bins: int = 0
     # a choice loss (a departure from the paper, 0: none): a head on the tokens the DiT reads
     # classifies, at each decision frame only, which of ``choice_classes`` places the decision
-    # moves to (``data.sampling.decision_choices``: the demos' decision moves clustered, from
+    # moves to (``data.sampling.decision_choices``: each task's decision moves clustered, from
     # the actions alone), with cross-entropy averaged over the decision frames. The memory's
     # answer gets a loss of its own, neither spread over a chunk's values nor over frames that
     # need no memory; training only

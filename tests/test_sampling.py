@@ -69,12 +69,19 @@ def test_decision_choices_cluster_the_decisions_by_where_they_move():
     assert (choice[~decision] == -1).all() and (choice[decision] >= 0).all()
     # one label per place, ordered along the lateral axis where the places lie apart
     assert choice[decision].tolist() == place.tolist()
-    with pytest.raises(ValueError, match="choice_classes=40, but the demos have 30 decision frames"):
+    with pytest.raises(ValueError, match="choice_classes=40, but task 0's demos have 30 decision frames"):
         decision_choices(action, episode, chunk=4, classes=40)
+    # two tasks whose places lie apart are clustered each on its own: labels 0-2 in each
+    other = action.clone()
+    other[:, 0] = torch.where(other[:, 1] != 0, other[:, 0] + 10.0, 0.0)
+    both = torch.cat([action, other])
+    task = torch.arange(2).repeat_interleave(180)
+    joint = decision_choices(both, torch.cat([episode, episode + 30]), chunk=4, classes=3, task=task)
+    assert joint[torch.cat([decision, decision])].tolist() == place.tolist() * 2
     flat = action.clone()
     flat[:, 0] = torch.where(flat[:, 1] != 0, 0.5, 0.0)  # every decision moves to one place
     flat[:, 1] = torch.where(flat[:, 1] != 0, 1.0, 0.0)
-    with pytest.raises(ValueError, match="move to only 1 distinct places"):
+    with pytest.raises(ValueError, match="task 0's decisions move to only 1 distinct places"):
         decision_choices(flat, episode, chunk=4, classes=3)
 
 

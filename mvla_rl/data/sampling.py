@@ -83,36 +83,45 @@ def next_decisions(decision: Tensor, episode: Tensor) -> Tensor:
 
 
 def decision_choices(
-    action: Tensor, episode: Tensor, chunk: int, classes: int, seed: int = 0, dims: int = 3
+    action: Tensor,
+    episode: Tensor,
+    chunk: int,
+    classes: int,
+    task: Tensor | None = None,
+    seed: int = 0,
+    dims: int = 3,
 ) -> Tensor:
     """Each decision frame's choice [N] (-1 elsewhere): the decision frames
-    (``decision_frames``) clustered by k-means (the best of 20 starts, ``seed``) into ``classes``
-    groups by their position displacement over the next ``chunk`` actions of their episode
-    (the first ``dims`` action dims summed). Where a memory task's answer is one of a few
-    places (which cup, which cube), the groups are those places, found from the actions
-    alone; labels are ordered by the groups' centre along their widest dimension."""
+    (``decision_frames``) of each task (``task`` [N], ids; None: one task) clustered by
+    k-means (the best of 20 starts, ``seed``) into ``classes`` groups by their position
+    displacement over the next ``chunk`` actions of their episode (the first ``dims`` action
+    dims summed). Where a memory task's answer is one of a few places (which cup, which
+    cube), the groups are those places, found from the actions alone; labels are ordered by
+    the groups' centre along their widest dimension."""
     from scipy.cluster.vq import kmeans, vq
 
     decision = decision_frames(action, episode, dims)
-    idx = torch.nonzero(decision).squeeze(-1)
-    if len(idx) < classes:
-        raise ValueError(
-            f"choice_classes={classes}, but the demos have {len(idx)} decision frames (a move after "
-            "an opening hold): lower action.choice_classes or train on a memory task's demos"
-        )
+    task = torch.zeros_like(episode) if task is None else task
     steps, pad = chunk_indices(episode, chunk)
-    move = (action[steps[idx], :dims].double() * (~pad[idx])[..., None]).sum(1)  # [n, dims]
-    centre, _ = kmeans(move.numpy(), classes, iter=20, rng=seed)
-    if len(centre) < classes:
-        raise ValueError(
-            f"choice_classes={classes}, but the demos' decisions move to only {len(centre)} distinct "
-            "places: lower action.choice_classes"
-        )
-    label, _ = vq(move.numpy(), centre)
-    centre = torch.as_tensor(centre)
-    order = torch.argsort(torch.argsort(centre[:, int(centre.std(0).argmax())]))
     out = torch.full(episode.shape, -1, dtype=torch.long)
-    out[idx] = order[torch.as_tensor(label, dtype=torch.long)]
+    for k in torch.unique(task[decision]).tolist():
+        idx = torch.nonzero(decision & (task == k)).squeeze(-1)
+        if len(idx) < classes:
+            raise ValueError(
+                f"choice_classes={classes}, but task {k}'s demos have {len(idx)} decision frames (a move "
+                "after an opening hold): lower action.choice_classes or collect more demos"
+            )
+        move = (action[steps[idx], :dims].double() * (~pad[idx])[..., None]).sum(1).numpy()  # [n, dims]
+        centre, _ = kmeans(move, classes, iter=20, rng=seed)
+        if len(centre) < classes:
+            raise ValueError(
+                f"choice_classes={classes}, but task {k}'s decisions move to only {len(centre)} distinct "
+                "places: lower action.choice_classes"
+            )
+        label, _ = vq(move, centre)
+        centre = torch.as_tensor(centre)
+        order = torch.argsort(torch.argsort(centre[:, int(centre.std(0).argmax())]))
+        out[idx] = order[torch.as_tensor(label, dtype=torch.long)]
     return out
 
 

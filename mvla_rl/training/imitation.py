@@ -265,7 +265,7 @@ class BatchBuilder:
         ac = config.action
         # per frame: which place its decision moves to (-1: not a decision frame)
         self.choice = (
-            decision_choices(table.action, table.episode, ac.chunk, ac.choice_classes)
+            decision_choices(table.action, table.episode, ac.chunk, ac.choice_classes, table.task)
             if ac.choice_weight
             else None
         )
