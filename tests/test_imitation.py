@@ -447,3 +447,33 @@ def test_choice_targets_reach_the_batch_and_the_probe_scores_the_choice_head(dem
     with torch.no_grad():
         policy.choice_head[-1].bias.copy_(torch.tensor([0.0, 1.0]))
     assert abs(probe(policy)["choice_accuracy"] - float((labels == 1).float().mean())) < 1e-6
+
+
+def test_a_curriculum_draws_its_task_first_then_the_mixture_and_resumes_exactly(demos, tmp_path):
+    rc3 = DemoConfig(tasks=["RememberColor3"], episodes=4, image_size=32, out_dir=str(tmp_path / "rc3"))
+    other = str(collect_demos(rc3, False))
+    with pytest.raises(ValueError, match="set both"):
+        _cfg(demos, tmp_path, sampler="group", curriculum_task="RememberColor3")
+    with pytest.raises(ValueError, match="use sampler=group"):
+        _cfg(demos, tmp_path, curriculum_task="RememberColor3", curriculum_steps=2)
+    with pytest.raises(ValueError, match="not in the datasets' tasks"):
+        train(_cfg(demos, tmp_path / "x", sampler="group", curriculum_task="PickPlace", curriculum_steps=2))
+    shell_frames = len(DemoDataset(demos).frames)  # the table's first frames: the first dataset's
+    kw = dict(datasets=[demos, other], sampler="group", curriculum_task="RememberColor3", curriculum_steps=3)
+    kw["steps"] = 8
+    drawn, build = [], BatchBuilder.__call__
+
+    def spy(self, rows, is_init):
+        drawn.append(rows.clone())
+        return build(self, rows, is_init)
+
+    with mock.patch.object(BatchBuilder, "__call__", spy):
+        train(_cfg(demos, tmp_path / "a", **kw))
+    assert len(drawn) == 8
+    assert all(bool((rows >= shell_frames).all()) for rows in drawn[:3])  # RememberColor3's only
+    assert any(bool((rows < shell_frames).any()) for rows in drawn[3:])  # then both tasks'
+    assert train(_cfg(demos, tmp_path / "b", max_minutes=1e-9, **kw))["steps"] == 1  # "crashes"
+    train(_cfg(demos, tmp_path / "b", **kw))
+    a, b = (load_file(tmp_path / d / "final/model.safetensors") for d in ("a", "b"))
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)

@@ -125,6 +125,8 @@ class TrainConfig:
     # diffusion timesteps toward high noise (Beta(1.5, 1) over the schedule, as pi0's) for:
     # none (uniform, the paper) | decisions (decision frames only) | all
     noise_bias: Literal["none", "decisions", "all"] = "none"
+    curriculum_task: str | None = None  # a curriculum: the task whose episodes the first steps draw
+    curriculum_steps: int = 0  # steps drawing curriculum_task alone, then every dataset's (0: none)
     max_minutes: float = 0.0  # stop early when the wall-clock budget is spent (0: no budget)
     lr: float = 3e-4  # peak learning rate (AdamW)
     weight_decay: float = 0.01  # AdamW weight decay
@@ -169,6 +171,15 @@ class TrainConfig:
             raise ValueError(f"decision_weight={self.decision_weight} must be >= 0")
         if self.decision_windows and self.sampler != "group":
             raise ValueError("decision_windows=true samples groups: use sampler=group")
+        if (self.curriculum_task is None) != (self.curriculum_steps == 0):
+            raise ValueError(
+                f"curriculum_task={self.curriculum_task!r} and curriculum_steps={self.curriculum_steps}: "
+                "set both (the task to start on and for how many steps) or neither"
+            )
+        if self.curriculum_steps < 0:
+            raise ValueError(f"curriculum_steps={self.curriculum_steps} must be >= 0")
+        if self.curriculum_steps and self.sampler != "group":
+            raise ValueError("a curriculum switches between group samplers: use sampler=group")
 
 
 class FrameTable:
@@ -433,12 +444,23 @@ def train(cfg: TrainConfig) -> dict:
         held = held_out_episodes(table.action, table.episode, cfg.probe_episodes)
         frames = frames[~torch.isin(table.episode[frames], held)]
         probe = MemoryProbe(build, held)
-    if cfg.decision_windows:
-        sampler = GroupSampler(
-            table.episode[frames], cfg.batch, cfg.window, cfg.seed + rank, anchors=build.decision[frames]
-        )
-    else:
-        sampler = SAMPLERS[cfg.sampler](table.episode[frames], cfg.batch, cfg.window, cfg.seed + rank)
+
+    def sampler_over(rows: torch.Tensor):  # a sampler of windows over the frames ``rows``
+        anchors = build.decision[rows] if cfg.decision_windows else None
+        if cfg.sampler == "group":
+            return GroupSampler(table.episode[rows], cfg.batch, cfg.window, cfg.seed + rank, anchors=anchors)
+        return SAMPLERS[cfg.sampler](table.episode[rows], cfg.batch, cfg.window, cfg.seed + rank)
+
+    sampler, warm = sampler_over(frames), None
+    if cfg.curriculum_steps:
+        if cfg.curriculum_task not in table.tasks:
+            raise ValueError(
+                f"curriculum_task={cfg.curriculum_task!r} is not in the datasets' tasks {table.tasks}"
+            )
+        warm_frames = frames[table.task[frames] == table.tasks.index(cfg.curriculum_task)]
+        if len(warm_frames) == 0:
+            raise ValueError(f"curriculum_task={cfg.curriculum_task!r} has no training frames on this rank")
+        warm = sampler_over(warm_frames)
     ema = (  # made before FSDP shards the policy: a full copy
         AveragedModel(policy, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema), use_buffers=True)
         if cfg.ema
@@ -459,6 +481,8 @@ def train(cfg: TrainConfig) -> dict:
     if cfg.resume and ckpt.exists():
         meta = load_checkpoint(ckpt, recipe, training_identity(), **targets)
         sampler.load_state_dict(meta["sampler"])
+        if warm is not None:
+            warm.load_state_dict(meta["curriculum_sampler"])
         start, elapsed, best, carry = meta["step"], meta["seconds"], meta["best"], meta["carry"]
         carry = TensorDict(carry, batch_size=[cfg.batch]).to(device) if carry is not None else None
         if probe is not None and (out / PROBES_FILE).exists():  # the probes up to the checkpoint
@@ -475,6 +499,7 @@ def train(cfg: TrainConfig) -> dict:
             ckpt,
             **targets,
             sampler=sampler.state_dict(),
+            curriculum_sampler=warm.state_dict() if warm is not None else None,
             step=step,
             seconds=seconds,
             best=best,
@@ -489,8 +514,13 @@ def train(cfg: TrainConfig) -> dict:
     step = start - 1  # the last step done (none if already finished)
     policy.train()
     for step in bar:
-        idx, is_init = sampler.sample()
-        batch = build(frames[idx], is_init).to(device)
+        if warm is not None and step < cfg.curriculum_steps:
+            idx, is_init = warm.sample()
+            rows = warm_frames[idx]
+        else:
+            idx, is_init = sampler.sample()
+            rows = frames[idx]
+        batch = build(rows, is_init).to(device)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16 and device.type == "cuda"):
             losses = loss_fn(batch, carry if cfg.sampler == "stream" else None)
         loss, final = losses["loss_diffusion"], losses.get("final_state", None)
