@@ -77,22 +77,24 @@ presets:
         checkpoints: [best]
         by_seed: seeds
         methods:
-          # a bank of 4 whose writes keep their gradient, chunks of 16, windows that hold the cue,
-          # noise toward high, and the two training-only heads (aux, foresight weighted 4x)
-          # reading the tokens' mean, standardised: the arm that emerged soonest from every seed
-          memoryvla: &joint_memoryvla {policy: memoryvla, decision_windows: true, noise_bias: all, overrides: {action: &arm_heads {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true}, memory: {backprop_writes: true, length: 4}}}
+          # a bank of 4 whose writes keep their gradient, chunks of 16, 16 windows of 4 that hold
+          # the cue, noise toward high, and the training-only heads (aux, foresight weighted 4x,
+          # the decision's place) reading the tokens' mean, standardised; the first half of the
+          # steps on RememberColor3 alone (a curriculum), then both tasks
+          memoryvla: &joint_memoryvla {policy: memoryvla, batch: 16, window: 4, decision_windows: true, noise_bias: all, curriculum_task: RememberColor3, curriculum_steps: 1250, overrides: {action: &arm_heads {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true, choice_weight: 1.0}, memory: {backprop_writes: true, length: 4}}}
           memoryvla_seed1: {<<: *joint_memoryvla, seed: 1}
           memoryvla_seed2: {<<: *joint_memoryvla, seed: 2}
           memoryvla_one_entry: {kind: counterfactual, of: memoryvla, overrides: {memory: {length: 1, consolidation: fifo}}}
           memoryvla_seed1_one_entry: {kind: counterfactual, of: memoryvla_seed1, overrides: {memory: {length: 1, consolidation: fifo}}}
           memoryvla_seed2_one_entry: {kind: counterfactual, of: memoryvla_seed2, overrides: {memory: {length: 1, consolidation: fifo}}}
-          reactive: &joint_reactive {policy: reactive, decision_windows: true, noise_bias: all, overrides: {action: *arm_heads}}
+          reactive: &joint_reactive {policy: reactive, batch: 16, window: 4, decision_windows: true, noise_bias: all, curriculum_task: RememberColor3, curriculum_steps: 1250, overrides: {action: *arm_heads}}
           reactive_seed1: {<<: *joint_reactive, seed: 1}
           reactive_seed2: {<<: *joint_reactive, seed: 2}
           framestack8: &joint_framestack8 {<<: *joint_reactive, policy: framestack8}
           framestack8_seed1: {<<: *joint_framestack8, seed: 1}
           framestack8_seed2: {<<: *joint_framestack8, seed: 2}
-          # streams carry the state over whole episodes: the cue always comes before its decision
+          # streams carry the state over whole episodes (the cue always comes before its decision),
+          # every step over both tasks (a curriculum switches group samplers)
           lstm: &joint_lstm {policy: lstm, sampler: stream, noise_bias: all, overrides: {action: *arm_heads}}
           lstm_seed1: {<<: *joint_lstm, seed: 1}
           lstm_seed2: {<<: *joint_lstm, seed: 2}
