@@ -454,8 +454,6 @@ def test_a_curriculum_draws_its_task_first_then_the_mixture_and_resumes_exactly(
     other = str(collect_demos(rc3, False))
     with pytest.raises(ValueError, match="set both"):
         _cfg(demos, tmp_path, sampler="group", curriculum_task="RememberColor3")
-    with pytest.raises(ValueError, match="use sampler=group"):
-        _cfg(demos, tmp_path, curriculum_task="RememberColor3", curriculum_steps=2)
     with pytest.raises(ValueError, match="not in the datasets' tasks"):
         train(_cfg(demos, tmp_path / "x", sampler="group", curriculum_task="PickPlace", curriculum_steps=2))
     shell_frames = len(DemoDataset(demos).frames)  # the table's first frames: the first dataset's
@@ -477,3 +475,15 @@ def test_a_curriculum_draws_its_task_first_then_the_mixture_and_resumes_exactly(
     a, b = (load_file(tmp_path / d / "final/model.safetensors") for d in ("a", "b"))
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    drawn.clear()  # streams: the mixture's streams start at their episodes' first frames
+    inits = []
+
+    def spy_init(self, rows, is_init):
+        drawn.append(rows.clone())
+        inits.append(is_init.clone())
+        return build(self, rows, is_init)
+
+    with mock.patch.object(BatchBuilder, "__call__", spy_init):
+        train(_cfg(demos, tmp_path / "s", **(kw | {"sampler": "stream", "steps": 5})))
+    assert all(bool((rows >= shell_frames).all()) for rows in drawn[:3])
+    assert bool(inits[0][:, 0].all()) and bool(inits[3][:, 0].all())  # each sampler's first draw

@@ -126,7 +126,8 @@ class TrainConfig:
     # none (uniform, the paper) | decisions (decision frames only) | all
     noise_bias: Literal["none", "decisions", "all"] = "none"
     curriculum_task: str | None = None  # a curriculum: the task whose episodes the first steps draw
-    curriculum_steps: int = 0  # steps drawing curriculum_task alone, then every dataset's (0: none)
+    # steps drawing curriculum_task alone, then every dataset's (0: none); streams start anew
+    curriculum_steps: int = 0
     max_minutes: float = 0.0  # stop early when the wall-clock budget is spent (0: no budget)
     lr: float = 3e-4  # peak learning rate (AdamW)
     weight_decay: float = 0.01  # AdamW weight decay
@@ -178,8 +179,6 @@ class TrainConfig:
             )
         if self.curriculum_steps < 0:
             raise ValueError(f"curriculum_steps={self.curriculum_steps} must be >= 0")
-        if self.curriculum_steps and self.sampler != "group":
-            raise ValueError("a curriculum switches between group samplers: use sampler=group")
 
 
 class FrameTable:

@@ -93,9 +93,8 @@ presets:
           framestack8: &joint_framestack8 {<<: *joint_reactive, policy: framestack8}
           framestack8_seed1: {<<: *joint_framestack8, seed: 1}
           framestack8_seed2: {<<: *joint_framestack8, seed: 2}
-          # streams carry the state over whole episodes (the cue always comes before its decision),
-          # every step over both tasks (a curriculum switches group samplers)
-          lstm: &joint_lstm {policy: lstm, sampler: stream, noise_bias: all, overrides: {action: *arm_heads}}
+          # streams carry the state over whole episodes: the cue always comes before its decision
+          lstm: &joint_lstm {policy: lstm, sampler: stream, noise_bias: all, curriculum_task: RememberColor3, curriculum_steps: 1250, overrides: {action: *arm_heads}}
           lstm_seed1: {<<: *joint_lstm, seed: 1}
           lstm_seed2: {<<: *joint_lstm, seed: 2}
       main_5000:             # main-table rows on its demos with twice its steps (not the table's budget):
