@@ -73,15 +73,15 @@ presets:
       joint:                 # the memory and history rows from 3 seeds, grouped by seed in results/benchmark_seeds.json,
         tasks: [ShellGameTouch, RememberColor3]   # every row with the memory arm's training settings (table shell:
         demos_of: main                            # the arm that learned ShellGameTouch-v1's memory from every seed)
-        train: {<<: *main_train, probe_every: 250}
+        train: {<<: *main_train, probe_every: 250, steps: 3750}   # 1.5x the preset's: 1,250 on one task, 2,500 on both
         checkpoints: [best]
         by_seed: seeds
         methods:
           # a bank of 4 whose writes keep their gradient, chunks of 16, 16 windows of 4 that hold
           # the cue, noise toward high, and the training-only heads (aux, foresight weighted 4x,
-          # the decision's place) reading the tokens' mean, standardised; the first half of the
-          # steps on RememberColor3 alone (a curriculum), then both tasks
-          memoryvla: &joint_memoryvla {policy: memoryvla, batch: 16, window: 4, decision_windows: true, noise_bias: all, curriculum_task: RememberColor3, curriculum_steps: 1250, overrides: {action: &arm_heads {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true, choice_weight: 1.0}, memory: {backprop_writes: true, length: 4}}}
+          # the decision's place, its probabilities also the DiT's condition) reading the tokens'
+          # mean, standardised; the first 1,250 steps on RememberColor3 alone, then both tasks
+          memoryvla: &joint_memoryvla {policy: memoryvla, batch: 16, window: 4, decision_windows: true, noise_bias: all, curriculum_task: RememberColor3, curriculum_steps: 1250, overrides: {action: &arm_heads {chunk: 16, aux_weight: 1.0, aux_tokens: mean, foresight_weight: 4.0, readout_norm: true, choice_weight: 1.0, choice_condition: true}, memory: {backprop_writes: true, length: 4}}}
           memoryvla_seed1: {<<: *joint_memoryvla, seed: 1}
           memoryvla_seed2: {<<: *joint_memoryvla, seed: 2}
           memoryvla_one_entry: {kind: counterfactual, of: memoryvla, overrides: {memory: {length: 1, consolidation: fifo}}}
