@@ -513,13 +513,11 @@ def train(cfg: TrainConfig) -> dict:
     step = start - 1  # the last step done (none if already finished)
     policy.train()
     for step in bar:
-        if warm is not None and step < cfg.curriculum_steps:
-            idx, is_init = warm.sample()
-            rows = warm_frames[idx]
-        else:
-            idx, is_init = sampler.sample()
-            rows = frames[idx]
-        batch = build(rows, is_init).to(device)
+        source, pool = (
+            (warm, warm_frames) if warm is not None and step < cfg.curriculum_steps else (sampler, frames)
+        )
+        idx, is_init = source.sample()
+        batch = build(pool[idx], is_init).to(device)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16 and device.type == "cuda"):
             losses = loss_fn(batch, carry if cfg.sampler == "stream" else None)
         loss, final = losses["loss_diffusion"], losses.get("final_state", None)
