@@ -44,11 +44,11 @@ TABLES = {
         ],
         "python recipes/benchmark.py table=shell",
     ),
-    "remember": ("benchmark_remember.json", None, "python recipes/benchmark.py table=remember"),
     "imagination": ("benchmark_imagination.json", None, "python recipes/benchmark.py table=imagination"),
 }
 # name: (results file of a table's seed view, the command that reproduces it)
 SEED_TABLES = {
+    "seeds": ("benchmark_seeds.json", "python recipes/benchmark.py table=joint"),
     "imagination_seeds": (
         "benchmark_imagination_seeds.json",
         "python recipes/benchmark.py table=imagination_grounded",
