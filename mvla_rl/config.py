@@ -338,6 +338,11 @@ class ActionConfig:
     # the tokens standardised (``readout_norm``), where the DiT reads them raw and learns the
     # cue's small variation slowly; the head then runs at inference too
     choice_condition: bool = False
+    # with ``choice_condition``, in training the decision frames' condition carries their true
+    # place (one-hot) instead of the head's probabilities (teacher forcing): the DiT learns to
+    # follow the condition from the first step, not only once the head is right. Other frames,
+    # and every frame at inference, get the head's probabilities
+    choice_teacher: bool = False
 
     def __post_init__(self) -> None:
         check_types(self, "action.")
@@ -348,6 +353,10 @@ class ActionConfig:
         _at_least(self, "action", 0, "aux_weight", "foresight_weight", "recall_weight", "choice_weight")
         if self.choice_condition and not self.choice_weight:
             raise ValueError("action.choice_condition reads the choice head: set action.choice_weight > 0")
+        if self.choice_teacher and not self.choice_condition:
+            raise ValueError(
+                "action.choice_teacher forces the choice condition: set action.choice_condition=true"
+            )
         if self.choice_classes < 2:
             raise ValueError(f"action.choice_classes={self.choice_classes}: a choice needs >= 2 places")
         if self.foresight_context != "none" and not self.foresight_weight:

@@ -522,8 +522,18 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         weight = batch.get("loss_weight", None)
         weight = weight.flatten(0, 1) if weight is not None else None
         carry = TensorDict(final, batch_size=[b]) if final else None
-        logits = self.choice_logits(p, c) if self.choice_head is not None else None
-        loss = self.expert.loss(p, self.expert_condition(p, c, logits), target, pad, noise, tau, weight)
+        logits, choice = None, None
+        if self.choice_head is not None:
+            logits, choice = self.choice_logits(p, c), batch.get(CHOICE_KEY, None)
+            if choice is None:
+                raise ValueError(
+                    f"action.choice_weight={ac.choice_weight} needs the batch's {CHOICE_KEY} "
+                    "(mvla_rl.training.imitation.BatchBuilder writes it)"
+                )
+            choice = choice.flatten(0, 1)
+        taught = choice if ac.choice_teacher else None
+        condition = self.expert_condition(p, c, logits, taught)
+        loss = self.expert.loss(p, condition, target, pad, noise, tau, weight)
         if self.aux_head is not None:
             loss = loss + ac.aux_weight * self.readout_loss(self.aux_head, p, c, target, pad, weight)
         if self.foresight_head is not None:
@@ -551,13 +561,7 @@ class MemoryVLAPolicy(TensorDictModuleBase):
         if self.recall_head is not None:
             loss = loss + ac.recall_weight * self.recall_loss(p, c, encoded[0], is_init)
         if self.choice_head is not None:
-            choice = batch.get(CHOICE_KEY, None)
-            if choice is None:
-                raise ValueError(
-                    f"action.choice_weight={ac.choice_weight} needs the batch's {CHOICE_KEY} "
-                    "(mvla_rl.training.imitation.BatchBuilder writes it)"
-                )
-            loss = loss + ac.choice_weight * self.choice_loss(logits, choice.flatten(0, 1))
+            loss = loss + ac.choice_weight * self.choice_loss(logits, choice)
         return loss, carry
 
     def choice_logits(self, p: Tensor, c: Tensor) -> Tensor:
@@ -574,14 +578,22 @@ class MemoryVLAPolicy(TensorDictModuleBase):
             return logits.sum() * 0.0
         return F.cross_entropy(logits[keep], choice[keep])
 
-    def expert_condition(self, p: Tensor, c: Tensor, logits: Tensor | None = None) -> Tensor:
+    def expert_condition(
+        self, p: Tensor, c: Tensor, logits: Tensor | None = None, taught: Tensor | None = None
+    ) -> Tensor:
         """The cognitive token the DiT reads [B*, d_c]: c, plus with ``action.choice_condition``
         the choice head's probabilities (of ``logits`` where given, else computed from p, c;
-        detached: the head stays a classifier of the choice) embedded."""
+        detached: the head stays a classifier of the choice) embedded. ``taught`` [B*]
+        (``action.choice_teacher``, training): where >= 0 (a decision frame's place) that
+        place's one-hot replaces the probabilities."""
         if self.choice_embed is None:
             return c
         logits = self.choice_logits(p, c) if logits is None else logits
-        return c + self.choice_embed(logits.detach().softmax(-1))
+        probs = logits.detach().softmax(-1)
+        if taught is not None:
+            one_hot = F.one_hot(taught.clamp(min=0), probs.shape[-1]).to(probs.dtype)
+            probs = torch.where((taught >= 0)[:, None], one_hot, probs)
+        return c + self.choice_embed(probs)
 
     def recall_loss(self, p: Tensor, c: Tensor, encoded: Tensor, is_init: Tensor) -> Tensor:
         """The recall head's MSE: from the tokens the DiT reads (p [B*T, N, d_p], c [B*T,

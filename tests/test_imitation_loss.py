@@ -284,3 +284,36 @@ def test_the_choice_condition_gives_the_dit_the_heads_probabilities_and_starts_a
     assert not torch.allclose(policy(td.clone())["vla_action", "chunk"], first)
     with pytest.raises(ValueError, match="choice_condition reads the choice head"):
         _unit_policy(choice_condition=True)
+
+
+def test_the_choice_teacher_conditions_the_decision_frames_on_their_true_place_in_training_only():
+    policy = _unit_policy(choice_weight=1.0, choice_classes=3, choice_condition=True, choice_teacher=True)
+    with torch.no_grad():
+        policy.choice_embed.weight.normal_()
+        policy.choice_embed.bias.normal_()
+    p, c = torch.randn(4, 16, 16), torch.randn(4, 32)
+    taught = torch.tensor([2, -1, 0, -1])  # frames 0 and 2 are decisions
+    probs = policy.choice_logits(p, c).softmax(-1)
+    probs_taught = probs.clone()
+    probs_taught[0], probs_taught[2] = torch.tensor([0.0, 0, 1]), torch.tensor([1.0, 0, 0])
+    expected = c + probs_taught @ policy.choice_embed.weight.T + policy.choice_embed.bias
+    torch.testing.assert_close(policy.expert_condition(p, c, taught=taught), expected)
+    torch.testing.assert_close(policy.expert_condition(p, c)[1], expected[1])  # no place: the head's
+    # the loss hands the DiT the taught condition; without the switch the head's probabilities
+    batch = _batch()
+    b, t = batch.batch_size
+    choice = torch.full((b, t), -1, dtype=torch.long)
+    choice[0, 1], choice[2, 2] = 2, 0
+    batch["vla_action", "choice"] = choice
+    seen = []
+    inner = policy.expert.loss
+    policy.expert.loss = lambda p_, cond, *a, **k: seen.append(cond) or inner(p_, cond, *a, **k)
+    policy.loss(batch)
+    policy.config.action.choice_teacher = False
+    policy.loss(batch)
+    taught_cond, head_cond = seen
+    decisions = (choice >= 0).flatten()
+    assert not torch.allclose(taught_cond[decisions], head_cond[decisions])
+    torch.testing.assert_close(taught_cond[~decisions], head_cond[~decisions])
+    with pytest.raises(ValueError, match="choice_teacher forces the choice condition"):
+        _unit_policy(choice_weight=1.0, choice_teacher=True)
